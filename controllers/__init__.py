@@ -1,0 +1,1 @@
+"""Pure control laws and trajectories: functions of (measurements, estimate, reference) -> torques."""

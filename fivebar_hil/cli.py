@@ -1,0 +1,55 @@
+"""The ``fivebar-hil`` command line.
+
+Each sub-command lives in ``fivebar_hil/commands/<name>.py`` and provides
+``add_parser(subparsers)`` (which registers its arguments) and
+``run(args) -> int`` (the exit status).  User mistakes raise
+:class:`~fivebar_hil.errors.UserError` or :class:`~fivebar_hil.config.ConfigError`
+and are printed here as one line, with exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import ConfigError, UserError
+
+#: sub-command name -> module implementing it
+COMMANDS = {
+    "modes": "fivebar_hil.commands.modes",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors as one line naming the program and sub-command."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="fivebar-hil", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for name, modname in COMMANDS.items():
+        mod = importlib.import_module(modname)
+        p = mod.add_parser(sub)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except (UserError, ConfigError) as e:
+        print(f"fivebar-hil {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"fivebar-hil {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sub-commands of the fivebar-hil CLI, one module each."""

@@ -1,0 +1,372 @@
+"""Robot, drive, sensor and bus parameters, loaded from TOML and validated.
+
+All quantities are SI (m, kg, s, rad, N, N*m) unless a field's docstring says
+otherwise; device units (encoder increments, per-mille torque, ADC counts)
+appear only as *conversion factors* here and are applied in ``drivers/``.
+
+Frames
+------
+* The base frame has z vertical (up).  Joint 1 (``q1``) rotates the plane of
+  the linkage about z.
+* In the linkage plane, angles ``q2`` (link 1 and its parallel link 3) and
+  ``q3`` (link 2 and its parallel link 4) are measured from the horizontal
+  radial axis, positive upwards.  Link 1 points along ``u(q2) = (cos q2, sin q2)``,
+  link 2 along ``u(q3)``; link 4 passes through the end A of link 1 and its
+  elastic portion (length ``beam.length``) runs from A along ``-u(q3)``.
+* The elastic deflection ``w`` of link 4 is horizontal, perpendicular to the
+  linkage plane, positive in the direction of increasing ``q1``.
+
+Errors in a file are reported as one line by :class:`ConfigError`, naming the
+file, the key, the offending value and what is allowed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with a one-line message naming where it is."""
+
+
+def _f(default: Any, unit: str, doc: str, *, gt: float | None = None, ge: float | None = None,
+       le: float | None = None, lt: float | None = None, choices: tuple | None = None) -> Any:
+    """A dataclass field carrying its unit, documentation and allowed range."""
+    meta = {"unit": unit, "doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices}
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda d=default: tuple(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class BeamParams:
+    """The flexible (elastic) strip: a uniform Euler-Bernoulli beam, clamped at its root.
+
+    Bending is about the strip's vertical axis (deflection horizontal), so the
+    second moment of area is ``width * thickness**3 / 12``.
+    """
+
+    length: float = _f(0.5, "m", "elastic length h4 (5-bar) or L (single link)", gt=0.0)
+    youngs_modulus: float = _f(70e9, "Pa", "Young's modulus E", gt=0.0)
+    density: float = _f(2700.0, "kg/m^3", "material density", gt=0.0)
+    width: float = _f(0.050, "m", "cross-section height, vertical (not the bending direction)", gt=0.0)
+    thickness: float = _f(0.002, "m", "cross-section thickness, in the bending direction", gt=0.0)
+    n_modes: int = _f(3, "-", "number of clamped-free modes retained", ge=1, le=40)
+    damping_ratio: float = _f(0.005, "-", "modal damping ratio (all modes)", ge=0.0, lt=1.0)
+    payload_mass: float = _f(0.0, "kg", "point mass at the tip", ge=0.0)
+    payload_inertia: float = _f(0.0, "kg*m^2", "rotary inertia of the tip body about the bending axis", ge=0.0)
+    gauge_position: float = _f(0.01, "m", "distance of the strain gauge from the root", ge=0.0)
+
+    @property
+    def second_moment(self) -> float:
+        """Second moment of area about the bending axis (m^4)."""
+        return self.width * self.thickness ** 3 / 12.0
+
+    @property
+    def ei(self) -> float:
+        """Flexural rigidity E*I (N*m^2)."""
+        return self.youngs_modulus * self.second_moment
+
+    @property
+    def rho(self) -> float:
+        """Mass per unit length (kg/m)."""
+        return self.density * self.width * self.thickness
+
+    @property
+    def mass(self) -> float:
+        """Mass of the strip, payload excluded (kg)."""
+        return self.rho * self.length
+
+
+@dataclass(frozen=True)
+class LinkParams:
+    """A rigid link of the parallelogram.
+
+    ``inertia`` is ``(I11, I22, I33)`` about the link's centre of gravity:
+    I11 about the normal to the linkage plane, I22 about the in-plane normal to
+    the link, I33 about the link's own axis.
+    """
+
+    length: float = _f(0.3, "m", "joint-to-joint length", gt=0.0)
+    mass: float = _f(0.3, "kg", "mass", gt=0.0)
+    com: float = _f(0.15, "m", "distance of the centre of gravity from the link's driven joint")
+    inertia: tuple = _f((2.25e-3, 2.25e-3, 1.0e-6), "kg*m^2", "(I11, I22, I33) about the CoG")
+
+
+@dataclass(frozen=True)
+class JointParams:
+    """A motor joint, on the output (joint) side of its gearbox."""
+
+    hub_inertia: float = _f(1.0e-3, "kg*m^2", "motor hub inertia reflected to the joint", ge=0.0)
+    viscous: float = _f(0.01, "N*m*s/rad", "viscous friction", ge=0.0)
+    coulomb: float = _f(0.02, "N*m", "Coulomb friction", ge=0.0)
+    position_min: float = _f(-math.pi, "rad", "lower joint limit")
+    position_max: float = _f(math.pi, "rad", "upper joint limit")
+    velocity_max: float = _f(6.0, "rad/s", "joint speed limit", gt=0.0)
+    initial_position: float = _f(0.0, "rad", "position at plant start")
+
+
+@dataclass(frozen=True)
+class DriveParams:
+    """A CiA 402 servo drive and its device-unit conversions (used by ``drivers/``)."""
+
+    node_id: int = _f(1, "-", "CANopen node ID", ge=1, le=127)
+    gear_ratio: float = _f(10.0, "-", "motor turns per joint turn", gt=0.0)
+    encoder_increments: int = _f(16384, "increments/rev", "motor encoder increments per motor revolution", ge=1)
+    rated_torque: float = _f(0.5, "N*m", "motor rated torque (object 0x6076, stored in mN*m)", gt=0.0)
+    max_torque_permille: int = _f(2000, "per-mille", "torque limit (object 0x6072) in per-mille of rated", ge=1, le=65535)
+    velocity_increments_per_s: int = _f(1, "-", "velocity actual 0x606C unit: increments/s divided by this", ge=1)
+
+
+@dataclass(frozen=True)
+class GaugeParams:
+    """A strain-gauge bridge node: gauge, Wheatstone bridge, amplifier and ADC."""
+
+    node_id: int = _f(4, "-", "CANopen node ID", ge=1, le=127)
+    gauge_factor: float = _f(2.0, "-", "gauge factor k", gt=0.0)
+    bridge_arms: int = _f(2, "-", "active arms of the Wheatstone bridge (1, 2 or 4)", choices=(1, 2, 4))
+    excitation: float = _f(5.0, "V", "bridge excitation voltage", gt=0.0)
+    amplifier_gain: float = _f(500.0, "-", "instrumentation amplifier gain", gt=0.0)
+    adc_bits: int = _f(16, "bits", "ADC resolution (signed, two's complement)", ge=8, le=32)
+    adc_range: float = _f(5.0, "V", "ADC full scale (+/-)", gt=0.0)
+    noise_std: float = _f(2.0e-7, "strain", "gauge noise standard deviation (referred to strain)", ge=0.0)
+
+    @property
+    def strain_per_count(self) -> float:
+        """Strain represented by one ADC count (strain/count)."""
+        volts_per_count = self.adc_range / (2 ** (self.adc_bits - 1))
+        # bridge output = excitation * arms/4 * k * strain
+        volts_per_strain = self.excitation * self.bridge_arms / 4.0 * self.gauge_factor * self.amplifier_gain
+        return volts_per_count / volts_per_strain
+
+
+@dataclass(frozen=True)
+class BusParams:
+    """The CAN bus and the CANopen cycle."""
+
+    bitrate: int = _f(1_000_000, "bit/s", "CAN bitrate", gt=0)
+    rate_hz: float = _f(500.0, "Hz", "control rate = SYNC rate (0x1006 = 1e6/rate us)", gt=0.0, le=10000.0)
+    sync_window_us: int = _f(800, "us", "sync window 0x1007: RPDOs must arrive within this after SYNC", ge=0)
+    master_node_id: int = _f(127, "-", "node ID of the master's heartbeat", ge=1, le=127)
+    heartbeat_ms: int = _f(100, "ms", "heartbeat producer time of drives and master", ge=1, le=65535)
+    heartbeat_consumer_ms: int = _f(300, "ms", "consumer time for a peer's heartbeat", ge=1, le=65535)
+    bus_load_budget: float = _f(0.7, "-", "worst-case bus load allowed", gt=0.0, le=1.0)
+    shared_rpdo: bool = _f(False, "-", "one RPDO COB-ID shared by all drives (one torque slot each)")
+
+    @property
+    def period(self) -> float:
+        """Communication cycle period (s)."""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """A whole robot description: kind, mechanics, drives, sensors and bus.
+
+    ``kind`` is ``"fivebar"`` (three drives, links 1-4, beam = elastic portion
+    of link 4) or ``"single_link"`` (one drive on a hub, beam clamped to it).
+    For the single link only ``joints[0]``, ``drives[0]``, ``beam`` and
+    ``gauge`` are used.
+    """
+
+    name: str = _f("fivebar-default", "-", "description name")
+    kind: str = _f("fivebar", "-", "robot kind", choices=("fivebar", "single_link"))
+    gravity: float = _f(9.81, "m/s^2", "gravitational acceleration", ge=0.0)
+    beam: BeamParams = field(default_factory=BeamParams)
+    links: tuple = field(default_factory=tuple)
+    joints: tuple = field(default_factory=tuple)
+    drives: tuple = field(default_factory=tuple)
+    gauge: GaugeParams = field(default_factory=GaugeParams)
+    bus: BusParams = field(default_factory=BusParams)
+    source: str = "<defaults>"
+
+    @property
+    def n_joints(self) -> int:
+        """Number of motor joints (3 for the 5-bar, 1 for the single link)."""
+        return 3 if self.kind == "fivebar" else 1
+
+
+# --------------------------------------------------------------------------- loading
+
+_SECTIONS = {"beam": BeamParams, "gauge": GaugeParams, "bus": BusParams}
+_LISTS = {"links": LinkParams, "joints": JointParams, "drives": DriveParams}
+
+
+def _check_value(path: str, where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
+    meta = f.metadata
+    unit = meta.get("unit", "")
+    want = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+
+    def fail(why: str) -> ConfigError:
+        return ConfigError(f"{path}: [{where}] {key} = {value!r}: {why}")
+
+    if want == "bool":
+        if not isinstance(value, bool):
+            raise fail("must be true or false")
+        return value
+    if want == "str":
+        if not isinstance(value, str):
+            raise fail("must be a string")
+        if meta.get("choices") and value not in meta["choices"]:
+            raise fail("must be one of " + ", ".join(repr(c) for c in meta["choices"]))
+        return value
+    if want == "tuple":
+        if (not isinstance(value, list) or len(value) != 3
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+            raise fail(f"must be a list of three numbers ({unit})")
+        if not all(math.isfinite(v) and v >= 0 for v in value):
+            raise fail(f"must be three finite non-negative numbers ({unit})")
+        return tuple(float(v) for v in value)
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise fail(f"must be a number ({unit})")
+    if want == "int":
+        if isinstance(value, float):
+            if not value.is_integer():
+                raise fail(f"must be a whole number ({unit})")
+            value = int(value)
+    else:
+        value = float(value)
+    if not math.isfinite(value):
+        raise fail(f"must be finite ({unit})")
+    lim = []
+    if meta.get("gt") is not None and not value > meta["gt"]:
+        lim.append(f"> {meta['gt']:g}")
+    if meta.get("ge") is not None and not value >= meta["ge"]:
+        lim.append(f">= {meta['ge']:g}")
+    if meta.get("lt") is not None and not value < meta["lt"]:
+        lim.append(f"< {meta['lt']:g}")
+    if meta.get("le") is not None and not value <= meta["le"]:
+        lim.append(f"<= {meta['le']:g}")
+    if lim:
+        rng = [f"{op} {meta[k]:g}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
+               if meta.get(k) is not None]
+        raise fail(f"must be {' and '.join(rng)} ({unit})")
+    if meta.get("choices") and value not in meta["choices"]:
+        raise fail("must be one of " + ", ".join(str(c) for c in meta["choices"]))
+    return value
+
+
+def _build(cls: type, table: Any, path: str, where: str, base: Any = None) -> Any:
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{path}: [{where}] must be a table of key = value pairs")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.metadata}
+    kwargs = {}
+    for key, value in table.items():
+        if key not in fields:
+            raise ConfigError(f"{path}: [{where}] unknown key {key!r}; allowed: {', '.join(fields)}")
+        kwargs[key] = _check_value(path, where, key, value, fields[key])
+    obj = cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
+    return obj
+
+
+def _validate_robot(cfg: RobotConfig, path: str) -> None:
+    n = cfg.n_joints
+    if len(cfg.joints) != n:
+        raise ConfigError(f"{path}: [[joints]] has {len(cfg.joints)} entries; a {cfg.kind} robot needs {n}")
+    if len(cfg.drives) != n:
+        raise ConfigError(f"{path}: [[drives]] has {len(cfg.drives)} entries; a {cfg.kind} robot needs {n}")
+    if cfg.kind == "fivebar" and len(cfg.links) != 4:
+        raise ConfigError(f"{path}: [[links]] has {len(cfg.links)} entries; a fivebar robot needs 4")
+    if cfg.kind == "fivebar":
+        l1, l2, l3, l4 = (lk.length for lk in cfg.links)
+        if abs(l3 - l1) > 1e-9 or abs(l4 - l2) > 1e-9:
+            raise ConfigError(f"{path}: [[links]] lengths {l1}, {l2}, {l3}, {l4}: a parallelogram needs "
+                              "link 3 as long as link 1 and link 4 (A to D) as long as link 2")
+    ids = [d.node_id for d in cfg.drives] + [cfg.gauge.node_id]
+    if len(set(ids)) != len(ids):
+        raise ConfigError(f"{path}: node IDs {ids} of [[drives]] and [gauge] must be distinct")
+    if cfg.bus.master_node_id in ids:
+        raise ConfigError(f"{path}: [bus] master_node_id = {cfg.bus.master_node_id}: collides with a device node ID")
+    for i, j in enumerate(cfg.joints):
+        if not j.position_min < j.position_max:
+            raise ConfigError(f"{path}: [[joints]] #{i + 1}: position_min must be < position_max")
+        if not j.position_min <= j.initial_position <= j.position_max:
+            raise ConfigError(f"{path}: [[joints]] #{i + 1} initial_position = {j.initial_position!r}: "
+                              "must lie within [position_min, position_max]")
+    if cfg.beam.gauge_position >= cfg.beam.length:
+        raise ConfigError(f"{path}: [beam] gauge_position = {cfg.beam.gauge_position!r}: must be < length")
+    if cfg.bus.sync_window_us > 1e6 / cfg.bus.rate_hz:
+        raise ConfigError(f"{path}: [bus] sync_window_us = {cfg.bus.sync_window_us}: must not exceed the "
+                          f"cycle period {1e6 / cfg.bus.rate_hz:g} us")
+
+
+def config_from_dict(data: Mapping[str, Any], path: str = "<dict>",
+                     base: RobotConfig | None = None) -> RobotConfig:
+    """Build a validated :class:`RobotConfig` from parsed TOML.
+
+    With ``base`` given, tables present in ``data`` override ``base`` key by key
+    (array tables ``[[links]]``, ``[[joints]]``, ``[[drives]]`` override entry by entry).
+    """
+    top = {f.name: f for f in dataclasses.fields(RobotConfig) if f.metadata}
+    allowed = list(top) + list(_SECTIONS) + list(_LISTS)
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key in _SECTIONS:
+            kwargs[key] = _build(_SECTIONS[key], value, path, key, getattr(base, key, None))
+        elif key in _LISTS:
+            if not isinstance(value, list):
+                raise ConfigError(f"{path}: {key} must be an array of tables ([[{key}]])")
+            old = getattr(base, key, ()) if base is not None else ()
+            items = []
+            for i, t in enumerate(value):
+                b = old[i] if i < len(old) else None
+                items.append(_build(_LISTS[key], t, path, f"{key} #{i + 1}", b))
+            kwargs[key] = tuple(items)
+        elif key in top:
+            kwargs[key] = _check_value(path, "top level", key, value, top[key])
+        else:
+            raise ConfigError(f"{path}: unknown key or table {key!r}; allowed: {', '.join(allowed)}")
+    cfg = RobotConfig(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
+    cfg = dataclasses.replace(cfg, source=path)
+    _validate_robot(cfg, path)
+    return cfg
+
+
+def load_config(path: str | Path | None = None) -> RobotConfig:
+    """Load a robot description.
+
+    ``None`` gives the packaged default 5-bar; the names ``"fivebar"`` and
+    ``"single_link"`` give the packaged descriptions; anything else is a TOML
+    file path.  A file may set ``base = "single_link"`` (or ``"fivebar"``) at
+    top level to override a packaged description key by key.
+    """
+    if path is None or str(path) in BUILTIN:
+        name = "fivebar" if path is None else str(path)
+        text = resources.files("fivebar_hil").joinpath("configs", f"{name}.toml").read_text()
+        return config_from_dict(tomllib.loads(text), f"<builtin {name}>")
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: config file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read config file: {e}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    base = None
+    if "base" in data:
+        b = data.pop("base")
+        if b not in BUILTIN:
+            raise ConfigError(f"{p}: [top level] base = {b!r}: must be one of {', '.join(map(repr, BUILTIN))}")
+        base = load_config(b)
+    return config_from_dict(data, str(p), base)
+
+
+BUILTIN = ("fivebar", "single_link")
+
+
+def describe_fields(cls: type) -> list[tuple[str, str, str]]:
+    """(name, unit, doc) for each documented field of a parameter dataclass."""
+    return [(f.name, f.metadata["unit"], f.metadata["doc"]) for f in dataclasses.fields(cls) if f.metadata]

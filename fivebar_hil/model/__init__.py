@@ -1,0 +1,1 @@
+"""Pure-math models: beam modes, the single flexible link, rigid and flexible 5-bar dynamics (no I/O)."""
