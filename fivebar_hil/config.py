@@ -321,6 +321,7 @@ def config_from_dict(data: Mapping[str, Any], path: str = "<dict>",
             for i, t in enumerate(value):
                 b = old[i] if i < len(old) else None
                 items.append(_build(_LISTS[key], t, path, f"{key} #{i + 1}", b))
+            items.extend(old[len(items):])  # entries not given keep the base's values
             kwargs[key] = tuple(items)
         elif key in top:
             kwargs[key] = _check_value(path, "top level", key, value, top[key])
