@@ -1,0 +1,66 @@
+"""Joint-1 vibration damping: LQR on the joint-1 + modal subsystem, scheduled on (q2, q3).
+
+The paper's conclusion: joints 2-3 run a rigid-body controller while joint 1
+damps the flexible link's vibration.  The law here is a discrete LQR
+(python-control ``dlqr``) on the augmented model of
+:mod:`fivebar_hil.model.joint1` (state s = [q1, eta, qd1, etad, u_prev]),
+tracking a joint-1 reference:
+
+    u = u_ff - K(q2, q3) (s_hat - s_ref),   s_ref = [q1_ref, 0, qd1_ref, 0, u_prev]
+
+with the rigid feed-forward u_ff = J1 qdd1_ref + friction, J1 the joint-1
+inertia at (q2, q3).  Weights: joint-1 error, tip deflection (through the
+mode shapes' tip values), modal velocities, torque.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import control
+import numpy as np
+
+from fivebar_hil.model.joint1 import DiscreteJoint1, Scheduled
+
+
+@dataclass(frozen=True)
+class DampingWeights:
+    """LQR weights (SI): errors that cost as much as one N*m of torque."""
+
+    q1_error: float = 0.01         # rad
+    qd1_error: float = 0.2         # rad/s
+    tip_deflection: float = 2e-4   # m
+    modal_velocity: float = 0.002  # sqrt(kg)*m/s
+    torque: float = 1.0            # N*m
+
+
+def lqr_gain(d: DiscreteJoint1, w: DampingWeights) -> np.ndarray:
+    """The LQR gain K (1, dim) on the augmented discrete model (Bryson-style weights)."""
+    n, dim = d.n, d.dim
+    q = np.zeros((dim, dim))
+    q[0, 0] = 1.0 / w.q1_error ** 2
+    q[n, n] = 1.0 / w.qd1_error ** 2
+    tip = d.tip_row[:dim]
+    q += np.outer(tip, tip) / w.tip_deflection ** 2
+    for i in range(1, n):
+        q[n + i, n + i] += 1.0 / w.modal_velocity ** 2
+    q[:2 * n, :2 * n] += 1e-9 * np.eye(2 * n)  # keep Q positive semi-definite numerically
+    r = np.array([[1.0 / w.torque ** 2]])
+    k, _, _ = control.dlqr(d.ad, d.bd, q, r)
+    return np.asarray(k)
+
+
+class DampingController:
+    """Scheduled LQR for joint 1.  Pure: ``torque(s_hat, q1_ref, qd1_ref, u_ff, q2, q3) -> N*m``."""
+
+    def __init__(self, gains: Scheduled, n: int):
+        self.gains = gains
+        self.n = n
+
+    def torque(self, s_hat: np.ndarray, q1_ref: float, qd1_ref: float, u_ff: float, q2: float, q3: float) -> float:
+        k = self.gains.at(q2, q3)[0]
+        n = self.n
+        e = s_hat.copy()
+        e[0] -= q1_ref
+        e[n] -= qd1_ref
+        e[-1] -= u_ff  # the torque already in the pipe, against the feed-forward it should carry
+        return float(u_ff - k @ e)

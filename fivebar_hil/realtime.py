@@ -1,0 +1,112 @@
+"""Wall-clock pacing for the loop against an external bus: absolute schedule, sleep then spin.
+
+The k-th cycle is due at t0 + k*P on ``time.perf_counter``'s clock and is
+never rescheduled after an overrun (a late cycle is late against its own slot,
+so the timing statistics carry no coordinated omission).  Inside the loop the
+garbage collector is frozen and disabled; SCHED_FIFO, mlockall and CPU
+affinity are requested when the process is permitted, and what was obtained
+is reported.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import time
+from dataclasses import dataclass, field
+
+
+@dataclass
+class RealtimeConditions:
+    """What the process obtained (reported by ``run`` and ``timing``)."""
+
+    policy: str = "SCHED_OTHER"
+    priority: int = 0
+    affinity: list[int] = field(default_factory=list)
+    mlockall: bool = False
+    gc_frozen: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"policy": self.policy, "priority": self.priority, "affinity": self.affinity,
+                "mlockall": self.mlockall, "gc_frozen": self.gc_frozen, "notes": self.notes}
+
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) -> RealtimeConditions:
+    """Ask for SCHED_FIFO at ``priority``, pin to ``cpu`` (default: the last CPU), lock memory, freeze the GC."""
+    rc = RealtimeConditions()
+    if hasattr(os, "sched_setaffinity"):
+        try:
+            cpus = sorted(os.sched_getaffinity(0))
+            target = cpus[-1] if cpu is None else cpu
+            os.sched_setaffinity(0, {target})
+        except (OSError, ValueError) as e:
+            rc.notes.append(f"CPU affinity not set: {e}")
+        rc.affinity = sorted(os.sched_getaffinity(0))
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, PermissionError) as e:
+            rc.notes.append(f"SCHED_FIFO not granted: {e.strerror or e}")
+        pol = os.sched_getscheduler(0)
+        rc.policy = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR"}.get(pol, "SCHED_OTHER")
+        rc.priority = os.sched_getparam(0).sched_priority
+    if lock_memory:
+        libc_name = ctypes.util.find_library("c")
+        try:
+            libc = ctypes.CDLL(libc_name, use_errno=True)
+            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+                rc.mlockall = True
+            else:
+                rc.notes.append(f"mlockall refused: {os.strerror(ctypes.get_errno())}")
+        except OSError as e:
+            rc.notes.append(f"mlockall unavailable: {e}")
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    rc.gc_frozen = True
+    return rc
+
+
+def leave_realtime(rc: RealtimeConditions) -> None:
+    """Back to normal scheduling and garbage collection (memory stays locked until exit)."""
+    if rc.gc_frozen:
+        gc.enable()
+        gc.unfreeze()
+    if rc.policy != "SCHED_OTHER" and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
+class Pacer:
+    """Absolute schedule t0 + k*P; ``wait(k)`` sleeps until shortly before slot k, then spins.
+
+    ``spin_s`` is the final stretch spent spinning (sleep wake-up jitter is
+    typically 50-100 us on a general-purpose kernel).
+    """
+
+    def __init__(self, period: float, spin_s: float = 200e-6, t0: float | None = None):
+        self.period = period
+        self.spin_s = spin_s
+        self.t0 = time.perf_counter() + period if t0 is None else t0
+
+    def due(self, k: int) -> float:
+        return self.t0 + k * self.period
+
+    def wait(self, k: int) -> float:
+        """Block until slot k is due; returns the lateness (s, >= 0 when on time or late)."""
+        due = self.t0 + k * self.period
+        now = time.perf_counter()
+        rest = due - now - self.spin_s
+        if rest > 0:
+            time.sleep(rest)
+        while True:
+            now = time.perf_counter()
+            if now >= due:
+                return now - due
