@@ -1,0 +1,93 @@
+"""The modal Kalman filter: consistency (NEES/NIS) against its own model with known noise; both paths agree."""
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from fivebar_hil.config import load_config
+from fivebar_hil.design import design_loop
+from fivebar_hil.estimator import ModalEstimator
+
+
+def _simulate(design, steps, seed, mode):
+    """Simulate the filter's own discrete model with its Q and R, run the filter, collect NEES and NIS."""
+    rng = np.random.default_rng(seed)
+    est = design.estimator
+    ad, bd, q = est.ad.at(0, 0), est.bd.at(0, 0), est.qd.at(0, 0)
+    c, r = est.c, est.r
+    dim = ad.shape[0]
+    # process noise sampled through its covariance factor (Q is rank-deficient: use an eigen factor)
+    w, v = np.linalg.eigh(q)
+    fac = v * np.sqrt(np.clip(w, 0, None))
+    x = np.zeros(dim)
+    kf = ModalEstimator(est, mode=mode)
+    if mode == "filterpy":
+        kf._kf.P = np.zeros((dim, dim)) + np.diag(np.full(dim, 1e-12))
+    nees, nis = [], []
+    from fivebar_hil.estimator import steady_state_gain_for
+    _, p_prior = steady_state_gain_for(est, 0.0, 0.0)
+    gain = est.gain.at(0, 0)
+    p_post = (np.eye(dim) - gain @ c) @ p_prior
+    s_cov = c @ p_prior @ c.T + r
+    for k in range(steps):
+        y = c @ x + rng.multivariate_normal(np.zeros(2), r)
+        xh = kf.correct(y, 0.0, 0.0)
+        if k > 200:
+            e = x - xh
+            pp = p_post if mode == "fast" else kf.covariance
+            nees.append(e @ np.linalg.pinv(pp, rcond=1e-12) @ e)
+            s = s_cov if mode == "fast" else kf.last_innovation_cov
+            nis.append(kf.last_innovation @ np.linalg.solve(s, kf.last_innovation))
+        u = 0.5 * np.sin(0.01 * k)
+        kf.predict(u, 0.0, 0.0)
+        x = ad @ x + bd[:, 0] * u + fac @ rng.standard_normal(dim)
+    return np.array(nees), np.array(nis), np.linalg.matrix_rank(p_post, tol=1e-14)
+
+
+@pytest.mark.parametrize("mode", ["fast", "filterpy"])
+def test_nis_within_chi_square_bounds(mode):
+    design = design_loop(load_config("single_link"))
+    _, nis, _ = _simulate(design, 3000, seed=3, mode=mode)
+    n = len(nis)
+    lo, hi = chi2.ppf([0.005, 0.995], df=2 * n) / n  # 99 % bounds of the time-averaged NIS (2 measurements)
+    assert lo < nis.mean() < hi, (nis.mean(), lo, hi)
+
+
+def test_nees_within_chi_square_bounds():
+    design = design_loop(load_config("single_link"))
+    nees, _, rank = _simulate(design, 3000, seed=5, mode="fast")
+    n = len(nees)
+    lo, hi = chi2.ppf([0.005, 0.995], df=rank * n) / n
+    assert lo < nees.mean() < hi, (nees.mean(), lo, hi, rank)
+
+
+def test_fast_path_matches_filterpy_in_steady_state():
+    design = design_loop(load_config("single_link"))
+    a = ModalEstimator(design.estimator, mode="fast")
+    b = ModalEstimator(design.estimator, mode="filterpy")
+    rng = np.random.default_rng(1)
+    for k in range(1500):
+        y = np.array([0.01 * np.sin(0.02 * k), 1e-5 * rng.standard_normal()])
+        xa, xb = a.correct(y, 0, 0), b.correct(y, 0, 0)
+        a.predict(0.1, 0, 0)
+        b.predict(0.1, 0, 0)
+    assert np.allclose(xa, xb, rtol=1e-6, atol=1e-9)
+
+
+def test_estimated_tip_tracks_true_tip_of_linear_plant():
+    design = design_loop(load_config("single_link"))
+    est = design.estimator
+    ad, bd, c = est.ad.at(0, 0), est.bd.at(0, 0), est.c
+    kf = ModalEstimator(est)
+    x = np.zeros(ad.shape[0])
+    rng = np.random.default_rng(2)
+    errs, tips = [], []
+    for k in range(2000):
+        u = 1.0 if 100 <= k < 130 else 0.0  # a torque pulse excites the modes
+        y = c @ x + rng.normal(0, np.sqrt(np.diag(est.r)))
+        kf.correct(y, 0, 0)
+        if k > 150:
+            errs.append(kf.tip_deflection() - est.tip_row @ x)
+            tips.append(est.tip_row @ x)
+        kf.predict(u, 0, 0)
+        x = ad @ x + bd[:, 0] * u
+    assert np.sqrt(np.mean(np.square(errs))) < 0.05 * np.max(np.abs(tips))
