@@ -1,0 +1,115 @@
+"""The controller manager: one cycle's estimate -> control -> checks, as a pure step.
+
+Per cycle (the loop calls :meth:`ControllerManager.update` once per SYNC):
+
+1. the Kalman filter corrects the joint-1 + modal state with the SYNC-time
+   joint-1 angle and root strain;
+2. joint 1: scheduled LQR vibration damping around the joint-1 reference
+   (or, with damping off, the same rigid PD as the other joints);
+3. joints 2-3: the rigid-body controller (computed torque on the invariant
+   M22, M33 + gravity compensation + PD);
+4. checks: every torque finite and within the drives' limits, measurements
+   finite, estimate finite;
+5. the filter predicts with the joint-1 torque just commanded (it acts from the
+   next SYNC, the drives' one-cycle delay).
+
+No I/O and no clock: the time is an argument (the run's clock, s).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controllers.rigid import RigidJointController
+from drivers.units import JointScaling
+
+from .config import RobotConfig
+from .design import LoopDesign
+from .estimator import ModalEstimator
+
+
+class UnsafeCommand(Exception):
+    """A check failed: the loop must stop the robot. ``reason`` is one line."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(reason)
+
+
+@dataclass
+class StepResult:
+    """What one update produced (SI)."""
+
+    tau: np.ndarray          # commanded joint torques (N*m)
+    q_ref: np.ndarray        # references at this SYNC (rad)
+    tip_estimate: float      # m
+    estimate: np.ndarray     # joint-1 + modal posterior state
+
+
+class ControllerManager:
+    """Composes estimator, vibration damping on joint 1 and rigid control on the other joints."""
+
+    def __init__(self, cfg: RobotConfig, design: LoopDesign, trajectory, *, damping: bool = True,
+                 estimator_mode: str = "fast", bandwidth_hz: float = 4.0, zeta: float = 0.9):
+        self.cfg = cfg
+        self.design = design
+        self.trajectory = trajectory
+        self.damping = damping
+        self.n = cfg.n_joints
+        self.period = design.period
+        self.scaling = [JointScaling.from_params(d) for d in cfg.drives]
+        self.tau_max = np.array([s.max_torque for s in self.scaling])
+        q0 = np.array([j.initial_position for j in cfg.joints])
+        x0 = np.zeros(design.estimator.c.shape[1])
+        x0[0] = q0[0]
+        self.estimator = ModalEstimator(design.estimator, x0=x0, mode=estimator_mode)
+        if cfg.kind == "fivebar":
+            from .model.rigid import RigidFiveBar
+
+            self.rigid = RigidFiveBar(cfg)
+            m = self.rigid.mass_matrix(q0[1], q0[2])
+            inertia = np.array([m[1, 1] + cfg.joints[1].hub_inertia, m[2, 2] + cfg.joints[2].hub_inertia])
+        else:
+            self.rigid = None
+            inertia = np.zeros(0)
+        self.inertia23 = inertia
+        wn = 2 * math.pi * bandwidth_hz
+        self.ctrl23 = RigidJointController.from_bandwidth(wn, zeta, inertia) if self.n > 1 else None
+        j1 = float(design.joint1_inertia.at(q0[1] if self.n > 1 else 0.0, q0[2] if self.n > 1 else 0.0)[0])
+        self.ctrl1_pd = RigidJointController.from_bandwidth(2 * math.pi * 1.0, 0.9, np.array([j1]))
+        self.viscous = np.array([j.viscous for j in cfg.joints])
+        self.coulomb = np.array([j.coulomb for j in cfg.joints])
+
+    def _friction_ff(self, j: int, qd_ref: float) -> float:
+        return self.viscous[j] * qd_ref + self.coulomb[j] * math.tanh(qd_ref / 0.01)
+
+    def update(self, t: float, q: np.ndarray, qd: np.ndarray, strain: float) -> StepResult:
+        """One cycle at SYNC time t (s) with the SYNC-time measurements (rad, rad/s, strain)."""
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and math.isfinite(strain)):
+            raise UnsafeCommand("measurement not finite")
+        q2, q3 = (float(q[1]), float(q[2])) if self.n > 1 else (0.0, 0.0)
+        s_hat = self.estimator.correct(np.array([q[0], strain]), q2, q3)
+        if not np.all(np.isfinite(s_hat)) or abs(s_hat[0] - q[0]) > 0.5:
+            raise UnsafeCommand("estimate diverged (not finite or joint-1 estimate 0.5 rad off the encoder)")
+        q_ref, qd_ref, _ = self.trajectory.sample(t)
+        # the torque sent now acts from the next SYNC: feed forward the reference of that cycle
+        q_nx, qd_nx, qdd_nx = self.trajectory.sample(t + self.period)
+        tau = np.zeros(self.n)
+        j1 = float(self.design.joint1_inertia.at(q2, q3)[0])
+        u_ff = j1 * qdd_nx[0] + self._friction_ff(0, qd_nx[0])
+        if self.damping:
+            tau[0] = self.design.damping.torque(s_hat, q_nx[0], qd_nx[0], u_ff, q2, q3)
+        else:
+            tau[0] = self.ctrl1_pd.torques(q[:1], qd[:1], q_nx[:1], qd_nx[:1], qdd_nx[:1], np.zeros(1),
+                                           np.array([j1]))[0] + self._friction_ff(0, qd_nx[0])
+        if self.n > 1:
+            g = self.rigid.gravity(q2, q3)[1:3]
+            tau[1:] = self.ctrl23.torques(q[1:], qd[1:], q_nx[1:], qd_nx[1:], qdd_nx[1:], g, self.inertia23)
+            tau[1:] += [self._friction_ff(j, qd_nx[j]) for j in (1, 2)]
+        if not np.all(np.isfinite(tau)):
+            raise UnsafeCommand("commanded torque not finite")
+        tau = np.clip(tau, -self.tau_max, self.tau_max)
+        self.estimator.predict(float(tau[0]), q2, q3)
+        return StepResult(tau, q_ref, self.estimator.tip_deflection(), s_hat)
