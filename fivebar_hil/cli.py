@@ -17,6 +17,7 @@ from .errors import ConfigError, UserError
 #: sub-command name -> module implementing it
 COMMANDS = {
     "modes": "fivebar_hil.commands.modes",
+    "busload": "fivebar_hil.commands.busload",
 }
 
 
