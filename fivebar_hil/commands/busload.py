@@ -43,9 +43,14 @@ def _row(f: FrameLoad, bitrate: int, when: str) -> str:
             f"{f.wire_time(bitrate) * 1e6:>9.1f}  {when}")
 
 
+def _us(seconds: float) -> str:
+    """A duration in microseconds, to 0.1 us, without a trailing '.0'."""
+    text = f"{seconds * 1e6:.1f}"
+    return text[:-2] if text.endswith(".0") else text
+
+
 def format_report(r: BusLoadReport) -> str:
     """The human-readable table, summary lines and verdict."""
-    us = 1e6
     o = r.order
     layout = "shared RPDO layout" if r.shared_rpdo else "per-drive RPDO layout"
     lines = [f"bus load of {r.config}: {r.rate_hz:g} Hz at {format_bitrate(r.bitrate)}, {layout}, "
@@ -73,19 +78,19 @@ def format_report(r: BusLoadReport) -> str:
                  f"{r.load_nominal * 100:.1f} % nominal")
     lines.append(f"max rate: {math.floor(r.max_rate_hz)} Hz at 100 %, {math.floor(r.max_rate_hz_at_budget)} Hz "
                  f"at the {percent(r.budget)} budget (worst case)")
-    lines.append(f"in-cycle order (period {o.period_s * us:g} us): SYNC + TPDOs {o.sync_tpdo_s * us:g} us, "
-                 f"then the master computes, then RPDOs {o.rpdo_s * us:g} us before the next SYNC")
+    lines.append(f"in-cycle order (period {_us(o.period_s)} us): SYNC + TPDOs {_us(o.sync_tpdo_s)} us, "
+                 f"then the master computes, then RPDOs {_us(o.rpdo_s)} us before the next SYNC")
     if o.compute_s > 0:
-        burst = (f"{o.compute_with_heartbeats_s * us:g} us" if o.compute_with_heartbeats_s > 0
-                 else f"none, {-o.compute_with_heartbeats_s * us:g} us short,")
-        lines.append(f"  left for the master's compute: {o.compute_s * us:g} us "
+        burst = (f"{_us(o.compute_with_heartbeats_s)} us" if o.compute_with_heartbeats_s > 0
+                 else f"none, {_us(-o.compute_with_heartbeats_s)} us short,")
+        lines.append(f"  left for the master's compute: {_us(o.compute_s)} us "
                      f"({burst} if every heartbeat falls into the same cycle)")
     else:
-        lines.append(f"  no time left for the master's compute: the frames need {-o.compute_s * us:g} us more "
+        lines.append(f"  no time left for the master's compute: the frames need {_us(-o.compute_s)} us more "
                      "than the period")
     if o.sync_window_s and o.sync_tpdo_s > o.sync_window_s:
-        lines.append(f"  note: SYNC + TPDOs need up to {o.sync_tpdo_s * us:g} us, longer than the "
-                     f"{o.sync_window_s * us:g} us sync window (0x1007)")
+        lines.append(f"  note: SYNC + TPDOs need up to {_us(o.sync_tpdo_s)} us, longer than the "
+                     f"{_us(o.sync_window_s)} us sync window (0x1007)")
     if r.events:
         lines.append(f"  event-driven controlwords: {r.event_bits} bits more in a cycle where all "
                      f"{len(r.events)} change")
