@@ -24,8 +24,8 @@ strip) is :func:`exact_frequencies_hz`; the hub condition is
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 import scipy.linalg
 from scipy.optimize import brentq
@@ -33,6 +33,9 @@ from scipy.optimize import brentq
 from ..config import RobotConfig
 from .beam import (BeamModes, _basis, _check_count, _dunkerley_lower, _tip_rows, clamped_free_modes,
                    clamped_free_roots, find_roots, modes_for, pinned_free_roots)
+
+if TYPE_CHECKING:  # python-control is imported where a state-space model is built (it loads slowly)
+    import control
 
 __all__ = [
     "single_link_matrices",
@@ -107,6 +110,8 @@ def single_link_ss(modes: BeamModes, hub_inertia: float, *, paper_form: bool = F
     negative ``w``).  ``thickness`` (m) defaults to ``modes.thickness``.  Modal damping
     adds ``2 damping_ratio omega_i q_i_dot`` to each modal equation.
     """
+    import control
+
     if not 0.0 <= damping_ratio < 1.0:
         raise ValueError(f"damping ratio must be in [0, 1), got {damping_ratio!r}")
     h = modes.thickness if thickness is None else thickness
