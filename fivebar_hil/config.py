@@ -156,7 +156,7 @@ class BusParams:
 
     bitrate: int = _f(1_000_000, "bit/s", "CAN bitrate", gt=0)
     rate_hz: float = _f(500.0, "Hz", "control rate = SYNC rate (0x1006 = 1e6/rate us)", gt=0.0, le=10000.0)
-    sync_window_us: int = _f(800, "us", "sync window 0x1007: RPDOs must arrive within this after SYNC", ge=0)
+    sync_window_us: int = _f(1800, "us", "sync window 0x1007: RPDOs must arrive within this after SYNC", ge=0)
     master_node_id: int = _f(127, "-", "node ID of the master's heartbeat", ge=1, le=127)
     heartbeat_ms: int = _f(100, "ms", "heartbeat producer time of drives and master", ge=1, le=65535)
     heartbeat_consumer_ms: int = _f(300, "ms", "consumer time for a peer's heartbeat", ge=1, le=65535)
