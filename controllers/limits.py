@@ -1,0 +1,146 @@
+"""Checks of a joint trajectory against the robot's limits, before anything moves.
+
+A trajectory is checked where it will actually be followed: its interpolant,
+sampled on a dense time grid to which its knots and the exact extrema of its
+positions and velocities are added (see :meth:`critical_times` of
+:class:`controllers.trajectory.PPolyTrajectory`).  Checked, in this order:
+
+1. the start: ``q(0)`` within ``start_tolerance`` (rad) of where the robot is
+   (``q_start``, by default ``cfg.joints[i].initial_position``);
+2. positions within ``[position_min, position_max]`` (rad);
+3. speeds ``|qd|`` at most ``velocity_max`` (rad/s);
+4. with a ``torque_fn``, the torques needed to follow the trajectory,
+   ``|torque_fn(q, qd, qdd)|`` at most ``torque_limit`` (N*m, per joint).
+
+The first violation in time, of the first failing check, is raised as one
+:class:`~fivebar_hil.errors.UserError` line naming where it is (file, line and
+column for a trajectory read from CSV) and the offending value.  This module
+knows nothing of the dynamics: the torque model is the callable passed in.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from fivebar_hil.config import RobotConfig
+from fivebar_hil.errors import UserError
+
+#: ``torque_fn(q, qd, qdd) -> tau``: joint torques (N*m, shape (n_joints,)) needed to
+#: follow positions q (rad), velocities qd (rad/s) and accelerations qdd (rad/s^2).
+TorqueFn = Callable[[np.ndarray, np.ndarray, np.ndarray], ArrayLike]
+
+#: positions and speeds may exceed a limit by this much (numerical round-off).
+LIMIT_SLACK = 1e-9
+
+
+@dataclass(frozen=True)
+class LimitSummary:
+    """What a checked trajectory needs; all arrays have shape (n_joints,).
+
+    ``q_min``/``q_max`` (rad), ``qd_peak`` = max |qd| (rad/s), ``tau_peak`` =
+    max |tau| (N*m, ``None`` without a torque model), over ``n_samples`` times.
+    """
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    qd_peak: np.ndarray
+    tau_peak: np.ndarray | None
+    n_samples: int
+
+
+def _where(traj: Any, t: float, j: int) -> str:
+    """The location prefix of a message about joint ``j`` at time ``t``."""
+    where = getattr(traj, "where", None)
+    if callable(where):
+        return where(t, j)
+    return f"trajectory {getattr(traj, 'name', '?')!r}: joint q{j + 1} (t = {t:.6g} s)"
+
+
+def sample_times(traj: Any, dt: float) -> np.ndarray:
+    """Check times (s): a grid of step ``dt`` over ``[0, duration]`` plus the trajectory's critical times."""
+    if not dt > 0:
+        raise ValueError(f"dt = {dt!r}: must be > 0 s")
+    T = float(traj.duration)
+    n = max(int(np.ceil(T / dt)), 1)
+    ts = [np.linspace(0.0, T, n + 1)]
+    crit = getattr(traj, "critical_times", None)
+    if callable(crit):
+        ts.append(np.asarray(crit(), dtype=float))
+    t = np.unique(np.concatenate(ts))
+    return t[(t >= 0.0) & (t <= T)]
+
+
+def _first_bad(bad: np.ndarray) -> tuple[int, int] | None:
+    """(sample index, joint) of the earliest True in a (N, n) mask, lowest joint first."""
+    rows = np.flatnonzero(bad.any(axis=1))
+    if rows.size == 0:
+        return None
+    k = int(rows[0])
+    return k, int(np.flatnonzero(bad[k])[0])
+
+
+def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
+                 torque_limit: ArrayLike | None = None, dt: float = 1e-3, *,
+                 q_start: ArrayLike | None = None, start_tolerance: float = 1e-2) -> LimitSummary:
+    """Check ``traj`` against ``cfg``'s joint limits; raise :class:`UserError` on the first violation.
+
+    ``traj`` is any trajectory with ``duration``, ``n_joints`` and
+    ``sample_many(ts)`` (optionally ``critical_times()`` and ``where(t, j)``).
+    ``torque_limit`` (N*m) is a scalar or an array (n_joints,) and is required
+    with ``torque_fn``.  ``dt`` (s) is the sampling step.  Returns the peaks.
+    """
+    n = cfg.n_joints
+    if int(traj.n_joints) != n:
+        raise UserError(f"trajectory {getattr(traj, 'name', '?')!r} has {traj.n_joints} joints; "
+                        f"robot {cfg.name!r} ({cfg.kind}) has {n}")
+    joints = cfg.joints[:n]
+    qs = (np.array([j.initial_position for j in joints]) if q_start is None
+          else np.broadcast_to(np.asarray(q_start, dtype=float), (n,)))
+    ts = sample_times(traj, dt)
+    q, qd, qdd = (np.asarray(a, dtype=float) for a in traj.sample_many(ts))
+
+    # 1. start
+    jump = np.abs(q[0] - qs)
+    bad = np.flatnonzero(jump > start_tolerance)
+    if bad.size:
+        j = int(bad[0])
+        raise UserError(f"{_where(traj, 0.0, j)}: starts at {q[0, j]:.6g} rad, {jump[j]:.4g} rad from the "
+                        f"robot's position {qs[j]:.6g} rad (allowed: {start_tolerance:g} rad)")
+
+    # 2. positions
+    lo = np.array([j.position_min for j in joints])
+    hi = np.array([j.position_max for j in joints])
+    first = _first_bad((q < lo - LIMIT_SLACK) | (q > hi + LIMIT_SLACK))
+    if first is not None:
+        k, j = first
+        side = f"below position_min = {lo[j]:g}" if q[k, j] < lo[j] else f"above position_max = {hi[j]:g}"
+        raise UserError(f"{_where(traj, ts[k], j)}: position {q[k, j]:.6g} rad is {side} rad")
+
+    # 3. speeds
+    vmax = np.array([j.velocity_max for j in joints])
+    first = _first_bad(np.abs(qd) > vmax + LIMIT_SLACK)
+    if first is not None:
+        k, j = first
+        raise UserError(f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds "
+                        f"velocity_max = {vmax[j]:g} rad/s")
+
+    # 4. torques
+    tau_peak = None
+    if torque_fn is not None:
+        if torque_limit is None:
+            raise ValueError("torque_limit (N*m) is required with torque_fn")
+        lim = np.broadcast_to(np.asarray(torque_limit, dtype=float), (n,))
+        tau = np.array([np.asarray(torque_fn(q[k], qd[k], qdd[k]), dtype=float).reshape(n)
+                        for k in range(ts.size)])
+        first = _first_bad(~np.isfinite(tau) | (np.abs(tau) > lim))
+        if first is not None:
+            k, j = first
+            raise UserError(f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
+                            f"limit {lim[j]:g} N*m (q = {np.array2string(q[k], precision=4)} rad, "
+                            f"qd = {np.array2string(qd[k], precision=3)} rad/s, "
+                            f"qdd = {np.array2string(qdd[k], precision=3)} rad/s^2)")
+        tau_peak = np.abs(tau).max(axis=0)
+    return LimitSummary(q.min(axis=0), q.max(axis=0), np.abs(qd).max(axis=0), tau_peak, int(ts.size))

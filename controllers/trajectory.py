@@ -1,0 +1,577 @@
+"""Joint-space reference trajectories: smooth moves, pick-and-place sequences, CSV files.
+
+Every trajectory maps a time ``t`` (s, from 0 at its start) to joint
+positions ``q_ref`` (rad), velocities ``qd_ref`` (rad/s) and accelerations
+``qdd_ref`` (rad/s^2), arrays of shape (n_joints,): ``(q1, q2, q3)`` for the
+5-bar (q1 = rotation of the linkage plane about the vertical axis, q2/q3 =
+in-plane angles of links 1 and 2 from the horizontal, see
+:mod:`fivebar_hil.config`), ``(q1,)`` for the single link (the hub angle).
+Before ``t = 0`` a trajectory holds its first position, after ``duration`` its
+last, with zero velocity and acceleration.
+
+All of them are piecewise polynomials (:class:`scipy.interpolate.PPoly`),
+held in :class:`PPolyTrajectory`.  Kinds of interpolation between waypoints
+(:data:`KINDS`):
+
+``"quintic"`` (alias ``"minimum-jerk"``)
+    rest-to-rest: every waypoint is reached with zero velocity and
+    acceleration.  Between two waypoints
+    ``q = q_a + (q_b - q_a) * (10 s^3 - 15 s^4 + 6 s^5)``, ``s = (t - t_a)/T``,
+    which is the minimum-jerk rest-to-rest motion (Flash & Hogan): the
+    Euler-Lagrange equation of ``int (d^3q/dt^3)^2 dt`` is ``d^6q/dt^6 = 0``, a
+    quintic, and the six end conditions fix it to this polynomial.  Peak speed
+    ``15/8 * |dq| / T`` at mid-move, peak acceleration ``10/sqrt(3) * |dq|/T^2``.
+``"via-quintic"``
+    passes through interior waypoints without stopping: quintic Hermite
+    segments with zero acceleration at every waypoint and, at an interior
+    waypoint, the mean of the two neighbouring segment slopes as velocity when
+    both slopes have the same sign (else zero, so direction reversals and
+    dwells stop exactly).  Position, velocity and acceleration are continuous.
+``"spline"``
+    a C2 cubic spline (:class:`scipy.interpolate.CubicSpline`) with zero
+    (clamped) end velocities.  A run of identical consecutive waypoints is an
+    exact stop (a cubic spline would overshoot through it): splines are
+    fitted between stops, each clamped to zero velocity at both ends; the
+    acceleration may jump where the motion starts or stops.
+
+Trajectories are checked against the joint limits (and, given a torque
+model, the drives' torque limits) by :func:`controllers.limits.check_limits`;
+:func:`load_csv` does it for every file before returning.
+"""
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.interpolate import BPoly, CubicHermiteSpline, CubicSpline, PPoly
+
+from fivebar_hil.config import RobotConfig
+from fivebar_hil.errors import UserError
+
+from .limits import LimitSummary, TorqueFn, check_limits
+
+#: interpolation kinds accepted by :func:`point_to_point` and :func:`through_waypoints`
+KINDS = ("quintic", "minimum-jerk", "via-quintic", "spline")
+
+#: a polynomial piece whose total variation is below this (rad) counts as standing still
+_STILL = 1e-12
+
+
+@runtime_checkable
+class Trajectory(Protocol):
+    """What the control loop needs from a reference trajectory (times in s, joints in rad)."""
+
+    name: str
+    n_joints: int
+
+    @property
+    def duration(self) -> float:
+        """Time (s) after which the trajectory holds its final position."""
+
+    @property
+    def t_end_of_last_move(self) -> float:
+        """Time (s) at which the final move ends; the reference stands still from then on."""
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q_ref, qd_ref, qdd_ref)`` at time ``t``: rad, rad/s, rad/s^2, each (n_joints,)."""
+
+    def sample_many(self, ts: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The same for an array of N times: three arrays of shape (N, n_joints)."""
+
+
+class PPolyTrajectory:
+    """A trajectory given by a piecewise polynomial ``q(t)`` on ``[0, duration]``.
+
+    ``pp`` is a :class:`scipy.interpolate.PPoly` with breakpoints from 0 to the
+    duration (s) and values in rad, shape (n_joints,) (a scalar-valued ``pp``
+    is a one-joint trajectory).  Velocity and acceleration are its exact
+    derivatives.
+    """
+
+    def __init__(self, pp: PPoly, name: str = "trajectory") -> None:
+        c = np.asarray(pp.c, dtype=float)
+        if c.ndim == 2:
+            c = c[:, :, None]
+        x = np.asarray(pp.x, dtype=float)
+        if c.ndim != 3 or x[0] != 0.0 or not np.all(np.diff(x) > 0):
+            raise ValueError("pp must be a (vector-valued) PPoly with increasing breakpoints from t = 0")
+        self.name = name
+        self.n_joints = int(c.shape[2])
+        self._pp = PPoly(c, x)
+        self._dpp = self._pp.derivative(1)
+        self._ddpp = self._pp.derivative(2)
+        self._duration = float(x[-1])
+        # standing still on interval i: the non-constant terms vary by less than _STILL
+        h = np.diff(x)
+        k = c.shape[0] - 1
+        powers = np.arange(k, 0, -1)[:, None]                       # (k, 1): exponents of c[:-1]
+        variation = (np.abs(c[:-1]) * (h[None, :] ** powers)[:, :, None]).sum(axis=0).max(axis=1)
+        moving = np.flatnonzero(variation > _STILL)
+        self._t_end = float(x[moving[-1] + 1]) if moving.size else 0.0
+        self._q_first = self._pp(0.0)
+        self._q_last = self._pp(self._duration)
+
+    # ------------------------------------------------------------------ protocol
+    @property
+    def duration(self) -> float:
+        """Time (s) after which the trajectory holds its final position."""
+        return self._duration
+
+    @property
+    def t_end_of_last_move(self) -> float:
+        """End (s) of the last polynomial piece that moves; 0 for a trajectory that never moves."""
+        return self._t_end
+
+    @property
+    def knots(self) -> np.ndarray:
+        """Breakpoints (s) of the piecewise polynomial."""
+        return self._pp.x.copy()
+
+    @property
+    def pp(self) -> PPoly:
+        """The position polynomial ``q(t)`` (rad), values of shape (n_joints,)."""
+        return self._pp
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q_ref, qd_ref, qdd_ref)`` at time ``t`` (s): rad, rad/s, rad/s^2, each (n_joints,)."""
+        t = float(t)
+        if t < 0.0 or t > self._duration:
+            z = np.zeros(self.n_joints)
+            return (self._q_first if t < 0.0 else self._q_last).copy(), z, z.copy()
+        return self._pp(t), self._dpp(t), self._ddpp(t)
+
+    def sample_many(self, ts: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``sample`` at N times ``ts`` (s): three arrays of shape (N, n_joints)."""
+        ts = np.atleast_1d(np.asarray(ts, dtype=float))
+        tc = np.clip(ts, 0.0, self._duration)
+        inside = ((ts >= 0.0) & (ts <= self._duration))[:, None]
+        return self._pp(tc), np.where(inside, self._dpp(tc), 0.0), np.where(inside, self._ddpp(tc), 0.0)
+
+    # ------------------------------------------------------------------ checking
+    def critical_times(self) -> np.ndarray:
+        """Knots and the times of every joint's position and velocity extrema (s), sorted."""
+        ts = [self._pp.x]
+        for d in (self._dpp, self._ddpp):
+            for j in range(self.n_joints):
+                r = PPoly(d.c[:, :, j], d.x).roots(extrapolate=False)
+                ts.append(r[np.isfinite(r)])
+        return np.unique(np.concatenate(ts))
+
+    def where(self, t: float, j: int) -> str:
+        """Location of a problem with joint ``j`` (0-based) at time ``t`` (s), for messages."""
+        return f"trajectory {self.name!r}: joint q{j + 1} (t = {t:.6g} s)"
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({self.name!r}, n_joints={self.n_joints}, duration={self._duration:g} s, "
+                f"t_end_of_last_move={self._t_end:g} s)")
+
+
+# ---------------------------------------------------------------------- building blocks
+
+def minimum_jerk(s: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rest-to-rest profile ``p(s) = 10 s^3 - 15 s^4 + 6 s^5`` and ``p'(s)``, ``p''(s)`` on s in [0, 1]."""
+    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
+    return (s ** 3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2, 60 * s * (1 - s) * (1 - 2 * s))
+
+
+def _as_points(times: ArrayLike, positions: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(times, dtype=float).reshape(-1)
+    q = np.asarray(positions, dtype=float)
+    if q.ndim == 1:
+        q = q[:, None]
+    if q.ndim != 2 or q.shape[0] != t.size:
+        raise UserError(f"waypoints: {t.size} times but positions of shape {np.shape(positions)}; "
+                        "need one row of joint positions (rad) per time")
+    if t.size < 2:
+        raise UserError("waypoints: need at least two points")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
+        raise UserError("waypoints: times and positions must be finite")
+    if t[0] != 0.0:
+        raise UserError(f"waypoints: the first time is {t[0]:g} s; it must be 0")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        raise UserError(f"waypoints: time {t[k]:g} s (point {k + 1}) does not increase (previous: {t[k - 1]:g} s)")
+    return t, q
+
+
+def _via_velocities(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Waypoint velocities (rad/s): mean neighbouring slope where both slopes share a sign, else 0."""
+    slope = np.diff(q, axis=0) / np.diff(t)[:, None]
+    v = np.zeros_like(q)
+    left, right = slope[:-1], slope[1:]
+    v[1:-1] = np.where(left * right > 0, 0.5 * (left + right), 0.0)
+    return v
+
+
+def _spline_with_stops(t: np.ndarray, q: np.ndarray) -> PPoly:
+    """Clamped C2 cubic splines between exact stops (runs of identical rows); cubic PPoly."""
+    m, n = t.size - 1, q.shape[1]
+    c = np.zeros((4, m, n))
+    c[3] = q[:-1]
+    moving = np.any(q[1:] != q[:-1], axis=1)
+    i = 0
+    while i < m:
+        if not moving[i]:
+            i += 1
+            continue
+        k = i
+        while k < m and moving[k]:
+            k += 1
+        c[:, i:k, :] = CubicSpline(t[i:k + 1], q[i:k + 1], bc_type="clamped").c
+        i = k
+    return PPoly(c, t)
+
+
+def through_waypoints(times: ArrayLike, positions: ArrayLike, kind: str = "quintic",
+                      name: str = "waypoints") -> PPolyTrajectory:
+    """A trajectory through waypoints ``positions[k]`` (rad, (n_joints,)) at ``times[k]`` (s, from 0).
+
+    ``kind`` is one of :data:`KINDS` (see the module docstring); every kind
+    starts and ends at rest.
+    """
+    t, q = _as_points(times, positions)
+    if kind in ("quintic", "minimum-jerk", "via-quintic"):
+        v = _via_velocities(t, q) if kind == "via-quintic" else np.zeros_like(q)
+        y = np.stack([q, v, np.zeros_like(q)], axis=1)              # (points, derivative, joint)
+        pp = PPoly.from_bernstein_basis(BPoly.from_derivatives(t, y))
+    elif kind == "spline":
+        pp = _spline_with_stops(t, q)
+    else:
+        raise UserError(f"trajectory kind {kind!r}: must be one of {', '.join(KINDS)}")
+    return PPolyTrajectory(pp, name)
+
+
+def point_to_point(q0: ArrayLike, q1: ArrayLike, duration: float, kind: str = "quintic",
+                   name: str = "point-to-point") -> PPolyTrajectory:
+    """A rest-to-rest move from ``q0`` to ``q1`` (rad, scalars or (n_joints,)) in ``duration`` s.
+
+    ``"quintic"``/``"minimum-jerk"`` (the same polynomial) and
+    ``"via-quintic"`` give the quintic; ``"spline"`` between two points is the
+    clamped cubic ``3 s^2 - 2 s^3``, whose acceleration jumps at both ends.
+    """
+    if not (math.isfinite(duration) and duration > 0):
+        raise UserError(f"move duration {duration!r} s: must be > 0")
+    a, b = np.broadcast_arrays(np.atleast_1d(np.asarray(q0, float)), np.atleast_1d(np.asarray(q1, float)))
+    return through_waypoints([0.0, duration], np.stack([a, b]), kind, name)
+
+
+class MoveSequence:
+    """Builds a waypoint sequence from a start position: moves and dwells, then :meth:`build`.
+
+    >>> traj = MoveSequence([0.0, 0.8, 2.4]).move_by([1.57, 0, 0], 1.0).dwell(0.5).build()
+    """
+
+    def __init__(self, start: ArrayLike) -> None:
+        self._t = [0.0]
+        self._q = [np.atleast_1d(np.asarray(start, dtype=float)).copy()]
+
+    @property
+    def position(self) -> np.ndarray:
+        """The position (rad) reached so far."""
+        return self._q[-1].copy()
+
+    @property
+    def time(self) -> float:
+        """The time (s) reached so far."""
+        return self._t[-1]
+
+    def _append(self, q: ArrayLike, duration: float, what: str) -> "MoveSequence":
+        if not (math.isfinite(duration) and duration > 0):
+            raise UserError(f"{what} duration {duration!r} s: must be > 0")
+        q = np.broadcast_to(np.asarray(q, dtype=float), self._q[0].shape).copy()
+        self._t.append(self._t[-1] + float(duration))
+        self._q.append(q)
+        return self
+
+    def move_to(self, q: ArrayLike, duration: float) -> "MoveSequence":
+        """Move to ``q`` (rad) in ``duration`` (s)."""
+        return self._append(q, duration, "move")
+
+    def move_by(self, dq: ArrayLike, duration: float) -> "MoveSequence":
+        """Move by ``dq`` (rad) in ``duration`` (s)."""
+        return self._append(self._q[-1] + np.asarray(dq, dtype=float), duration, "move")
+
+    def dwell(self, duration: float) -> "MoveSequence":
+        """Stand still for ``duration`` (s)."""
+        return self._append(self._q[-1], duration, "dwell")
+
+    def build(self, kind: str = "quintic", name: str = "sequence") -> PPolyTrajectory:
+        """The trajectory through the waypoints (see :func:`through_waypoints`)."""
+        return through_waypoints(self._t, np.stack(self._q), kind, name)
+
+
+# ---------------------------------------------------------------------- named trajectories
+
+def _joint_arrays(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    js = cfg.joints[:cfg.n_joints]
+    return (np.array([j.initial_position for j in js]), np.array([j.position_min for j in js]),
+            np.array([j.position_max for j in js]))
+
+
+def _signed_move(cfg: RobotConfig, j: int, start: float, amount: float, what: str) -> float:
+    """``start + amount`` if within joint ``j``'s limits, else ``start - amount``; else a UserError."""
+    jp = cfg.joints[j]
+    for target in (start + amount, start - amount):
+        if jp.position_min <= target <= jp.position_max:
+            return target
+    raise UserError(f"{cfg.source}: {what}: joint q{j + 1} cannot move {amount:g} rad either way from "
+                    f"{start:g} rad within its limits [{jp.position_min:g}, {jp.position_max:g}] rad")
+
+
+def pick_and_place(cfg: RobotConfig, *, swing: float | None = None, lower: Sequence[float] = (-0.24, -0.14),
+                   move_time: float = 1.0, dwell: float = 0.5, rest: float = 2.0, start_hold: float = 0.0,
+                   kind: str = "quintic") -> PPolyTrajectory:
+    """The default pick-and-place cycle, from the joints' initial positions ``H``.
+
+    5-bar: after ``start_hold`` s, swing q1 by ``swing`` (default pi/2 rad;
+    the other way if that would leave the joint limits) in ``move_time`` s
+    while q2, q3 move by ``lower`` (rad; the default lowers the tip about
+    0.1 m at nearly constant reach on the default robot, clipped 0.02 rad
+    inside the limits) to the place pose; ``dwell`` s there; swing back and
+    raise to ``H`` in ``move_time`` s; then ``rest`` s at ``H`` (keep it
+    >= 1.5 s to measure residual vibration over the last second).
+    Single link: the hub moves by ``swing`` (default pi/3 = 60 deg) and back.
+    """
+    h, lo, hi = _joint_arrays(cfg)
+    if swing is None:
+        swing = math.pi / 2 if cfg.kind == "fivebar" else math.pi / 3
+    place = h.copy()
+    place[0] = _signed_move(cfg, 0, h[0], float(swing), "pick-and-place swing")
+    if cfg.kind == "fivebar":
+        lower = np.asarray(lower, dtype=float).reshape(2)
+        margin = np.minimum(0.02, 0.25 * (hi[1:] - lo[1:]))
+        place[1:] = np.clip(h[1:] + lower, lo[1:] + margin, hi[1:] - margin)
+    seq = MoveSequence(h)
+    if start_hold > 0:
+        seq.dwell(start_hold)
+    seq.move_to(place, move_time).dwell(dwell).move_to(h, move_time).dwell(rest)
+    return seq.build(kind, "pick-and-place")
+
+
+def step_q1(cfg: RobotConfig, *, amplitude: float = 0.2, move_time: float = 0.2, start_hold: float = 0.5,
+            rest: float = 2.0) -> PPolyTrajectory:
+    """A quick quintic step of q1 by ``amplitude`` rad (the other way if out of limits) in ``move_time`` s.
+
+    The other joints stand still at their initial positions; ``start_hold`` s
+    before the step, ``rest`` s after it.
+    """
+    h, _, _ = _joint_arrays(cfg)
+    target = h.copy()
+    target[0] = _signed_move(cfg, 0, h[0], float(amplitude), "step-q1")
+    seq = MoveSequence(h)
+    if start_hold > 0:
+        seq.dwell(start_hold)
+    return seq.move_to(target, move_time).dwell(rest).build("quintic", "step-q1")
+
+
+def hold(cfg: RobotConfig, *, duration: float = 3.0) -> PPolyTrajectory:
+    """Stand still at the joints' initial positions for ``duration`` s."""
+    h, _, _ = _joint_arrays(cfg)
+    return MoveSequence(h).dwell(duration).build("quintic", "hold")
+
+
+def sweep(cfg: RobotConfig, *, fraction: float = 0.8, speed_fraction: float = 0.5,
+          rest: float = 1.5) -> PPolyTrajectory:
+    """Every joint at once from its initial position to the low and high ends of ``fraction`` of its range and back.
+
+    Rest-to-rest quintic moves, each timed so that no joint's peak speed
+    exceeds ``speed_fraction * velocity_max``; then ``rest`` s.
+    """
+    if not (0 < fraction <= 1 and 0 < speed_fraction <= 1):
+        raise UserError(f"sweep: fraction = {fraction!r} and speed_fraction = {speed_fraction!r} must be in (0, 1]")
+    h, lo, hi = _joint_arrays(cfg)
+    vmax = np.array([j.velocity_max for j in cfg.joints[:cfg.n_joints]])
+    margin = 0.5 * (1 - fraction) * (hi - lo)
+    low, high = np.minimum(lo + margin, h), np.maximum(hi - margin, h)
+    seq = MoveSequence(h)
+    for target in (low, high, h):
+        t_move = max(float(np.max(15 / 8 * np.abs(target - seq.position) / (speed_fraction * vmax))), 0.2)
+        seq.move_to(target, t_move)
+    return seq.dwell(rest).build("quintic", "sweep")
+
+
+_REGISTRY: dict[str, tuple[Callable[..., PPolyTrajectory], str]] = {
+    "pick-and-place": (pick_and_place, "swing q1 90 deg in 1 s while lowering q2/q3, dwell, swing back, "
+                                       "rest 2 s (single link: 60 deg hub move and back)"),
+    "step-q1": (step_q1, "quick 0.2 rad quintic step of q1 in 0.2 s after 0.5 s, then rest 2 s"),
+    "hold": (hold, "stand still at the initial positions for 3 s"),
+    "sweep": (sweep, "all joints through 80 % of their range and back at half speed, then rest 1.5 s"),
+}
+
+#: the trajectory used when none is named
+DEFAULT_TRAJECTORY = "pick-and-place"
+
+
+def list_trajectories() -> dict[str, str]:
+    """Names of the named trajectories (default first) -> one-line descriptions."""
+    return {name: desc for name, (_, desc) in _REGISTRY.items()}
+
+
+def named_trajectory(name: str, cfg: RobotConfig, **params: Any) -> PPolyTrajectory:
+    """The named trajectory for robot ``cfg``; ``params`` are the builder's keyword arguments."""
+    key = name.strip().lower().replace("_", "-")
+    if key not in _REGISTRY:
+        raise UserError(f"unknown trajectory {name!r}; named trajectories: {', '.join(_REGISTRY)}")
+    return _REGISTRY[key][0](cfg, **params)
+
+
+# ---------------------------------------------------------------------- CSV files
+
+class CsvTrajectory(PPolyTrajectory):
+    """A trajectory read from a CSV file; messages name the file, line and column."""
+
+    def __init__(self, pp: PPoly, path: str, lines: Sequence[int], has_velocity: bool) -> None:
+        super().__init__(pp, Path(path).name)
+        self.path = str(path)
+        self.lines = tuple(lines)
+        self.has_velocity = has_velocity
+        #: what the file needs (set by :func:`load_csv` once it passed the checks)
+        self.limits: LimitSummary | None = None
+
+    def where(self, t: float, j: int) -> str:
+        x = self._pp.x
+        k = int(np.argmin(np.abs(x - t)))
+        if abs(x[k] - t) <= 1e-9 * max(1.0, abs(t)):
+            return f"{self.path}:{self.lines[k]}: column q{j + 1} (t = {t:.6g} s)"
+        i = int(np.clip(np.searchsorted(x, t, side="right") - 1, 0, len(self.lines) - 2))
+        return (f"{self.path}:{self.lines[i]}: column q{j + 1} (t = {t:.6g} s, between lines "
+                f"{self.lines[i]} and {self.lines[i + 1]})")
+
+
+def _read_rows(path: Path, cfg: RobotConfig) -> tuple[list[str], np.ndarray, list[int]]:
+    """Parse and validate the rows of a trajectory file: (column names, values (rows, cols), line numbers)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise UserError(f"{path}: trajectory file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: cannot read trajectory file: {e}") from None
+    n = cfg.n_joints
+    pos_cols = ["t"] + [f"q{i + 1}" for i in range(n)]
+    vel_cols = [f"qd{i + 1}" for i in range(n)]
+    expected = f"'{', '.join(pos_cols)}' (optionally followed by '{', '.join(vel_cols)}')"
+    header: list[str] | None = None
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    for ln, raw in enumerate(text.splitlines(), start=1):
+        body = raw.split("#", 1)[0].strip()
+        if not body:
+            continue
+        cells = [c.strip() for c in body.split(",")]
+        if header is None:
+            names = [c.lower() for c in cells]
+            if names not in (pos_cols, pos_cols + vel_cols):
+                looks_numeric = all(_is_number(c) for c in cells)
+                what = "no header line" if looks_numeric else f"header {', '.join(cells)!r}"
+                raise UserError(f"{path}:{ln}: {what}; expected {expected} for a {cfg.kind} robot "
+                                f"with {n} joint{'s' if n > 1 else ''}")
+            header = names
+            continue
+        if len(cells) != len(header):
+            raise UserError(f"{path}:{ln}: {len(cells)} columns; the header has {len(header)} "
+                            f"({', '.join(header)})")
+        row = []
+        for name, cell in zip(header, cells):
+            try:
+                v = float(cell)
+            except ValueError:
+                raise UserError(f"{path}:{ln}: column {name} = {cell!r}: not a number") from None
+            if not math.isfinite(v):
+                raise UserError(f"{path}:{ln}: column {name} = {cell!r}: must be finite")
+            row.append(v)
+        if not rows and row[0] != 0.0:
+            raise UserError(f"{path}:{ln}: column t = {cells[0]}: the first point must be at t = 0")
+        if rows and not row[0] > rows[-1][0]:
+            raise UserError(f"{path}:{ln}: column t = {cells[0]}: time must increase (line {lines[-1]} "
+                            f"has t = {rows[-1][0]:g})")
+        rows.append(row)
+        lines.append(ln)
+    if header is None:
+        raise UserError(f"{path}: empty trajectory file; expected a header line {expected} and rows")
+    if len(rows) < 2:
+        raise UserError(f"{path}: {len(rows)} data row(s); a trajectory needs at least two (t = 0 and an end)")
+    return header, np.array(rows), lines
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def load_csv(path: str | Path, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
+             torque_limit: ArrayLike | None = None, *, q_start: ArrayLike | None = None,
+             start_tolerance: float = 1e-2, dt: float = 1e-3) -> CsvTrajectory:
+    """Read and check a trajectory file; raise :class:`UserError` (file:line: column ...) on any problem.
+
+    Format: comma-separated, a header line ``t, q1, q2, q3`` (single link:
+    ``t, q1``), optionally followed by velocity columns ``qd1, qd2, qd3``;
+    then one row per point, t in s from exactly 0, strictly increasing,
+    positions in rad, velocities in rad/s.  ``#`` starts a comment; blank
+    lines are ignored.  Without velocity columns the points are joined by
+    clamped C2 cubic splines (exact stops at runs of identical rows, see
+    ``"spline"`` in the module docstring); with them, by a C1 cubic Hermite
+    spline through the given velocities, which must then be zero at the first
+    and last rows.  Rows are checked against the position and speed limits,
+    then the interpolant itself by :func:`~controllers.limits.check_limits`
+    (start within ``start_tolerance`` rad of ``q_start``, default the initial
+    positions; torques when ``torque_fn`` and ``torque_limit`` (N*m) are given).
+    """
+    path = Path(path)
+    header, data, lines = _read_rows(path, cfg)
+    n = cfg.n_joints
+    t, q = data[:, 0], data[:, 1:1 + n]
+    qd = data[:, 1 + n:] if len(header) > 1 + n else None
+    for j, jp in enumerate(cfg.joints[:n]):
+        for k in np.flatnonzero((q[:, j] < jp.position_min) | (q[:, j] > jp.position_max)):
+            raise UserError(f"{path}:{lines[k]}: column q{j + 1} = {q[k, j]:g}: outside the joint limits "
+                            f"[{jp.position_min:g}, {jp.position_max:g}] rad")
+        if qd is not None:
+            for k in np.flatnonzero(np.abs(qd[:, j]) > jp.velocity_max):
+                raise UserError(f"{path}:{lines[k]}: column qd{j + 1} = {qd[k, j]:g}: exceeds velocity_max "
+                                f"= {jp.velocity_max:g} rad/s")
+            for k in (0, len(lines) - 1):
+                if qd[k, j] != 0.0:
+                    raise UserError(f"{path}:{lines[k]}: column qd{j + 1} = {qd[k, j]:g}: the "
+                                    f"{'first' if k == 0 else 'last'} point must be at rest (0 rad/s)")
+    pp = CubicHermiteSpline(t, q, qd) if qd is not None else _spline_with_stops(t, q)
+    traj = CsvTrajectory(pp, str(path), lines, qd is not None)
+    traj.limits = check_limits(traj, cfg, torque_fn, torque_limit, dt, q_start=q_start,
+                               start_tolerance=start_tolerance)
+    return traj
+
+
+def list_examples() -> list[str]:
+    """Names of the example trajectory files shipped in ``controllers/examples``."""
+    d = resources.files("controllers").joinpath("examples")
+    return sorted(p.name[:-4] for p in d.iterdir() if p.name.endswith(".csv"))
+
+
+def example_path(name: str) -> Path:
+    """Path of the shipped example trajectory ``name`` (see :func:`list_examples`)."""
+    if name not in list_examples():
+        raise UserError(f"unknown example trajectory {name!r}; examples: {', '.join(list_examples())}")
+    return Path(str(resources.files("controllers").joinpath("examples", f"{name}.csv")))
+
+
+def trajectory_from_spec(spec: str, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
+                         torque_limit: ArrayLike | None = None, *, q_start: ArrayLike | None = None,
+                         dt: float = 1e-3) -> tuple[PPolyTrajectory, LimitSummary]:
+    """A checked trajectory from a name (:func:`list_trajectories`) or a CSV file path, and its peaks."""
+    key = spec.strip().lower().replace("_", "-")
+    if key in _REGISTRY:
+        traj = named_trajectory(key, cfg)
+        return traj, check_limits(traj, cfg, torque_fn, torque_limit, dt, q_start=q_start)
+    if Path(spec).is_file():
+        csv = load_csv(spec, cfg, torque_fn, torque_limit, q_start=q_start, dt=dt)
+        assert csv.limits is not None
+        return csv, csv.limits
+    raise UserError(f"trajectory {spec!r}: neither a named trajectory ({', '.join(_REGISTRY)}) "
+                    "nor an existing CSV file")
