@@ -9,6 +9,7 @@ Figure 6 with the continuum and the limits, and the model's relative error.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import math
 import sys
@@ -256,12 +257,15 @@ def _plot(beam: _Beam, res: dict[str, Any], path: Path, paper_form: bool, progre
         ex.plot([], [], "-", color="0.3", label="model (exact inverse)")
         ex.plot([], [], "-.", color="0.3", label="paper eq. 13")
         ex.legend(fontsize=8, loc="upper right")
+    buf = io.BytesIO()
     try:
-        fig.savefig(path, dpi=120, bbox_inches="tight", format="png")
-    except OSError as e:
-        raise UserError(f"--plot {path}: cannot write: {e.strerror or e}") from None
+        fig.savefig(buf, dpi=120, bbox_inches="tight", format="png")
     finally:
         plt.close(fig)
+    try:
+        path.write_bytes(buf.getvalue())
+    except OSError as e:
+        raise UserError(f"--plot {path}: cannot write: {e.strerror or e}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -272,12 +276,12 @@ def run(args: argparse.Namespace) -> int:
         res = _result(beam, args.paper_form, progress)
     except ValueError as e:          # a parameter the model refuses
         raise UserError(str(e)) from None
+    if path is not None:                 # written first, so that a failure prints nothing else
+        _plot(beam, res, path, args.paper_form, progress)
     if args.json:
         print(json.dumps(res))
     else:
         print(_table(res))
-    if path is not None:
-        _plot(beam, res, path, args.paper_form, progress)
-        if not args.json:
+        if path is not None:
             print(f"\nplot written to {path}")
     return 0
