@@ -14,7 +14,8 @@ positions and velocities are added (see :meth:`critical_times` of
 
 The first violation in time, of the first failing check, is raised as one
 :class:`~fivebar_hil.errors.UserError` line naming where it is (file, line and
-column for a trajectory read from CSV) and the offending value.  This module
+column for a trajectory read from CSV) and the offending value: the worst
+value of that first excursion over the limit, and when it occurs.  This module
 knows nothing of the dynamics: the torque model is the callable passed in.
 """
 from __future__ import annotations
@@ -73,13 +74,22 @@ def sample_times(traj: Any, dt: float) -> np.ndarray:
     return t[(t >= 0.0) & (t <= T)]
 
 
-def _first_bad(bad: np.ndarray) -> tuple[int, int] | None:
-    """(sample index, joint) of the earliest True in a (N, n) mask, lowest joint first."""
+def _first_bad(bad: np.ndarray, excess: np.ndarray) -> tuple[int, int] | None:
+    """(sample, joint) of the worst ``excess`` within the earliest run of True in a (N, n) mask.
+
+    The earliest violating sample picks the joint (lowest first); the run of
+    consecutive violating samples of that joint from there gives the sample
+    where the limit is exceeded most, so that messages quote the peak.
+    """
     rows = np.flatnonzero(bad.any(axis=1))
     if rows.size == 0:
         return None
     k = int(rows[0])
-    return k, int(np.flatnonzero(bad[k])[0])
+    j = int(np.flatnonzero(bad[k])[0])
+    ok = np.flatnonzero(~bad[k:, j])
+    end = k + (int(ok[0]) if ok.size else bad.shape[0] - k)
+    seg = np.where(np.isfinite(excess[k:end, j]), excess[k:end, j], np.inf)
+    return k + int(np.argmax(seg)), j
 
 
 def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
@@ -113,7 +123,8 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
     # 2. positions
     lo = np.array([j.position_min for j in joints])
     hi = np.array([j.position_max for j in joints])
-    first = _first_bad((q < lo - LIMIT_SLACK) | (q > hi + LIMIT_SLACK))
+    over = np.maximum(lo - q, q - hi)
+    first = _first_bad(over > LIMIT_SLACK, over)
     if first is not None:
         k, j = first
         side = f"below position_min = {lo[j]:g}" if q[k, j] < lo[j] else f"above position_max = {hi[j]:g}"
@@ -121,7 +132,8 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
 
     # 3. speeds
     vmax = np.array([j.velocity_max for j in joints])
-    first = _first_bad(np.abs(qd) > vmax + LIMIT_SLACK)
+    over = np.abs(qd) - vmax
+    first = _first_bad(over > LIMIT_SLACK, over)
     if first is not None:
         k, j = first
         raise UserError(f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds "
@@ -135,7 +147,8 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
         lim = np.broadcast_to(np.asarray(torque_limit, dtype=float), (n,))
         tau = np.array([np.asarray(torque_fn(q[k], qd[k], qdd[k]), dtype=float).reshape(n)
                         for k in range(ts.size)])
-        first = _first_bad(~np.isfinite(tau) | (np.abs(tau) > lim))
+        over = np.abs(tau) - lim
+        first = _first_bad(~np.isfinite(tau) | (over > 0), over)
         if first is not None:
             k, j = first
             raise UserError(f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
