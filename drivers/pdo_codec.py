@@ -25,6 +25,15 @@ def is_dummy(entry: MapEntry) -> bool:
     return entry.index in _DUMMIES
 
 
+def struct_code(entry: MapEntry) -> str:
+    """The ``struct`` format character of a mapped entry (8/16/32 bits, signed or not)."""
+    code = _CODES.get((entry.bits, entry.signed))
+    if code is None:
+        raise PdoLayoutError(f"entry 0x{entry.index:04X}:{entry.subindex:02X} has {entry.bits} bits; "
+                             "only 8, 16 and 32 are supported")
+    return code
+
+
 def entry_from_word(word: int, signed: bool | None = None) -> MapEntry:
     """A mapping entry from its 32-bit word (index << 16 | sub << 8 | bits); signedness from dummies or ``signed``."""
     index, sub, bits = word >> 16, (word >> 8) & 0xFF, word & 0xFF

@@ -1,0 +1,406 @@
+"""The cyclic path: SYNC out, TPDOs in (decoded to SI), RPDOs out (encoded from SI), once per cycle.
+
+Receiving runs in the network's notifier thread: a listener looks the frame's
+identifier up in a dict and, for a cyclic TPDO, only stores the frame's bytes
+and receive time in this cycle's slot and counts it; when every expected
+TPDO of the cycle is in, it sets a :class:`threading.Event`.  It sees the
+whole :class:`can.Message`, so a remote frame, a 29-bit frame with the same
+number or a wrong length on a TPDO COB-ID is counted as bad and its value
+left missing for the cycle (canopen's subscription interface would hide the
+RTR and 29-bit flags).  Decoding (``struct`` codecs precompiled from the
+mappings read back from the devices) and scaling to SI happen in the loop's
+thread, in :meth:`CyclicIO.wait_feedback`.
+
+The loop, each cycle::
+
+    t_sync = io.send_sync()
+    fb = io.wait_feedback(t_sync + budget)      # Feedback in SI
+    ...control law...
+    io.send_commands(torque_nm, controlwords)   # within the sync window
+
+Times are :func:`time.monotonic` seconds.  Missing values are held from the
+last cycle that had them (NaN / -1 before the first) and flagged.
+"""
+from __future__ import annotations
+
+import math
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from typing import Protocol, Sequence
+
+import can
+import canopen
+import numpy as np
+
+from .cia402 import FIXED_COMMAND_VALUES
+from .errors import MappingError
+from .objects import Obj, PdoSpec
+from .pdo_codec import PdoCodec, is_dummy, struct_code
+from .sync import SyncProducer
+from .units import GaugeScaling, JointScaling
+
+# quantity codes of decoded values
+_SW, _Q, _QD, _TQ, _STRAIN = range(5)
+_FEEDBACK_CODES = {(Obj.STATUSWORD, 0): _SW, (Obj.POSITION_ACTUAL, 0): _Q, (Obj.VELOCITY_ACTUAL, 0): _QD,
+                   (Obj.TORQUE_ACTUAL, 0): _TQ}
+_GAUGE_CODES = {(Obj.ANALOG_INPUT_16, 1): _STRAIN}
+
+
+class DriveLike(Protocol):
+    node_id: int
+    scaling: JointScaling
+    tpdos: tuple[PdoSpec, ...]
+    rpdos: tuple[PdoSpec, ...]
+
+
+class GaugeLike(Protocol):
+    node_id: int
+    scaling: GaugeScaling
+    tpdos: tuple[PdoSpec, ...]
+
+
+@dataclass(frozen=True)
+class Feedback:
+    """One cycle's measurements, SI, joint order (index j = joint j+1).
+
+    ``q`` rad, ``qd`` rad/s, ``torque`` N*m (joint side), ``statusword`` raw
+    (-1 before the first), ``strain`` surface strain (NaN without gauge).
+    ``stale[j]``: some value of joint j is held from an earlier cycle;
+    ``statusword_stale[j]`` likewise for the statusword alone.  Per frame
+    (order of ``frames``): ``received`` this cycle, ``rx_time`` (monotonic s,
+    NaN if not received).  ``missing``: names of frames not received.
+    ``bad``: malformed frames on cyclic COB-IDs this cycle.  ``complete``:
+    every expected frame arrived well-formed.
+    """
+
+    cycle: int
+    sync_time: float
+    q: np.ndarray
+    qd: np.ndarray
+    torque: np.ndarray
+    statusword: np.ndarray
+    strain: float
+    strain_counts: int
+    strain_saturated: bool
+    stale: np.ndarray
+    statusword_stale: np.ndarray
+    strain_stale: bool
+    frames: tuple[str, ...]
+    received: np.ndarray
+    rx_time: np.ndarray
+    missing: tuple[str, ...]
+    bad: int
+    complete: bool
+
+    def statusword_of(self, joint: int) -> int | None:
+        """This cycle's statusword of ``joint`` (0-based), ``None`` if its frame is missing."""
+        return None if self.statusword_stale[joint] else int(self.statusword[joint])
+
+
+@dataclass
+class _TxFrame:
+    cob_id: int
+    struct: struct.Struct
+    sources: tuple[int, ...]
+    event: bool
+    msg: can.Message
+    last: bytes | None = None
+
+
+class _Listener(can.Listener):
+    """Stores cyclic TPDO frames into the current cycle's slots (runs in the notifier thread)."""
+
+    def __init__(self, io: "CyclicIO"):
+        self.io = io
+
+    def on_message_received(self, msg: can.Message) -> None:
+        io = self.io
+        k = io._index.get(msg.arbitration_id)
+        if k is None or msg.is_error_frame:
+            return
+        now = time.monotonic()
+        with io._lock:
+            if msg.is_extended_id or msg.is_remote_frame or len(msg.data) != io._dlc[k]:
+                io.bad_frames[k] += 1
+                io._bad_cycle += 1
+                return
+            if io._snapped:
+                io.late_frames += 1
+            if io._got[k]:
+                io.duplicate_frames += 1
+            else:
+                io._got[k] = True
+                io._count += 1
+            io._data[k] = msg.data
+            io._rx[k] = now
+            if io._count == io._expected:
+                io._event.set()
+
+    def on_error(self, exc: Exception) -> None:  # keep the notifier alive
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+class CyclicIO:
+    """The drives and the gauge as one cyclic I/O unit on ``network`` (see the module docstring).
+
+    ``drives`` in joint order (their ``tpdos``/``rpdos`` as read back at
+    start-up, ``scaling`` for units), ``gauge`` optional.  Raises
+    :class:`~drivers.errors.MappingError` when the PDOs of different devices
+    collide (same TPDO COB-ID, overlapping or differently sized shared RPDO).
+    """
+
+    def __init__(self, network: canopen.Network, drives: Sequence[DriveLike], gauge: GaugeLike | None,
+                 sync: SyncProducer | None = None):
+        self.network = network
+        self.bus = network.bus
+        self.sync = sync if sync is not None else SyncProducer(network.bus)
+        self.drives = list(drives)
+        self.gauge = gauge
+        self.n_joints = n = len(self.drives)
+        self._build_rx()
+        self._build_tx()
+        # held values (last received), python lists: cheap element access
+        self._vals = [[math.nan] * n, [math.nan] * n, [math.nan] * n, [-1] * n]
+        self._strain_counts = 0
+        self._strain = math.nan
+        self._lock = threading.Lock()
+        self._event = threading.Event()
+        m = len(self.frames)
+        self._got = [False] * m
+        self._data: list = [None] * m
+        self._rx = [math.nan] * m
+        self._count = 0
+        self._bad_cycle = 0
+        self._snapped = False
+        self.cycle = 0
+        self._sync_time = math.nan
+        #: malformed frames per cyclic frame (order of :attr:`frames`), since construction
+        self.bad_frames = [0] * m
+        #: frames that arrived after their cycle's :meth:`wait_feedback` had returned
+        self.late_frames = 0
+        #: frames received twice within one cycle
+        self.duplicate_frames = 0
+        #: cycles whose feedback was incomplete
+        self.incomplete_cycles = 0
+        self._listener = _Listener(self)
+        if network.notifier is None:
+            raise RuntimeError("the network is not connected (no notifier)")
+        network.notifier.add_listener(self._listener)
+
+    # ------------------------------------------------------------ set-up
+    def _build_rx(self) -> None:
+        frames: list[str] = []
+        cob_ids: list[int] = []
+        codecs: list[PdoCodec] = []
+        ops: list[tuple] = []
+        owner: dict[int, str] = {}
+        frame_joint: list[int] = []  # joint of each frame, -1 for the gauge
+
+        def add(node: int, spec: PdoSpec, codes: dict, joint: int) -> None:
+            name = f"node{node}.{spec.name}"
+            if spec.cob_id in owner:
+                raise MappingError(node, f"{spec.name} COB-ID 0x{spec.cob_id:03X} is also {owner[spec.cob_id]}")
+            owner[spec.cob_id] = name
+            codec = PdoCodec.compile(spec)
+            my = tuple((pos, codes[key], joint) for pos, key in enumerate(codec.keys) if key in codes)
+            frames.append(name)
+            frame_joint.append(joint)
+            cob_ids.append(spec.cob_id)
+            codecs.append(codec)
+            ops.append(my)
+
+        for j, d in enumerate(self.drives):
+            for spec in d.tpdos:
+                add(d.node_id, spec, _FEEDBACK_CODES, j)
+        if self.gauge is not None:
+            for spec in self.gauge.tpdos:
+                add(self.gauge.node_id, spec, _GAUGE_CODES, -1)
+        self.frames = tuple(frames)
+        self.cob_ids = tuple(cob_ids)
+        self._codecs = codecs
+        self._unpack = [c.struct.unpack for c in codecs]
+        self._value_slots = [c.value_slots for c in codecs]
+        self._ops = ops
+        self._index = {cid: k for k, cid in enumerate(cob_ids)}
+        self._dlc = [c.size for c in codecs]
+        self._expected = len(frames)
+        # frames carrying each joint's values (for staleness) and scale factors to SI
+        n = len(self.drives)
+        self._joint_frames = [[k for k, jj in enumerate(frame_joint) if jj == j] for j in range(n)]
+        self._sw_frame = [next((k for k in self._joint_frames[j] if any(c == _SW for (_, c, _) in ops[k])), -1)
+                          for j in range(n)]
+        self._gauge_frames = [k for k, jj in enumerate(frame_joint) if jj == -1]
+        self._scale = [[1.0] * n,  # statusword: raw
+                       [d.scaling.rad_per_increment for d in self.drives],
+                       [d.scaling.velocity_divisor * d.scaling.rad_per_increment for d in self.drives],
+                       [d.scaling.nm_per_permille for d in self.drives]]
+
+    def _build_tx(self) -> None:
+        n = self.n_joints
+        fixed_keys = list(FIXED_COMMAND_VALUES)
+        # value vector each cycle: [cw_0..cw_n-1, tq_0..tq_n-1, fixed values...]
+        src = {(Obj.CONTROLWORD, 0): 0, (Obj.TARGET_TORQUE, 0): n}
+        frames: dict[int, dict] = {}
+        for j, d in enumerate(self.drives):
+            for spec in d.rpdos:
+                f = frames.setdefault(spec.cob_id, {"dlc": spec.dlc, "fields": [], "types": set(), "nodes": []})
+                if f["dlc"] != spec.dlc:
+                    raise MappingError(d.node_id, f"{spec.name} maps {spec.dlc} bytes on COB-ID 0x{spec.cob_id:03X}; "
+                                                  f"node(s) {f['nodes']} map {f['dlc']} bytes there")
+                f["types"].add(spec.transmission_type <= 240)
+                f["nodes"].append(d.node_id)
+                offset = 0
+                for e in spec.entries:
+                    code = struct_code(e)
+                    if not is_dummy(e):
+                        key = (e.index, e.subindex)
+                        if key in src:
+                            s = src[key] + j
+                        else:
+                            s = 2 * n + fixed_keys.index(key)
+                        for (o2, b2, _, node2) in f["fields"]:
+                            if offset < o2 + b2 and o2 < offset + e.bits // 8:
+                                raise MappingError(d.node_id, f"{spec.name} entry 0x{e.index:04X}:{e.subindex:02X} "
+                                                              f"overlaps node {node2}'s data in COB-ID "
+                                                              f"0x{spec.cob_id:03X}")
+                        f["fields"].append((offset, e.bits // 8, (code, s), d.node_id))
+                    offset += e.bits // 8
+        self._fixed = [FIXED_COMMAND_VALUES[k] for k in fixed_keys]
+        tx: list[_TxFrame] = []
+        for cob_id in sorted(frames):
+            f = frames[cob_id]
+            if len(f["types"]) != 1:
+                raise MappingError(f["nodes"][0], f"COB-ID 0x{cob_id:03X} is synchronous on some drives and "
+                                                  f"event-driven on others (nodes {f['nodes']})")
+            fmt, pos, sources = "<", 0, []
+            for (off, size, (code, s), _) in sorted(f["fields"]):
+                if off > pos:
+                    fmt += f"{off - pos}x"
+                fmt += code
+                sources.append(s)
+                pos = off + size
+            if pos < f["dlc"]:
+                fmt += f"{f['dlc'] - pos}x"
+            st = struct.Struct(fmt)
+            msg = can.Message(arbitration_id=cob_id, is_extended_id=False, data=bytes(st.size))
+            tx.append(_TxFrame(cob_id, st, tuple(sources), event=not f["types"].pop(), msg=msg))
+        self._tx = tx
+        self._torque_to_device = [d.scaling.torque_to_device for d in self.drives]
+
+    # ------------------------------------------------------------ cycle
+    def send_sync(self) -> float:
+        """Open a new cycle (clear the slots) and send SYNC; returns the send time (monotonic s)."""
+        m = len(self.frames)
+        with self._lock:
+            self._got = [False] * m
+            self._data = [None] * m
+            self._rx = [math.nan] * m
+            self._count = 0
+            self._bad_cycle = 0
+            self._snapped = False
+            self._event.clear()
+            self.cycle += 1
+        t = self.sync.send()
+        self._sync_time = t
+        return t
+
+    def wait_feedback(self, deadline: float) -> Feedback:
+        """Wait until all expected TPDOs of this cycle arrived or ``deadline`` (monotonic s) passed; decode."""
+        left = deadline - time.monotonic()
+        if left > 0 and not self._event.is_set():
+            self._event.wait(left)
+        with self._lock:
+            got, data, rx, bad = list(self._got), list(self._data), list(self._rx), self._bad_cycle
+            self._snapped = True
+        return self.decode(got, data, rx, bad)
+
+    def decode(self, got: list[bool], data: list, rx: list[float], bad: int = 0) -> Feedback:
+        """Decode one cycle's frames (``data[k]`` for frame k where ``got[k]``) into a :class:`Feedback`."""
+        vals = self._vals
+        scale = self._scale
+        for k in range(len(got)):
+            if got[k]:
+                raw = self._unpack[k](data[k])
+                slots = self._value_slots[k]
+                for pos, code, j in self._ops[k]:
+                    v = raw[slots[pos]]
+                    if code == _SW:
+                        vals[_SW][j] = v
+                    elif code == _STRAIN:
+                        self._strain_counts = v
+                    else:
+                        vals[code][j] = v * scale[code][j]
+        n = self.n_joints
+        stale = [not all(got[k] for k in self._joint_frames[j]) for j in range(n)]
+        sw_stale = [self._sw_frame[j] < 0 or not got[self._sw_frame[j]] for j in range(n)]
+        gauge_stale = not all(got[k] for k in self._gauge_frames) if self.gauge is not None else True
+        if self.gauge is not None and any(got[k] for k in self._gauge_frames):
+            self._strain = self.gauge.scaling.strain_to_si(self._strain_counts)
+        complete = all(got) and bad == 0
+        if not complete:
+            self.incomplete_cycles += 1
+        missing = tuple(self.frames[k] for k in range(len(got)) if not got[k])
+        counts = self._strain_counts
+        return Feedback(
+            cycle=self.cycle, sync_time=self._sync_time,
+            q=np.array(vals[1]), qd=np.array(vals[2]), torque=np.array(vals[3]),
+            statusword=np.array(vals[0], dtype=np.int32),
+            strain=self._strain, strain_counts=counts,
+            strain_saturated=self.gauge is not None and self.gauge.scaling.is_saturated(counts),
+            stale=np.array(stale), statusword_stale=np.array(sw_stale), strain_stale=gauge_stale,
+            frames=self.frames, received=np.array(got), rx_time=np.array(rx),
+            missing=missing, bad=bad, complete=complete)
+
+    def encode(self, torque_nm: Sequence[float] | np.ndarray, controlwords: Sequence[int]) -> list[bytes]:
+        """The RPDO payloads (order of :attr:`tx_cob_ids`) for joint torques (N*m) and controlwords."""
+        tq = torque_nm.tolist() if isinstance(torque_nm, np.ndarray) else list(torque_nm)
+        n = self.n_joints
+        if len(tq) != n or len(controlwords) != n:
+            raise ValueError(f"need {n} torques and {n} controlwords, got {len(tq)} and {len(controlwords)}")
+        values = list(controlwords)
+        conv = self._torque_to_device
+        for j in range(n):
+            values.append(conv[j](tq[j]))
+        values.extend(self._fixed)
+        return [f.struct.pack(*[values[s] for s in f.sources]) for f in self._tx]
+
+    @property
+    def tx_cob_ids(self) -> tuple[int, ...]:
+        """COB-IDs of the RPDO frames the master sends (ascending)."""
+        return tuple(f.cob_id for f in self._tx)
+
+    def send_commands(self, torque_nm: Sequence[float] | np.ndarray, controlwords: Sequence[int]) -> float:
+        """Encode and send the RPDOs: synchronous ones every call, event-driven ones when their bytes change.
+
+        ``torque_nm`` (n_joints,) joint torques in N*m (clipped to each drive's
+        max torque), ``controlwords`` (n_joints,) CiA 402 controlwords.
+        Returns ``time.monotonic()`` after the last frame was handed to the bus.
+        """
+        payloads = self.encode(torque_nm, controlwords)
+        send = self.bus.send
+        for f, data in zip(self._tx, payloads):
+            if f.event and data == f.last:
+                continue
+            f.msg.data = bytearray(data)
+            send(f.msg)
+            f.last = data
+        return time.monotonic()
+
+    def resend_event_frames(self) -> None:
+        """Make the next :meth:`send_commands` send the event-driven RPDOs even if unchanged."""
+        for f in self._tx:
+            f.last = None
+
+    def close(self) -> None:
+        """Stop receiving (the network and bus stay open)."""
+        notifier = self.network.notifier
+        if notifier is not None:
+            try:
+                notifier.remove_listener(self._listener)
+            except ValueError:
+                pass
