@@ -446,7 +446,7 @@ class CsvTrajectory(PPolyTrajectory):
 def _read_rows(path: Path, cfg: RobotConfig) -> tuple[list[str], np.ndarray, list[int]]:
     """Parse and validate the rows of a trajectory file: (column names, values (rows, cols), line numbers)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise UserError(f"{path}: trajectory file not found") from None
     except (OSError, UnicodeDecodeError) as e:

@@ -248,7 +248,8 @@ def test_csv_round_trip_positions_only(tmp_path: Path) -> None:
     q = ref.sample_many(ts)[0]
     lines = ["# exported trajectory", "t, q1, q2, q3   # header", ""]
     lines += [f"{t:.6f}, " + ", ".join(f"{v:.12f}" for v in row) for t, row in zip(ts, q)]
-    path = _write(tmp_path, "\n".join(lines) + "\n")
+    path = tmp_path / "traj.csv"
+    path.write_bytes(("\ufeff" + "\r\n".join(lines) + "\r\n").encode("utf-8"))   # BOM, CRLF: as spreadsheets save
     tr = load_csv(path, CFG)
     assert isinstance(tr, CsvTrajectory) and not tr.has_velocity
     assert tr.duration == pytest.approx(ref.duration)
