@@ -65,22 +65,26 @@ class ControllerManager:
         x0 = np.zeros(design.estimator.c.shape[1])
         x0[0] = q0[0]
         self.estimator = ModalEstimator(design.estimator, x0=x0, mode=estimator_mode)
+        j1 = float(design.joint1_inertia.at(q0[1] if self.n > 1 else 0.0, q0[2] if self.n > 1 else 0.0)[0])
+        self.inertia = np.zeros(self.n)
+        self.inertia[0] = j1
         if cfg.kind == "fivebar":
             from .model.rigid import RigidFiveBar
 
             self.rigid = RigidFiveBar(cfg)
             m = self.rigid.mass_matrix(q0[1], q0[2])
-            inertia = np.array([m[1, 1] + cfg.joints[1].hub_inertia, m[2, 2] + cfg.joints[2].hub_inertia])
+            self.inertia[1] = m[1, 1] + cfg.joints[1].hub_inertia
+            self.inertia[2] = m[2, 2] + cfg.joints[2].hub_inertia
+            self.ctrl23 = RigidJointController.from_bandwidth(2 * math.pi * bandwidth_hz, zeta, self.inertia,
+                                                              joints=(1, 2))
         else:
             self.rigid = None
-            inertia = np.zeros(0)
-        self.inertia23 = inertia
-        wn = 2 * math.pi * bandwidth_hz
-        self.ctrl23 = RigidJointController.from_bandwidth(wn, zeta, inertia) if self.n > 1 else None
-        j1 = float(design.joint1_inertia.at(q0[1] if self.n > 1 else 0.0, q0[2] if self.n > 1 else 0.0)[0])
-        self.ctrl1_pd = RigidJointController.from_bandwidth(2 * math.pi * 1.0, 0.9, np.array([j1]))
+            self.ctrl23 = None
+        # joint 1 without damping: the same kind of rigid PD, on the joint-1 inertia
+        self.ctrl1_pd = RigidJointController.from_bandwidth(2 * math.pi * 1.0, 0.9, self.inertia, joints=(0,))
         self.viscous = np.array([j.viscous for j in cfg.joints])
         self.coulomb = np.array([j.coulomb for j in cfg.joints])
+        self._zero_g = np.zeros(self.n)
 
     def _friction_ff(self, j: int, qd_ref: float) -> float:
         return self.viscous[j] * qd_ref + self.coulomb[j] * math.tanh(qd_ref / 0.01)
@@ -96,18 +100,21 @@ class ControllerManager:
         q_ref, qd_ref, _ = self.trajectory.sample(t)
         # the torque sent now acts from the next SYNC: feed forward the reference of that cycle
         q_nx, qd_nx, qdd_nx = self.trajectory.sample(t + self.period)
-        tau = np.zeros(self.n)
         j1 = float(self.design.joint1_inertia.at(q2, q3)[0])
         u_ff = j1 * qdd_nx[0] + self._friction_ff(0, qd_nx[0])
+        if self.ctrl23 is not None:
+            g = self.rigid.gravity(q2, q3)
+            tau = self.ctrl23.torques(q, qd, q_nx, qd_nx, qdd_nx, g, self.inertia)
+            tau[1] += self._friction_ff(1, qd_nx[1])
+            tau[2] += self._friction_ff(2, qd_nx[2])
+        else:
+            tau = np.zeros(self.n)
         if self.damping:
             tau[0] = self.design.damping.torque(s_hat, q_nx[0], qd_nx[0], u_ff, q2, q3)
         else:
-            tau[0] = self.ctrl1_pd.torques(q[:1], qd[:1], q_nx[:1], qd_nx[:1], qdd_nx[:1], np.zeros(1),
-                                           np.array([j1]))[0] + self._friction_ff(0, qd_nx[0])
-        if self.n > 1:
-            g = self.rigid.gravity(q2, q3)[1:3]
-            tau[1:] = self.ctrl23.torques(q[1:], qd[1:], q_nx[1:], qd_nx[1:], qdd_nx[1:], g, self.inertia23)
-            tau[1:] += [self._friction_ff(j, qd_nx[j]) for j in (1, 2)]
+            self.inertia[0] = j1
+            tau[0] = self.ctrl1_pd.torques(q, qd, q_nx, qd_nx, qdd_nx, self._zero_g, self.inertia)[0] \
+                + self._friction_ff(0, qd_nx[0])
         if not np.all(np.isfinite(tau)):
             raise UnsafeCommand("commanded torque not finite")
         tau = np.clip(tau, -self.tau_max, self.tau_max)
