@@ -1,0 +1,99 @@
+"""``fivebar-hil plant``: run the simulated drives and strain-gauge node on a CAN bus.
+
+The bus is opened as python-can opens it: ``-i/-c/-b`` where given, the rest from
+python-can's configuration file and the ``CAN_INTERFACE``/``CAN_CHANNEL``/``CAN_BITRATE``
+environment variables (only the options given are passed to ``can.Bus``).  The plant
+powers on (boot-up messages), prints a ``ready`` line on stderr and serves the bus
+until SIGINT or SIGTERM; it then stops, shuts the bus down and prints one summary
+line on stderr (``key=value`` counters, see :class:`~fivebar_hil.plant.simulator.PlantCounters`),
+exit status 0.  A bus that cannot be opened is reported in one line, exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+from typing import Any
+
+from ..config import load_config
+from ..errors import UserError
+
+PROG = "fivebar-hil plant"
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "plant", help="run the simulated robot (CiA 402 drives + strain-gauge node) on a CAN bus",
+        description="Run the simulated robot as CANopen slaves on a CAN bus until SIGINT/SIGTERM. "
+                    "The mechanics advance one cycle per SYNC (lockstep).")
+    p.add_argument("-i", "--interface", help="python-can interface (default: python-can's configuration)")
+    p.add_argument("-c", "--channel", help="python-can channel (default: python-can's configuration)")
+    p.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (default: python-can's configuration)")
+    p.add_argument("--config", metavar="FILE", help="robot description (TOML file, or 'fivebar'/'single_link'; "
+                                                    "default: the packaged 5-bar)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the strain-gauge noise (integer >= 0, default 0)")
+    p.add_argument("--tpdo-delay-us", type=float, default=0.0, metavar="N",
+                   help="hold the TPDOs N us after each SYNC (default 0)")
+    return p
+
+
+def _bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    kw: dict[str, Any] = {}
+    if args.interface is not None:
+        kw["interface"] = args.interface
+    if args.channel is not None:
+        kw["channel"] = args.channel
+    if args.bitrate is not None:
+        kw["bitrate"] = args.bitrate
+    return kw
+
+
+def _open_bus(kw: dict[str, Any]):
+    import can
+
+    where = ", ".join(f"{k}={v}" for k, v in kw.items()) or "python-can's configuration"
+    try:
+        return can.Bus(**kw)
+    except can.CanInterfaceNotImplementedError as e:
+        if "interface" not in kw and "None" in str(e):
+            raise UserError("no CAN interface given: use -i, CAN_INTERFACE or a python-can configuration file") \
+                from None
+        raise UserError(f"cannot open the CAN bus ({where}): {e}") from None
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as e:
+        raise UserError(f"cannot open the CAN bus ({where}): {type(e).__name__}: {e}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.seed < 0:
+        raise UserError(f"--seed {args.seed}: must be an integer >= 0")
+    if not math.isfinite(args.tpdo_delay_us) or args.tpdo_delay_us < 0:
+        raise UserError(f"--tpdo-delay-us {args.tpdo_delay_us:g}: must be a finite number >= 0 (us)")
+    if args.bitrate is not None and args.bitrate <= 0:
+        raise UserError(f"--bitrate {args.bitrate}: must be > 0 (bit/s)")
+    cfg = load_config(args.config)
+
+    from ..plant.simulator import PlantSimulator
+
+    bus = _open_bus(_bus_kwargs(args))
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    sim = None
+    try:
+        sim = PlantSimulator(bus, cfg, seed=args.seed, tpdo_delay_us=args.tpdo_delay_us)
+        sim.start()
+        ids = ", ".join(str(d.id) for d in sim.drives)
+        print(f"{PROG}: ready: {cfg.name} ({cfg.kind}), drives {ids}, gauge {sim.gauge.id} on "
+              f"{bus.channel_info}; seed {args.seed}", file=sys.stderr, flush=True)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        if sim is not None:
+            sim.stop()
+        bus.shutdown()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    t = sim.truth()
+    print(f"{PROG}: stopped: t={t.t:.3f}s {sim.counters().summary()}", file=sys.stderr, flush=True)
+    return 0

@@ -1,0 +1,242 @@
+"""The plant's mechanics, advanced one communication cycle per SYNC (lockstep).
+
+On SYNC k the simulator (1) takes the torques received before SYNC k as the applied
+torques, (2) samples the sensors at the state of time ``t_k`` and sends the TPDOs,
+(3) calls :meth:`Mechanics.step` to integrate from ``t_k`` to ``t_k + P`` with those
+torques held (zero-order hold), ``P`` = the cycle period 0x1006.  Nothing moves
+between SYNCs, so a run is deterministic and as fast as the master sends SYNCs.
+
+Two implementations of :class:`Mechanics`:
+
+* :class:`FiveBarMechanics`: :class:`fivebar_hil.model.flexible.FlexibleFiveBar`
+  (joints q1-q3 with gravity and joint friction, the strip's modes with modal damping).
+* :class:`SingleLinkMechanics`: the single-link rig, ``M q'' + D q' + K q = B (T + T_f)``
+  from :func:`fivebar_hil.model.single_link.single_link_matrices` (coordinates
+  ``[theta, eta_1 .. eta_N]``), modal damping ``2 zeta omega_i`` on the modes and hub
+  friction ``T_f = -viscous theta' - coulomb tanh(theta' / eps)`` (the same smoothed
+  Coulomb law as the 5-bar model).  The link turns in a horizontal plane: no gravity.
+
+Both integrate with the fixed-step RK4 of :mod:`fivebar_hil.model.integrate`, splitting
+each cycle into ``substeps`` steps of ``h = P / substeps``.  The number is chosen from
+the spectral radius ``rho`` of the right-hand side's Jacobian at the initial state
+(finite differences; at rest, where the smoothed friction is stiffest): the smallest
+``substeps`` with ``rho h <= 0.5``.  For an undamped mode of frequency ``omega <= rho``
+RK4 then loses at most ``(omega h)^6 / 144 = 1.1e-4`` of its amplitude per step (a
+numerical damping ratio of 2e-4, against the strip's physical 5e-3) and errs in phase by
+``(omega h)^4 / 120 = 5e-4`` relative.  ``rho`` is set by the fastest dynamics: the
+highest retained mode, or the smoothed Coulomb friction at rest (slope
+``coulomb / eps`` over the joint's inertia) where that is faster.  Default robots at
+500 Hz: single link rho = 995 1/s -> 4 substeps; 5-bar rho = 1333 1/s (friction of joints
+2-3; its third mode is at 97 Hz = 611 rad/s) -> 6 substeps.
+
+Joint limits are not modelled as end stops: the joints move freely beyond
+``position_min``/``position_max`` (the harness supervises them).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from ..config import RobotConfig
+from ..model.beam import modes_for
+from ..model.integrate import rk4_list
+from ..model.rigid import COULOMB_EPS
+from ..model.single_link import single_link_matrices
+
+__all__ = ["Mechanics", "FiveBarMechanics", "SingleLinkMechanics", "make_mechanics", "substeps_for",
+           "spectral_radius", "RHO_H_MAX"]
+
+#: accuracy bound of the RK4 substep: spectral radius of the Jacobian times the step
+RHO_H_MAX = 0.5
+
+RhsList = Callable[[list, float, float, float], list]
+
+
+class Mechanics(Protocol):
+    """The mechanics as the simulator uses them (SI: rad, rad/s, m, s, N*m)."""
+
+    n_joints: int
+
+    def reset(self, q0: Sequence[float]) -> None:
+        """Joint angles ``q0`` (rad), at rest, strip undeflected, time 0."""
+
+    def step(self, tau_joint: np.ndarray, dt: float) -> None:
+        """Advance ``dt`` (s) with the joint torques ``tau_joint`` (N*m) held."""
+
+    @property
+    def t(self) -> float:
+        """Simulated time (s)."""
+
+    @property
+    def q(self) -> np.ndarray:
+        """Joint angles (rad), (n_joints,)."""
+
+    @property
+    def qd(self) -> np.ndarray:
+        """Joint velocities (rad/s), (n_joints,)."""
+
+    @property
+    def tip_deflection(self) -> float:
+        """Elastic deflection of the strip's tip (m), positive with joint 1."""
+
+    @property
+    def root_strain(self) -> float:
+        """Surface strain at the gauge (``cfg.beam.gauge_position`` from the root), dimensionless."""
+
+    @property
+    def state(self) -> np.ndarray:
+        """The full state vector (implementation-defined layout, for save/restore)."""
+
+    def set_state(self, x: np.ndarray) -> None:
+        """Restore a state saved from :attr:`state` (the time is kept)."""
+
+
+def spectral_radius(f: RhsList, x: Sequence[float], n_tau: int = 3) -> float:
+    """Largest |eigenvalue| of d f / d x at ``x`` with zero torques (central differences), 1/s."""
+    x0 = np.asarray(x, float)
+    n = len(x0)
+    jac = np.empty((n, n))
+    zero = (0.0,) * n_tau
+    for j in range(n):
+        d = 1e-6 * max(1.0, abs(x0[j]))
+        xp, xm = x0.copy(), x0.copy()
+        xp[j] += d
+        xm[j] -= d
+        jac[:, j] = (np.asarray(f(xp.tolist(), *zero)) - np.asarray(f(xm.tolist(), *zero))) / (2 * d)
+    return float(np.max(np.abs(np.linalg.eigvals(jac))))
+
+
+def substeps_for(rho: float, dt: float) -> int:
+    """RK4 substeps per cycle ``dt`` (s) so that ``rho * dt / substeps <= RHO_H_MAX``."""
+    if not dt > 0 or not math.isfinite(dt):
+        raise ValueError(f"cycle period must be > 0 s, got {dt!r}")
+    return max(1, int(math.ceil(rho * dt / RHO_H_MAX - 1e-12)))
+
+
+class _Rk4Mechanics:
+    """State ``x = [q, qd]`` (generalised coordinates: joints first, then modal) advanced by RK4."""
+
+    n_joints: int
+
+    def __init__(self, rhs_list: RhsList, n: int, n_joints: int, q0: Sequence[float]) -> None:
+        self._f = rhs_list
+        self.n = n
+        self.n_joints = n_joints
+        self._substeps: dict[float, int] = {}
+        self.reset(q0)
+        self.rho = spectral_radius(self._f, self._x)
+
+    def reset(self, q0: Sequence[float]) -> None:
+        q0 = [float(v) for v in q0]
+        if len(q0) != self.n_joints:
+            raise ValueError(f"expected {self.n_joints} joint angles, got {len(q0)}")
+        self._x = q0 + [0.0] * (2 * self.n - self.n_joints)
+        self._t = 0.0
+
+    def substeps(self, dt: float) -> int:
+        """RK4 substeps used for a cycle of ``dt`` (s)."""
+        n = self._substeps.get(dt)
+        if n is None:
+            n = self._substeps[dt] = substeps_for(self.rho, dt)
+        return n
+
+    def step(self, tau_joint: np.ndarray, dt: float) -> None:
+        tau = [float(v) for v in tau_joint] + [0.0] * (3 - self.n_joints)
+        if len(tau) != 3 or not all(math.isfinite(v) for v in tau):
+            raise ValueError(f"joint torques must be {self.n_joints} finite numbers (N*m), got {tau_joint!r}")
+        n = self.substeps(dt)
+        self._x = rk4_list(self._f, self._x, tau, dt / n, n)
+        self._t += dt
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def state(self) -> np.ndarray:
+        """The full state ``[q, qd]`` (2 n,): joints (rad, rad/s) and modal coordinates (sqrt(kg), sqrt(kg)/s)."""
+        return np.array(self._x)
+
+    def set_state(self, x: np.ndarray) -> None:
+        x = [float(v) for v in x]
+        if len(x) != 2 * self.n:
+            raise ValueError(f"expected a state of {2 * self.n} numbers, got {len(x)}")
+        self._x = x
+
+    @property
+    def q(self) -> np.ndarray:
+        return np.array(self._x[:self.n_joints])
+
+    @property
+    def qd(self) -> np.ndarray:
+        return np.array(self._x[self.n:self.n + self.n_joints])
+
+    @property
+    def generalised_q(self) -> np.ndarray:
+        return np.array(self._x[:self.n])
+
+
+class FiveBarMechanics(_Rk4Mechanics):
+    """The 5-bar linkage with the flexible link 4 (:class:`~fivebar_hil.model.flexible.FlexibleFiveBar`)."""
+
+    def __init__(self, cfg: RobotConfig, q0: Sequence[float] | None = None, **model_options: object) -> None:
+        from ..model.flexible import FlexibleFiveBar
+
+        self.cfg = cfg
+        self.model = FlexibleFiveBar(cfg, **model_options)
+        if q0 is None:
+            q0 = [j.initial_position for j in cfg.joints]
+        super().__init__(self.model.rhs_list, self.model.n, 3, q0)
+
+    @property
+    def tip_deflection(self) -> float:
+        return self.model.tip_deflection(self.generalised_q)
+
+    @property
+    def root_strain(self) -> float:
+        return float(self.model.strain(self.generalised_q, self.cfg.beam.gauge_position))
+
+
+class SingleLinkMechanics(_Rk4Mechanics):
+    """The single-link rig: a hub (joint 1) turning the clamped strip in a horizontal plane."""
+
+    def __init__(self, cfg: RobotConfig, q0: Sequence[float] | None = None) -> None:
+        self.cfg = cfg
+        joint = cfg.joints[0]
+        self.modes = modes_for(cfg.beam)
+        M, K, B = single_link_matrices(self.modes, joint.hub_inertia)
+        n = M.shape[0]
+        D = np.diag(np.concatenate([[0.0], 2.0 * cfg.beam.damping_ratio * self.modes.omega]))
+        minv = np.linalg.inv(M)
+        a_q, a_qd, b = -minv @ K, -minv @ D, minv @ B
+        viscous, coulomb = joint.viscous, joint.coulomb
+        self._tip = np.asarray(self.modes.tip, float)
+        self._gauge = np.asarray(self.modes.surface_strain(cfg.beam.gauge_position, cfg.beam.thickness), float)
+
+        def rhs_list(x: list, t1: float, t2: float = 0.0, t3: float = 0.0) -> list:
+            xa = np.asarray(x)
+            qd = xa[n:]
+            torque = t1 - viscous * qd[0] - coulomb * math.tanh(qd[0] / COULOMB_EPS)
+            qdd = a_q @ xa[:n] + a_qd @ qd + b * torque
+            return x[n:] + qdd.tolist()
+
+        if q0 is None:
+            q0 = [joint.initial_position]
+        super().__init__(rhs_list, n, 1, q0)
+
+    @property
+    def tip_deflection(self) -> float:
+        return float(self._tip @ np.asarray(self._x[1:self.n]))
+
+    @property
+    def root_strain(self) -> float:
+        return float(self._gauge @ np.asarray(self._x[1:self.n]))
+
+
+def make_mechanics(cfg: RobotConfig) -> FiveBarMechanics | SingleLinkMechanics:
+    """The mechanics of a robot description (``cfg.kind``), at its initial joint positions."""
+    if cfg.kind == "single_link":
+        return SingleLinkMechanics(cfg)
+    return FiveBarMechanics(cfg)

@@ -1,0 +1,288 @@
+"""The plant simulator: the robot's drives and strain-gauge node as CANopen slaves on one bus.
+
+:class:`PlantSimulator` puts one :class:`~.drive.SimulatedDrive` per joint (5-bar:
+nodes 1-3; single link: node 1) and the :class:`~.gauge.SimulatedGauge` (node 4) on a
+``canopen.Network`` over the given python-can bus, and steps the mechanics
+(:mod:`.physics`) in lockstep with SYNC.  On SYNC k (COB-ID 0x080, length 0 or 1):
+
+1. every node applies its latched synchronous RPDOs; each drive sets the torque it
+   produces from ``t_k`` on (:mod:`.drive`);
+2. the sensors are sampled at the state of time ``t_k`` (encoders, torque actual, the
+   gauge with its seeded noise) and the TPDOs due are sent -- at once, or held
+   ``tpdo_delay_us`` after the SYNC was received by a dedicated sender thread, which
+   waits in ``time.sleep`` and yields the interpreter while it waits (``sleep(0)``), so
+   the SYNC handler goes on with step 3 and SDO requests keep being served;
+3. the mechanics integrate from ``t_k`` to ``t_k + P`` with those torques,
+   ``P`` = 0x1006 of the first drive (``1e6 / cfg.bus.rate_hz`` us by default).
+
+So a run is deterministic for a given seed and goes as fast as the master sends SYNCs.
+The harness (running the plant in its own process, on a ``virtual`` bus) reads the true
+state with :meth:`PlantSimulator.truth`; :meth:`PlantSimulator.counters` gives the
+statistics.  A thread supervises the heartbeats the nodes consume (0x1016) every 5 ms.
+
+Frames from one simulated node are not delivered to the other simulated nodes (they
+share one bus handle); the harness's devices only ever talk to the master.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from dataclasses import asdict, dataclass
+
+import can
+import canopen
+import numpy as np
+
+from drivers.objects import SYNC_COB_ID
+
+from ..config import RobotConfig
+from .drive import SimulatedDrive
+from .gauge import SimulatedGauge
+from .guard import GuardedListener
+from .node import SimulatedNode, counters_sum
+from .physics import make_mechanics
+
+log = logging.getLogger(__name__)
+
+__all__ = ["PlantSimulator", "PlantTruth", "PlantCounters", "EMCY_SIMULATION_DIVERGED"]
+
+#: EMCY / 0x603F code of the drives when the mechanics' state stops being finite
+EMCY_SIMULATION_DIVERGED = 0x6100
+#: heartbeat supervision period (s)
+SUPERVISION_PERIOD = 0.005
+#: the TPDO sender sleeps until this long (s) before the deadline, then yields in a loop
+_SPIN_MARGIN = 0.0005
+
+
+@dataclass(frozen=True)
+class PlantTruth:
+    """The true state of the plant at the last SYNC's instant ``t`` (SI).
+
+    ``q``, ``qd``: joint angles (rad) and velocities (rad/s) at ``t`` (after the step of
+    the last SYNC: the state the next SYNC will sample); ``tip_deflection`` (m);
+    ``strain``: noise-free surface strain at the gauge; ``torque``: the joint torques
+    (N*m) applied over the last cycle; ``syncs``: SYNCs processed.
+    """
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    tip_deflection: float
+    strain: float
+    torque: np.ndarray
+    syncs: int
+
+
+@dataclass(frozen=True)
+class PlantCounters:
+    """Statistics since start (counts; summed over the nodes where per node)."""
+
+    syncs: int
+    frames: int
+    ignored_frames: int
+    unhandled_frames: int
+    bad_frames: int
+    callback_errors: int
+    receive_errors: int
+    send_errors: int
+    rpdos: int
+    late_rpdos: int
+    tpdos: int
+    emcys: int
+    bootups: int
+    heartbeat_losses: int
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+    def summary(self) -> str:
+        """``key=value`` pairs on one line (stable keys: parsed by tests)."""
+        return " ".join(f"{k}={v}" for k, v in asdict(self).items())
+
+
+class PlantSimulator:
+    """The simulated robot on ``bus`` (a python-can bus the caller owns and shuts down).
+
+    ``cfg``: the robot description; ``seed``: seeds the gauge noise; ``tpdo_delay_us``:
+    hold the TPDOs this long after each SYNC (us, >= 0).
+    """
+
+    def __init__(self, bus: can.BusABC, cfg: RobotConfig, seed: int = 0, tpdo_delay_us: float = 0.0) -> None:
+        if not (isinstance(tpdo_delay_us, (int, float)) and math.isfinite(tpdo_delay_us) and tpdo_delay_us >= 0):
+            raise ValueError(f"tpdo_delay_us must be a finite number >= 0 (us), got {tpdo_delay_us!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        self.cfg = cfg
+        self.bus = bus
+        self.seed = seed
+        self.tpdo_delay = tpdo_delay_us * 1e-6
+        self.lock = threading.RLock()
+        self.network = canopen.Network(bus)
+        self.listener = GuardedListener(self.network, self.lock)
+        self.network.listeners = [self.listener]
+        self.rng = np.random.default_rng(seed)
+        self.mechanics = make_mechanics(cfg)
+        bus_cfg = cfg.bus
+        cycle_us = int(round(1e6 / bus_cfg.rate_hz))
+        self.drives: list[SimulatedDrive] = [
+            SimulatedDrive(p, self.network, self.lock, cycle_us=cycle_us, sync_window_us=bus_cfg.sync_window_us,
+                           heartbeat_ms=bus_cfg.heartbeat_ms, serial=p.node_id)
+            for p in cfg.drives[:cfg.n_joints]]
+        self.gauge = SimulatedGauge(cfg.gauge, self.network, self.lock, self.rng, heartbeat_ms=bus_cfg.heartbeat_ms,
+                                    serial=cfg.gauge.node_id)
+        self.nodes: list[SimulatedNode] = [*self.drives, self.gauge]
+        self.network.subscribe(SYNC_COB_ID, self._on_sync)
+        self._applied = np.zeros(len(self.drives))
+        self._syncs = 0
+        self._send_errors = 0
+        self._diverged = False
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._tx: queue.SimpleQueue | None = None
+        self._state = "created"
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Power on: start receiving, every node sends its boot-up and enters PRE-OPERATIONAL."""
+        if self._state != "created":
+            raise RuntimeError(f"plant simulator already {self._state}")
+        self._state = "running"
+        self.network.connect()
+        with self.lock:
+            for n in self.nodes:
+                n.power_on()
+        self._threads.append(threading.Thread(target=self._supervise, name="plant-heartbeat", daemon=True))
+        if self.tpdo_delay > 0:
+            self._tx = queue.SimpleQueue()
+            self._threads.append(threading.Thread(target=self._delayed_sender, name="plant-tpdo", daemon=True))
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        """Stop producing and receiving (the bus itself stays open: its owner shuts it down)."""
+        if self._state != "running":
+            self._state = "stopped"
+            return
+        self._state = "stopped"
+        self._stop.set()
+        if self._tx is not None:
+            self._tx.put(None)
+        for t in self._threads:
+            t.join(timeout=2.0)
+        with self.lock:
+            for n in self.nodes:
+                n.shutdown()
+        if self.network.notifier is not None:
+            self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+
+    def __enter__(self) -> "PlantSimulator":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ harness access
+    def truth(self) -> PlantTruth:
+        """The true state (a snapshot, SI units)."""
+        with self.lock:
+            m = self.mechanics
+            return PlantTruth(m.t, m.q, m.qd, m.tip_deflection, m.root_strain, self._applied.copy(), self._syncs)
+
+    def counters(self) -> PlantCounters:
+        """Statistics since start."""
+        with self.lock:
+            fc = self.listener.counters
+            nc = counters_sum(self.nodes)
+            return PlantCounters(
+                syncs=self._syncs, frames=fc.frames, ignored_frames=fc.ignored, unhandled_frames=fc.unhandled,
+                bad_frames=nc.bad_frames, callback_errors=fc.callback_errors, receive_errors=fc.receive_errors,
+                send_errors=self._send_errors, rpdos=nc.rpdos, late_rpdos=nc.late_rpdos, tpdos=nc.tpdos,
+                emcys=nc.emcys, bootups=nc.bootups, heartbeat_losses=nc.heartbeat_losses)
+
+    def node(self, node_id: int) -> SimulatedNode:
+        """The simulated node with this ID."""
+        for n in self.nodes:
+            if n.id == node_id:
+                return n
+        raise KeyError(f"no simulated node {node_id}")
+
+    def inject_fault(self, node_id: int, code: int) -> None:
+        """Make drive ``node_id`` fault with error code ``code`` (0x603F, EMCY)."""
+        drive = self.node(node_id)
+        if not isinstance(drive, SimulatedDrive):
+            raise KeyError(f"node {node_id} is not a drive")
+        with self.lock:
+            drive.fault(code)
+
+    # ------------------------------------------------------------------ the cycle
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        t_rx = time.perf_counter()
+        if len(data) > 1:
+            for n in self.nodes:
+                n.bad_sync()
+            return
+        self._syncs += 1
+        for n in self.nodes:
+            n.on_sync(timestamp)
+        m = self.mechanics
+        tau = np.array([d.applied_torque for d in self.drives])
+        q, qd = m.q, m.qd
+        for i, d in enumerate(self.drives):
+            d.sample(float(q[i]), float(qd[i]))
+        self.gauge.sample(m.root_strain)
+        frames = [f for n in self.nodes for f in n.tpdo_frames()]
+        if self._tx is None:
+            self._send(frames)
+        else:
+            self._tx.put((t_rx + self.tpdo_delay, frames))
+        self._applied = tau
+        if not self._diverged:
+            self._step(tau)
+
+    def _step(self, tau: np.ndarray) -> None:
+        m = self.mechanics
+        before = m.state
+        m.step(tau, self.drives[0].period)
+        if not np.all(np.isfinite(m.state)):
+            self._diverged = True
+            m.set_state(before)             # keep the last finite state, frozen
+            log.error("the mechanics diverged at t = %.4f s; the plant is frozen and the drives faulted", m.t)
+            for d in self.drives:
+                d.fault(EMCY_SIMULATION_DIVERGED)
+
+    def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        for cob_id, data in frames:
+            try:
+                self.network.send_message(cob_id, data)
+            except (can.CanError, OSError) as e:
+                self._send_errors += 1
+                log.warning("TPDO 0x%03X not sent: %s", cob_id, e)
+
+    def _delayed_sender(self) -> None:
+        assert self._tx is not None
+        while True:
+            item = self._tx.get()
+            if item is None:
+                return
+            deadline, frames = item
+            wait = deadline - time.perf_counter() - _SPIN_MARGIN
+            if wait > 0:
+                time.sleep(wait)
+            while time.perf_counter() < deadline:
+                time.sleep(0)
+            self._send(frames)              # not under the plant lock: the SYNC handler may be integrating
+
+    def _supervise(self) -> None:
+        while not self._stop.wait(SUPERVISION_PERIOD):
+            with self.lock:
+                now = time.monotonic()
+                for n in self.nodes:
+                    try:
+                        n.poll(now)
+                    except Exception:  # noqa: BLE001 - supervision must go on
+                        self.listener.counters.callback_errors += 1
+                        log.exception("heartbeat supervision of node %d failed", n.id)
