@@ -18,6 +18,7 @@ from .errors import ConfigError, UserError
 COMMANDS = {
     "modes": "fivebar_hil.commands.modes",
     "busload": "fivebar_hil.commands.busload",
+    "plant": "fivebar_hil.commands.plant",
 }
 
 
