@@ -86,20 +86,33 @@ class ControllerManager:
         self.coulomb = np.array([j.coulomb for j in cfg.joints])
         self._zero_g = np.zeros(self.n)
 
+    def prepare(self, n_cycles: int) -> None:
+        """Sample the trajectory at every SYNC time k*P (k = 0..n_cycles) before the loop starts."""
+        ts = np.arange(n_cycles + 2) * self.period
+        q, qd, qdd = self.trajectory.sample_many(ts)
+        self._ref = (np.ascontiguousarray(q), np.ascontiguousarray(qd), np.ascontiguousarray(qdd))
+
+    def reference(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reference (q, qd, qdd) at SYNC k (precomputed by :meth:`prepare`, else sampled)."""
+        ref = getattr(self, "_ref", None)
+        if ref is not None and k < len(ref[0]):
+            return ref[0][k], ref[1][k], ref[2][k]
+        return self.trajectory.sample(k * self.period)
+
     def _friction_ff(self, j: int, qd_ref: float) -> float:
         return self.viscous[j] * qd_ref + self.coulomb[j] * math.tanh(qd_ref / 0.01)
 
-    def update(self, t: float, q: np.ndarray, qd: np.ndarray, strain: float) -> StepResult:
-        """One cycle at SYNC time t (s) with the SYNC-time measurements (rad, rad/s, strain)."""
+    def update(self, k: int, q: np.ndarray, qd: np.ndarray, strain: float) -> StepResult:
+        """Cycle k (SYNC at t = k*P) with the SYNC-time measurements (rad, rad/s, strain)."""
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and math.isfinite(strain)):
             raise UnsafeCommand("measurement not finite")
         q2, q3 = (float(q[1]), float(q[2])) if self.n > 1 else (0.0, 0.0)
         s_hat = self.estimator.correct(np.array([q[0], strain]), q2, q3)
         if not np.all(np.isfinite(s_hat)) or abs(s_hat[0] - q[0]) > 0.5:
             raise UnsafeCommand("estimate diverged (not finite or joint-1 estimate 0.5 rad off the encoder)")
-        q_ref, qd_ref, _ = self.trajectory.sample(t)
+        q_ref = self.reference(k)[0]
         # the torque sent now acts from the next SYNC: feed forward the reference of that cycle
-        q_nx, qd_nx, qdd_nx = self.trajectory.sample(t + self.period)
+        q_nx, qd_nx, qdd_nx = self.reference(k + 1)
         j1 = float(self.design.joint1_inertia.at(q2, q3)[0])
         u_ff = j1 * qdd_nx[0] + self._friction_ff(0, qd_nx[0])
         if self.ctrl23 is not None:

@@ -80,9 +80,10 @@ class ControlLoop:
         i_tau = [cols[f"tau{j}"] for j in range(1, n + 1)]
         i_act = [cols[f"tau{j}_actual"] for j in range(1, n + 1)]
         i_true = [cols[f"q{j}_true"] for j in range(1, n + 1)]
+        self.mgr.prepare(n_cycles)
         pacer = Pacer(self.period) if self.realtime else None
         res.conditions = enter_realtime() if self.realtime else None
-        wall0 = time.perf_counter()
+        wall0 = time.monotonic()
         timeout = self.period if self.realtime else max(1.0, 50 * self.period)
         try:
             for k in range(n_cycles):
@@ -94,7 +95,7 @@ class ControlLoop:
                 lateness = pacer.wait(k) if pacer else 0.0
                 t_sync = self.hw.sync()
                 fb = self.hw.read(t_sync + timeout)
-                t_fb = time.perf_counter()
+                t_fb = time.monotonic()
                 miss = 0
                 if not fb.complete:
                     miss = 1
@@ -113,11 +114,11 @@ class ControlLoop:
                         res.stopped_by, res.stop_time_s = fault, t
                         break
                 try:
-                    out = self.mgr.update(t, fb.q, fb.qd, fb.strain)
+                    out = self.mgr.update(k, fb.q, fb.qd, fb.strain)
                 except UnsafeCommand as e:
                     res.stopped_by, res.stop_time_s = e.reason, t
                     break
-                t_cmp = time.perf_counter()
+                t_cmp = time.monotonic()
                 t_cmd = self.hw.write(out.tau)
                 if pacer and t_cmd > pacer.due(k + 1):
                     miss = 1
@@ -150,5 +151,5 @@ class ControlLoop:
         finally:
             if res.conditions is not None:
                 leave_realtime(res.conditions)
-            res.wall_s = time.perf_counter() - wall0
+            res.wall_s = time.monotonic() - wall0
         return res

@@ -1,6 +1,6 @@
 """Wall-clock pacing for the loop against an external bus: absolute schedule, sleep then spin.
 
-The k-th cycle is due at t0 + k*P on ``time.perf_counter``'s clock and is
+The k-th cycle is due at t0 + k*P on ``time.monotonic``'s clock and is
 never rescheduled after an overrun (a late cycle is late against its own slot,
 so the timing statistics carry no coordinated omission).  Inside the loop the
 garbage collector is frozen and disabled; SCHED_FIFO, mlockall and CPU
@@ -94,7 +94,7 @@ class Pacer:
     def __init__(self, period: float, spin_s: float = 200e-6, t0: float | None = None):
         self.period = period
         self.spin_s = spin_s
-        self.t0 = time.perf_counter() + period if t0 is None else t0
+        self.t0 = time.monotonic() + period if t0 is None else t0
 
     def due(self, k: int) -> float:
         return self.t0 + k * self.period
@@ -102,11 +102,11 @@ class Pacer:
     def wait(self, k: int) -> float:
         """Block until slot k is due; returns the lateness (s, >= 0 when on time or late)."""
         due = self.t0 + k * self.period
-        now = time.perf_counter()
+        now = time.monotonic()
         rest = due - now - self.spin_s
         if rest > 0:
             time.sleep(rest)
         while True:
-            now = time.perf_counter()
+            now = time.monotonic()
             if now >= due:
                 return now - due
