@@ -6,10 +6,13 @@ damps the flexible link's vibration.  The law here is a discrete LQR
 :mod:`fivebar_hil.model.joint1` (state s = [q1, eta, qd1, etad, u_prev]),
 tracking a joint-1 reference:
 
-    u = u_ff - K(q2, q3) (s_hat - s_ref),   s_ref = [q1_ref, 0, qd1_ref, 0, u_prev]
+    u = u_ff - K(q2, q3) (s_hat - s_ref),   s_ref = [q1_ref, eta_ref, qd1_ref, etad_ref, u_ff]
 
-with the rigid feed-forward u_ff = J1 qdd1_ref + friction, J1 the joint-1
-inertia at (q2, q3).  Weights: joint-1 error, tip deflection (through the
+with the feed-forward u_ff = J1 qdd1_ref + friction (J1 the joint-1 inertia
+at (q2, q3)) and the quasi-static modal reference that a rigid reference
+motion implies: from eq. 32, eta_ref = -c qdd1_ref / omega^2 and
+etad_ref = -c qddd1_ref / omega^2 (c the coupling column).  Without it the
+LQR would fight the deflection every acceleration needs.  Weights: joint-1 error, tip deflection (through the
 mode shapes' tip values), modal velocities, torque.
 """
 from __future__ import annotations
@@ -28,8 +31,8 @@ class DampingWeights:
 
     q1_error: float = 0.01         # rad
     qd1_error: float = 0.2         # rad/s
-    tip_deflection: float = 2e-4   # m
-    modal_velocity: float = 0.002  # sqrt(kg)*m/s
+    tip_deflection: float = 2e-5   # m
+    modal_velocity: float = 2e-4   # sqrt(kg)*m/s
     torque: float = 1.0            # N*m
 
 
@@ -56,11 +59,19 @@ class DampingController:
         self.gains = gains
         self.n = n
 
-    def torque(self, s_hat: np.ndarray, q1_ref: float, qd1_ref: float, u_ff: float, q2: float, q3: float) -> float:
+    def torque(self, s_hat: np.ndarray, s_ref: np.ndarray, u_ff: float, q2: float, q3: float) -> float:
+        """Joint-1 torque (N*m) from the estimate ``s_hat`` and the reference state ``s_ref`` (see module doc)."""
         k = self.gains.at(q2, q3)[0]
-        n = self.n
-        e = s_hat.copy()
-        e[0] -= q1_ref
-        e[n] -= qd1_ref
-        e[-1] -= u_ff  # the torque already in the pipe, against the feed-forward it should carry
-        return float(u_ff - k @ e)
+        return float(u_ff - k @ (s_hat - s_ref))
+
+
+def reference_state(n: int, q1: float, qd1: float, qdd1: float, qddd1: float, modal_gain: np.ndarray,
+                    u_ff: float) -> np.ndarray:
+    """s_ref = [q1, eta_ref, qd1, etad_ref, u_ff] with eta_ref = g * qdd1, etad_ref = g * qddd1, g = -c / omega^2."""
+    s = np.empty(2 * n + 1)
+    s[0] = q1
+    s[1:n] = modal_gain * qdd1
+    s[n] = qd1
+    s[n + 1:2 * n] = modal_gain * qddd1
+    s[2 * n] = u_ff
+    return s

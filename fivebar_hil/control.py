@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controllers.damping import reference_state
 from controllers.rigid import RigidJointController
 from drivers.units import JointScaling
 
@@ -91,6 +92,7 @@ class ControllerManager:
         ts = np.arange(n_cycles + 2) * self.period
         q, qd, qdd = self.trajectory.sample_many(ts)
         self._ref = (np.ascontiguousarray(q), np.ascontiguousarray(qd), np.ascontiguousarray(qdd))
+        self._jerk1 = np.gradient(qdd[:, 0], self.period)
 
     def reference(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Reference (q, qd, qdd) at SYNC k (precomputed by :meth:`prepare`, else sampled)."""
@@ -123,7 +125,10 @@ class ControllerManager:
         else:
             tau = np.zeros(self.n)
         if self.damping:
-            tau[0] = self.design.damping.torque(s_hat, q_nx[0], qd_nx[0], u_ff, q2, q3)
+            jerk = self._jerk1[k + 1] if k + 1 < len(self._jerk1) else 0.0
+            s_ref = reference_state(self.design.damping.n, q_nx[0], qd_nx[0], qdd_nx[0], jerk,
+                                    self.design.modal_gain.at(q2, q3), u_ff)
+            tau[0] = self.design.damping.torque(s_hat, s_ref, u_ff, q2, q3)
         else:
             self.inertia[0] = j1
             tau[0] = self.ctrl1_pd.torques(q, qd, q_nx, qd_nx, qdd_nx, self._zero_g, self.inertia)[0] \

@@ -78,6 +78,7 @@ class LoopDesign:
     estimator: EstimatorDesign
     damping: DampingController
     joint1_inertia: Scheduled   # (1,) J1(q2, q3) = M11 + hub (kg*m^2), for feed-forward and the no-damping PD
+    modal_gain: Scheduled       # (N,) -c / omega^2: quasi-static modal deflection per rad/s^2 of joint 1
     discrete: list              # DiscreteJoint1 per grid point, row-major (for analysis)
 
 
@@ -96,7 +97,7 @@ def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: Damping
     noise = noise or noise_model(cfg)
     r = noise.measurement_cov()
     shape = (len(grid.q2), len(grid.q3))
-    ad, bd, gain, qd, k, j1 = [], [], [], [], [], []
+    ad, bd, gain, qd, k, j1, mg = [], [], [], [], [], [], []
     discrete: list[DiscreteJoint1] = []
     c = tip = None
     for a in grid.q2:
@@ -109,6 +110,7 @@ def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: Damping
             ad.append(d.ad), bd.append(d.bd), gain.append(g), qd.append(q)
             k.append(lqr_gain(d, weights))
             j1.append(np.array([m.mass[0, 0]]))
+            mg.append(-m.mass[1:, 0] / modes.omega ** 2)
             discrete.append(d)
             c, tip = d.c, d.tip_row
 
@@ -117,4 +119,5 @@ def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: Damping
         return Scheduled(grid, arr.reshape(shape + arr.shape[1:]))
 
     est = EstimatorDesign(grid, tab(ad), tab(bd), tab(gain), tab(qd), c, r, tip, 1 + modes.n_modes)
-    return LoopDesign(cfg, modes, period, grid, est, DampingController(tab(k), 1 + modes.n_modes), tab(j1), discrete)
+    return LoopDesign(cfg, modes, period, grid, est, DampingController(tab(k), 1 + modes.n_modes), tab(j1),
+                      tab(mg), discrete)
