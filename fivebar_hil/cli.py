@@ -19,6 +19,7 @@ COMMANDS = {
     "modes": "fivebar_hil.commands.modes",
     "busload": "fivebar_hil.commands.busload",
     "plant": "fivebar_hil.commands.plant",
+    "run": "fivebar_hil.commands.run",
 }
 
 

@@ -83,6 +83,8 @@ class ControlLoop:
         self.mgr.prepare(n_cycles)
         pacer = Pacer(self.period) if self.realtime else None
         res.conditions = enter_realtime() if self.realtime else None
+        # the plant's truth after cycle k's step is the state at SYNC k+1: keep it for the next row
+        truth = self.hw.truth()
         wall0 = time.monotonic()
         timeout = self.period if self.realtime else max(1.0, 50 * self.period)
         try:
@@ -123,7 +125,6 @@ class ControlLoop:
                 if pacer and t_cmd > pacer.due(k + 1):
                     miss = 1
                     res.deadline_misses += 1
-                truth = self.hw.truth()
                 row[0] = t
                 row[1] = k
                 row[2] = lateness * 1e6
@@ -139,9 +140,10 @@ class ControlLoop:
                 row[cols["strain"]] = fb.strain
                 row[cols["tip_est"]] = out.tip_estimate
                 if truth is not None:
-                    row[i_true] = truth["q"][:n]
-                    row[cols["tip_true"]] = truth["tip_deflection"]
+                    row[i_true] = truth.q[:n]
+                    row[cols["tip_true"]] = truth.tip_deflection
                 self.log.record(row)
+                truth = self.hw.truth()
                 res.cycles = k + 1
                 if self.status and (k % self.status_every == 0 or k == n_cycles - 1):
                     self.status(k, t, res.deadline_misses, out.tip_estimate)
