@@ -24,6 +24,7 @@ last cycle that had them (NaN / -1 before the first) and flagged.
 from __future__ import annotations
 
 import math
+import operator
 import struct
 import threading
 import time
@@ -61,7 +62,7 @@ class GaugeLike(Protocol):
     tpdos: tuple[PdoSpec, ...]
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False)
 class Feedback:
     """One cycle's measurements, SI, joint order (index j = joint j+1).
 
@@ -72,8 +73,13 @@ class Feedback:
     (order of ``frames``): ``received`` this cycle, ``rx_time`` (monotonic s,
     NaN if not received).  ``missing``: names of frames not received.
     ``bad``: malformed frames on cyclic COB-IDs this cycle.  ``complete``:
-    every expected frame arrived well-formed.
+    every expected frame arrived well-formed.  Arrays are fresh each cycle
+    (``q``, ``qd``, ``torque`` are rows of one (3, n) array).
     """
+
+    __slots__ = ("cycle", "sync_time", "q", "qd", "torque", "statusword", "strain", "strain_counts",
+                 "strain_saturated", "stale", "statusword_stale", "strain_stale", "frames", "received", "rx_time",
+                 "missing", "bad", "complete")
 
     cycle: int
     sync_time: float
@@ -107,6 +113,14 @@ class _TxFrame:
     event: bool
     msg: can.Message
     last: bytes | None = None
+
+    def __post_init__(self) -> None:
+        # values for the frame's fields, picked from the cycle's value vector as a tuple
+        if len(self.sources) == 1:
+            s0 = self.sources[0]
+            self.pick = lambda v: (v[s0],)
+        else:
+            self.pick = operator.itemgetter(*self.sources)
 
 
 class _Listener(can.Listener):
@@ -165,7 +179,7 @@ class CyclicIO:
         self._build_rx()
         self._build_tx()
         # held values (last received), python lists: cheap element access
-        self._vals = [[math.nan] * n, [math.nan] * n, [math.nan] * n, [-1] * n]
+        self._vals = [[-1] * n, [math.nan] * n, [math.nan] * n, [math.nan] * n]  # sw, q, qd, torque
         self._strain_counts = 0
         self._strain = math.nan
         self._lock = threading.Lock()
@@ -229,12 +243,13 @@ class CyclicIO:
         self._index = {cid: k for k, cid in enumerate(cob_ids)}
         self._dlc = [c.size for c in codecs]
         self._expected = len(frames)
-        # frames carrying each joint's values (for staleness) and scale factors to SI
+        # per frame: which joint goes stale if it is missing, and whether it carries that joint's statusword
         n = len(self.drives)
-        self._joint_frames = [[k for k, jj in enumerate(frame_joint) if jj == j] for j in range(n)]
-        self._sw_frame = [next((k for k in self._joint_frames[j] if any(c == _SW for (_, c, _) in ops[k])), -1)
-                          for j in range(n)]
+        self._frame_joint = frame_joint
+        self._frame_has_sw = [any(c == _SW for (_, c, _) in op) for op in ops]
         self._gauge_frames = [k for k, jj in enumerate(frame_joint) if jj == -1]
+        self._sw_missing = [not any(self._frame_has_sw[k] for k, jj in enumerate(frame_joint) if jj == j)
+                            for j in range(n)]
         self._scale = [[1.0] * n,  # statusword: raw
                        [d.scaling.rad_per_increment for d in self.drives],
                        [d.scaling.velocity_divisor * d.scaling.rad_per_increment for d in self.drives],
@@ -323,6 +338,11 @@ class CyclicIO:
         """Decode one cycle's frames (``data[k]`` for frame k where ``got[k]``) into a :class:`Feedback`."""
         vals = self._vals
         scale = self._scale
+        n = self.n_joints
+        stale = [False] * n
+        sw_stale = list(self._sw_missing)
+        gauge_fresh = gauge_stale = False
+        missing = []
         for k in range(len(got)):
             if got[k]:
                 raw = self._unpack[k](data[k])
@@ -333,28 +353,34 @@ class CyclicIO:
                         vals[_SW][j] = v
                     elif code == _STRAIN:
                         self._strain_counts = v
+                        gauge_fresh = True
                     else:
                         vals[code][j] = v * scale[code][j]
-        n = self.n_joints
-        stale = [not all(got[k] for k in self._joint_frames[j]) for j in range(n)]
-        sw_stale = [self._sw_frame[j] < 0 or not got[self._sw_frame[j]] for j in range(n)]
-        gauge_stale = not all(got[k] for k in self._gauge_frames) if self.gauge is not None else True
-        if self.gauge is not None and any(got[k] for k in self._gauge_frames):
-            self._strain = self.gauge.scaling.strain_to_si(self._strain_counts)
-        complete = all(got) and bad == 0
+            else:
+                missing.append(self.frames[k])
+                j = self._frame_joint[k]
+                if j < 0:
+                    gauge_stale = True
+                else:
+                    stale[j] = True
+                    if self._frame_has_sw[k]:
+                        sw_stale[j] = True
+        gauge = self.gauge
+        counts = self._strain_counts
+        if gauge is not None:
+            if gauge_fresh:
+                self._strain = gauge.scaling.strain_to_si(counts)
+            saturated = gauge.scaling.is_saturated(counts)
+        else:
+            gauge_stale, saturated = True, False
+        complete = not missing and bad == 0
         if not complete:
             self.incomplete_cycles += 1
-        missing = tuple(self.frames[k] for k in range(len(got)) if not got[k])
-        counts = self._strain_counts
-        return Feedback(
-            cycle=self.cycle, sync_time=self._sync_time,
-            q=np.array(vals[1]), qd=np.array(vals[2]), torque=np.array(vals[3]),
-            statusword=np.array(vals[0], dtype=np.int32),
-            strain=self._strain, strain_counts=counts,
-            strain_saturated=self.gauge is not None and self.gauge.scaling.is_saturated(counts),
-            stale=np.array(stale), statusword_stale=np.array(sw_stale), strain_stale=gauge_stale,
-            frames=self.frames, received=np.array(got), rx_time=np.array(rx),
-            missing=missing, bad=bad, complete=complete)
+        a = np.array(vals[1:])
+        flags = np.array((stale, sw_stale))
+        return Feedback(self.cycle, self._sync_time, a[0], a[1], a[2], np.array(vals[0], dtype=np.int32),
+                        self._strain, counts, saturated, flags[0], flags[1], gauge_stale, self.frames,
+                        np.array(got), np.array(rx), tuple(missing), bad, complete)
 
     def encode(self, torque_nm: Sequence[float] | np.ndarray, controlwords: Sequence[int]) -> list[bytes]:
         """The RPDO payloads (order of :attr:`tx_cob_ids`) for joint torques (N*m) and controlwords."""
@@ -367,7 +393,7 @@ class CyclicIO:
         for j in range(n):
             values.append(conv[j](tq[j]))
         values.extend(self._fixed)
-        return [f.struct.pack(*[values[s] for s in f.sources]) for f in self._tx]
+        return [f.struct.pack(*f.pick(values)) for f in self._tx]
 
     @property
     def tx_cob_ids(self) -> tuple[int, ...]:

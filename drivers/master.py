@@ -123,8 +123,11 @@ class Master:
         self.io.send_commands(torque_nm, self.controlwords(fb))
         return fb
 
-    def run_power_sequence(self, target: State = State.OPERATION_ENABLED, timeout: float = 2.0) -> Feedback:
+    def run_power_sequence(self, target: State = State.OPERATION_ENABLED, timeout: float = 2.0,
+                           feedback_budget: float | None = None) -> Feedback:
         """Cycle at the configured rate with zero torque until every drive shows ``target``; returns the last feedback.
+
+        ``feedback_budget``: as in :meth:`cycle`.
 
         Raises :class:`~drivers.errors.StateTimeout` (from a drive's transition
         timeout, or after ``timeout`` s overall).
@@ -134,7 +137,7 @@ class Master:
         t_next = time.monotonic()
         end = t_next + timeout
         while True:
-            fb = self.cycle(zero)
+            fb = self.cycle(zero, feedback_budget)
             if all(p.reached for p in self.power):
                 return fb
             if time.monotonic() > end:

@@ -23,6 +23,8 @@ from drivers.objects import MapEntry, Obj, PdoSpec
 from drivers.pdo_codec import PdoCodec, entry_from_word, is_dummy
 
 NOTIFIER_CYCLE = 0.05
+#: 29-bit identifier of the sniffer's marker frames (CANopen uses 11-bit identifiers only)
+MARKER_ID = 0x1FFFFFF0
 
 
 def make_bus(interface: str, channel: str) -> can.BusABC:
@@ -37,22 +39,54 @@ class Sniffer(can.Listener):
         self.msgs: list[can.Message] = []
         self._lock = threading.Lock()
         self.notifier = can.Notifier(self.bus, [self], timeout=NOTIFIER_CYCLE)
+        self._marker_bus = make_bus(interface, channel)
+        self._marker = 0
 
     def on_message_received(self, msg: can.Message) -> None:
         with self._lock:
             self.msgs.append(msg)
 
     def frames(self, cob_id: int | None = None) -> list[can.Message]:
+        """Recorded 11-bit frames (all, or those of ``cob_id``), markers excluded."""
         with self._lock:
-            return [m for m in self.msgs if cob_id is None or m.arbitration_id == cob_id]
+            return [m for m in self.msgs if not (m.is_extended_id and m.arbitration_id == MARKER_ID)
+                    and (cob_id is None or (m.arbitration_id == cob_id and not m.is_extended_id))]
+
+    def wait(self, cob_id: int, n: int = 1, timeout: float = 5.0) -> list[can.Message]:
+        """The frames of ``cob_id`` once at least ``n`` arrived (frames of one sender arrive in send order)."""
+        import time
+        deadline = time.monotonic() + timeout
+        while True:
+            got = self.frames(cob_id)
+            if len(got) >= n or time.monotonic() > deadline:
+                return got
+            time.sleep(0.002)
+
+    def barrier(self, timeout: float = 5.0) -> None:
+        """Return once every frame sent before the call has been recorded (a marker frame is sent after them)."""
+        import time
+        self._marker += 1
+        marker = can.Message(arbitration_id=MARKER_ID, is_extended_id=True, data=self._marker.to_bytes(4, "little"))
+        self._marker_bus.send(marker)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if any(m.arbitration_id == MARKER_ID and m.is_extended_id and bytes(m.data) == bytes(marker.data)
+                       for m in self.msgs):
+                    return
+            time.sleep(0.002)
+        raise TimeoutError("sniffer barrier: marker frame not received")
 
     def clear(self) -> None:
+        """Forget everything sent so far."""
+        self.barrier()
         with self._lock:
             self.msgs.clear()
 
     def close(self) -> None:
         self.notifier.stop(1.0)
         self.bus.shutdown()
+        self._marker_bus.shutdown()
 
 
 class FakeDevice:
@@ -262,6 +296,8 @@ class FakeDrive(FakeDevice):
         self._mode_lag_left = 0
         self._mode_pending: int | None = None
         self.controlwords: list[int] = []
+        #: a fault reset does not clear the fault
+        self.stuck_in_fault = False
         super().__init__(interface, channel, node_id, eds, **kw)
         self._publish()
 
@@ -295,7 +331,8 @@ class FakeDrive(FakeDevice):
     def _step(self) -> None:
         cw = self.get(Obj.CONTROLWORD)
         self.controlwords.append(cw)
-        self.state = next_state(self.state, command_of(cw, self.prev_cw))
+        if not (self.stuck_in_fault and self.state is State.FAULT):
+            self.state = next_state(self.state, command_of(cw, self.prev_cw))
         self.prev_cw = cw
 
     def on_event_rpdo(self) -> None:

@@ -1,0 +1,72 @@
+"""PowerControl against the CiA 402 device transitions (cia402_states.next_state), with explicit times."""
+from __future__ import annotations
+
+import pytest
+
+from drivers.cia402 import PowerControl
+from drivers.cia402_states import SW_REMOTE, State, command_of, next_state, statusword_for
+from drivers.errors import StateTimeout
+
+
+def run(pc: PowerControl, state: State, cycles: int, t0: float = 0.0, dt: float = 0.002):
+    """Drive and controller in lock-step; returns the controlwords sent and the final device state."""
+    cws, prev = [], 0
+    for k in range(cycles):
+        cw = pc.update(statusword_for(state, SW_REMOTE), t0 + k * dt)
+        cws.append(cw)
+        state = next_state(state, command_of(cw, prev))
+        prev = cw
+    return cws, state
+
+
+def test_enable_from_switch_on_disabled():
+    pc = PowerControl(1)
+    pc.request(State.OPERATION_ENABLED, now=0.0)
+    cws, state = run(pc, State.SWITCH_ON_DISABLED, 5)
+    assert cws == [0x06, 0x07, 0x0F, 0x0F, 0x0F] and state is State.OPERATION_ENABLED and pc.reached
+
+
+def test_missing_statusword_holds_the_controlword_then_times_out():
+    pc = PowerControl(2, transition_timeout=0.1)
+    pc.request(State.OPERATION_ENABLED, now=0.0)
+    assert pc.update(statusword_for(State.SWITCH_ON_DISABLED), 0.0) == 0x06
+    assert pc.update(None, 0.05) == 0x06
+    with pytest.raises(StateTimeout, match=r"node 2: CiA 402: no transition from SWITCH ON DISABLED towards "
+                                           r"OPERATION ENABLED within 0.1 s \(controlword 0x0006, statusword 0x0040\)"):
+        pc.update(None, 0.11)
+
+
+def test_a_drive_that_does_not_follow_times_out():
+    pc = PowerControl(3, transition_timeout=0.05)
+    pc.request(State.OPERATION_ENABLED, now=0.0)
+    sw = statusword_for(State.READY_TO_SWITCH_ON)
+    assert pc.update(sw, 0.0) == 0x07
+    assert pc.update(sw, 0.04) == 0x07
+    with pytest.raises(StateTimeout, match="from READY TO SWITCH ON"):
+        pc.update(sw, 0.06)
+
+
+def test_fault_reset_once_per_request():
+    pc = PowerControl(1)
+    pc.update(statusword_for(State.FAULT), 0.0)
+    assert pc.fault_latched and pc.update(statusword_for(State.FAULT), 0.001) == 0x0000   # no request: no reset
+    pc.request(State.OPERATION_ENABLED, now=0.002)
+    cws, state = run(pc, State.FAULT, 5, t0=0.002)
+    assert cws == [0x80, 0x06, 0x07, 0x0F, 0x0F] and state is State.OPERATION_ENABLED
+    # a fault while enabled is latched: 0x0000 from then on, no edge on bit 7
+    assert pc.update(statusword_for(State.FAULT), 1.0) == 0x0000 and pc.fault_latched
+    assert pc.update(statusword_for(State.FAULT), 2.0) == 0x0000            # latched: no timeout either
+
+
+def test_quick_stop_and_shutdown_targets():
+    pc = PowerControl(1)
+    pc.request(State.OPERATION_ENABLED, now=0.0)
+    _, state = run(pc, State.SWITCH_ON_DISABLED, 4)
+    pc.request(State.QUICK_STOP_ACTIVE, now=1.0)
+    cws, state = run(pc, state, 2, t0=1.0)
+    assert cws[0] == 0x02 and state is State.SWITCH_ON_DISABLED and pc.reached
+    pc.request(State.READY_TO_SWITCH_ON, now=2.0)
+    cws, state = run(pc, state, 2, t0=2.0)
+    assert cws == [0x06, 0x06] and state is State.READY_TO_SWITCH_ON
+    with pytest.raises(ValueError):
+        pc.request(State.SWITCHED_ON)
