@@ -44,7 +44,9 @@ class FlexibleFiveBar:
 
     Attributes: ``n`` (= 3 + n_modes generalised coordinates), ``n_modes``, ``modes``
     (:class:`BeamModes`, ``None`` when ``n_modes == 0``: the rigid linkage), ``simplified``,
-    ``friction``, ``damping``, ``cfg``.  State vectors are ``x = [q, qd]`` (2 n,).
+    ``friction``, ``damping``, ``cfg``, ``mode_vectors`` (3, N): ``int_rho_phi``,
+    ``gamma - Jp tip_slope``, ``tip_slope``; ``modal_stiffness`` omega_i^2 (1/s^2),
+    ``modal_damping`` 2 zeta omega_i (1/s).  State vectors are ``x = [q, qd]`` (2 n,).
     """
 
     def __init__(self, cfg: RobotConfig, n_modes: int | None = None, *, simplified: bool = False,
@@ -72,6 +74,9 @@ class FlexibleFiveBar:
             c0 = s = d1 = w2 = damp = np.zeros(0)
         #: mode vectors (3, N): c0 = int_rho_phi, d1 = gamma - Jp tip_slope, s = tip_slope
         self.mode_vectors = np.vstack([c0, d1, s]) if self.n_modes else np.zeros((3, 0))
+        #: omega_i^2 (1/s^2) and 2 zeta omega_i (1/s, zero with damping=False) of the modes
+        self.modal_stiffness = w2
+        self.modal_damping = damp
         self._w2 = w2
         self._damp = damp
         V = self.mode_vectors

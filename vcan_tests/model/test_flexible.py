@@ -350,3 +350,29 @@ def test_bad_arguments(cfg):
 def test_generated_module_is_up_to_date():
     """Re-deriving reproduces the committed generated code."""
     assert derive.generate_source() == derive.GENERATED.read_text()
+
+
+@pytest.mark.benchmark
+@pytest.mark.parametrize("simplified", [False, True])
+def test_benchmark_ten_seconds_three_modes(cfg, simplified):
+    """CPU time of 10 s of simulated time, 3 modes, 2 ms cycle, RK4 with 1, 2 and 4 substeps,
+    torques from a joint PD recomputed every cycle (printed, not asserted)."""
+    import time
+
+    model = FlexibleFiveBar(cfg, 3, simplified=simplified)
+    n = model.n
+    ref = (0.5, 1.0, 2.0)
+
+    def pd(t, x):
+        return tuple(2.0 * (r - x[k]) - 0.3 * x[n + k] for k, r in enumerate(ref))
+
+    x0 = np.zeros(2 * n)
+    x0[:3] = (0.0, 0.785398, 2.356194)
+    name = "simplified" if simplified else "full"
+    for substeps in (1, 2, 4):
+        t0 = time.process_time()
+        _, X = simulate(model, x0, pd, 10.0, 0.002, substeps)
+        cpu = time.process_time() - t0
+        assert np.all(np.isfinite(X))
+        print(f"\n{name} model, 3 modes, 10 s at 2 ms x {substeps} RK4 substeps: {cpu:.3f} s CPU, "
+              f"{10.0 / cpu:.1f}x real time, {cpu / (5000 * substeps) * 1e6:.1f} us per RK4 step")
