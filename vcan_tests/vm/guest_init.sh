@@ -43,9 +43,18 @@ mount -t devtmpfs devtmpfs /host/dev || fail "mount /host/dev"
 mkdir -p /host/dev/pts /host/dev/shm
 mount -t devpts devpts /host/dev/pts
 mount -t tmpfs -o mode=1777 tmpfs /host/dev/shm || fail "mount /host/dev/shm"
-for dir in /host/tmp /host/var/tmp /host/run; do
-    [ -d "$dir" ] || continue
-    mount -t tmpfs -o mode=1777 tmpfs "$dir" || fail "mount tmpfs on $dir"
+mount -t tmpfs -o mode=1777 tmpfs /host/run || fail "mount tmpfs on /host/run"
+
+# /tmp and /var/tmp: the host's content stays visible (a checkout may live there),
+# writes land in guest memory (overlayfs with a tmpfs upper layer).
+mkdir -p /rw && mount -t tmpfs -o mode=755 tmpfs /rw || fail "mount tmpfs on /rw"
+for dir in /tmp /var/tmp; do
+    [ -d "/host$dir" ] || continue
+    layer=/rw/$(echo "$dir" | tr / _)
+    mkdir -p "$layer/upper" "$layer/work"
+    chmod "$(stat -c %a "/host$dir")" "$layer/upper"
+    mount -t overlay overlay -o "lowerdir=/host$dir,upperdir=$layer/upper,workdir=$layer/work" \
+        "/host$dir" || fail "cannot put a writable overlay on $dir"
 done
 mkdir -p /host/tmp/home /host/run/fivebar-vm
 cp /bin/busybox /fivebar-vm/pytest.sh /host/run/fivebar-vm/
@@ -53,6 +62,7 @@ cp /bin/busybox /fivebar-vm/pytest.sh /host/run/fivebar-vm/
 ip link set lo up
 # busybox ip creates the link through rtnetlink; iproute2 from the host is the fallback.
 if ! ip link add dev vcan0 type vcan 2>/dev/null; then
+    echo "fivebar-vm: busybox ip cannot create vcan0, using the host's ip"
     chroot /host ip link add dev vcan0 type vcan || fail "cannot create vcan0"
 fi
 ip link set up vcan0 || fail "cannot bring vcan0 up"
