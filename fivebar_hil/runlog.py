@@ -54,7 +54,8 @@ class CycleLog:
     def on_message(self, msg: can.Message) -> None:
         """CAN trace listener (called from the bus notifier thread)."""
         with self._lock:
-            self.can_writer.on_message_received(msg)
+            if not self._can_file.closed:
+                self.can_writer.on_message_received(msg)
 
     # ---------------------------------------------------------------- writer
     def _drain(self) -> None:
@@ -102,7 +103,7 @@ def write_summary(directory: Path, summary: dict) -> None:
     tmp.replace(Path(directory) / "summary.json")
 
 
-def plot_run(log: CycleLog, n_joints: int, path_prefix: Path) -> list[Path]:
+def plot_run(log: CycleLog, n_joints: int, directory: Path) -> list[Path]:
     """Joint angles vs references, tip deflection true vs estimated, torques: PNG files."""
     import matplotlib
 
@@ -122,7 +123,7 @@ def plot_run(log: CycleLog, n_joints: int, path_prefix: Path) -> list[Path]:
     axes[-1, 0].set_xlabel("t (s)")
     fig.suptitle("Joint angles")
     fig.tight_layout()
-    p = Path(f"{path_prefix}joints.png")
+    p = Path(directory) / "joints.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)
     out.append(p)
@@ -136,7 +137,7 @@ def plot_run(log: CycleLog, n_joints: int, path_prefix: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    p = Path(f"{path_prefix}tip.png")
+    p = Path(directory) / "tip.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)
     out.append(p)
@@ -149,7 +150,7 @@ def plot_run(log: CycleLog, n_joints: int, path_prefix: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    p = Path(f"{path_prefix}torques.png")
+    p = Path(directory) / "torques.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)
     out.append(p)

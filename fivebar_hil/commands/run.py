@@ -22,7 +22,7 @@ import can
 import numpy as np
 
 from drivers.errors import DeviceError
-from drivers.network import add_bus_arguments, open_bus_from_args, open_network
+from drivers.network import add_bus_arguments, open_bus, open_network
 
 from ..busload import check_rate, require_fits
 from ..config import RobotConfig, load_config
@@ -144,11 +144,12 @@ def run(args: argparse.Namespace) -> int:
 
         channel = f"fivebar-embedded-{uuid.uuid4().hex[:8]}"
         plant_bus = can.Bus(interface="virtual", channel=channel)
-        bus = can.Bus(interface="virtual", channel=channel)
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
         plant = PlantSimulator(plant_bus, cfg, seed=args.seed)
         plant.start()
     else:
-        bus = open_bus_from_args(args)
+        # own frames come back so that the CAN trace holds both directions
+        bus = open_bus(args.interface, args.channel, args.bitrate, receive_own_messages=True)
     network = open_network(bus)
     log = CycleLog(log_dir, log_columns(cfg.n_joints), capacity=n_cycles + 2)
     network.notifier.add_listener(_TraceListener(log))
@@ -176,8 +177,9 @@ def run(args: argparse.Namespace) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         status.done()
-        log.close()
         hw.close()
+        network.disconnect()  # stops the notifier (and the trace) before the log closes
+        log.close()
         if plant is not None:
             plant.stop()
             plant_bus.shutdown()
@@ -185,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     summary["safe_stop_s"] = stop_s
     write_summary(log_dir, summary)
     if not args.no_plots and log.n:
-        plot_run(log, cfg.n_joints, log_dir / "")
+        plot_run(log, cfg.n_joints, log_dir)
     if args.json:
         print(json.dumps(summary))
     else:
