@@ -3,9 +3,9 @@
 The plant simulator advances the model once per communication cycle (``dt`` = 2 ms at
 500 Hz) with the torques of that cycle held (zero-order hold), splitting the cycle into
 ``substeps`` classical Runge-Kutta steps.  RK4 is stable for ``omega h < 2.78`` and its
-phase error per cycle is about ``(omega h)^5 / 120`` (``h = dt / substeps``): with the default
-strip's highest retained (third) mode near 100 Hz, 2 ms and ``substeps = 2`` give
-``omega h ~ 0.7``; ``substeps = 4`` halves it.
+error per step on a mode is about ``(omega h)^5 / 120`` (``h = dt / substeps``): with the default
+strip's highest retained (third) coupled mode near 100 Hz (610 rad/s), 2 ms and ``substeps = 2`` give
+``omega h ~ 0.6``; ``substeps = 4`` halves it.
 
 The state is carried as a Python list; a model's fused ``step_list`` (see
 :mod:`fivebar_hil.model.kernels`) is used when it has one, else its plain-Python

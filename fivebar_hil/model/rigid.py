@@ -24,7 +24,7 @@ from . import _generated_fivebar as _gen
 from .kernels import build_kernels
 
 __all__ = ["RigidFiveBar", "linkage_parameters", "link4_composite", "Link4Composite",
-           "COULOMB_EPS", "joint_friction"]
+           "strip_section_inertia", "COULOMB_EPS"]
 
 #: velocity scale (rad/s) of the smoothed Coulomb friction ``coulomb * tanh(qd / COULOMB_EPS)``
 COULOMB_EPS = 1e-3
@@ -97,14 +97,6 @@ def link4_composite(cfg: RobotConfig) -> Link4Composite:
     i22 = sum(p[2][1] + p[0] * (p[1] - c) ** 2 for p in parts)
     i33 = sum(p[2][2] for p in parts)
     return Link4Composite(m, c, (i11, i22, i33))
-
-
-def joint_friction(cfg: RobotConfig, qd: np.ndarray, eps: float = COULOMB_EPS) -> np.ndarray:
-    """Joint friction torques (N m) of joints 1-3: ``viscous qd + coulomb tanh(qd / eps)``."""
-    qd = np.asarray(qd, float)
-    v = np.array([j.viscous for j in cfg.joints[:3]])
-    c = np.array([j.coulomb for j in cfg.joints[:3]])
-    return v * qd + c * np.tanh(qd / eps)
 
 
 class RigidFiveBar:
