@@ -1,1 +1,46 @@
-"""Master-side CANopen device drivers: the only place that knows COB-IDs, object indices and device units."""
+"""Master-side CANopen device drivers: the only place that knows COB-IDs, object indices and device units.
+
+Everything above this package works in SI units (rad, rad/s, N*m at the joint,
+strain) and :func:`time.monotonic` seconds; device units (encoder increments,
+per-mille of rated torque, ADC counts) are converted here (:mod:`.units`).
+
+Modules
+-------
+``objects``        COB-IDs, object indices (``Obj``), default PDO layouts, EMCY meanings.
+``cia402_states``  CiA 402 statusword decoding and controlword commands (pure functions).
+``units``          ``JointScaling`` / ``GaugeScaling``: SI <-> device units.
+``pdo_codec``      ``PdoCodec``: a PDO mapping precompiled to one ``struct.Struct``.
+``errors``         ``DeviceError(node_id, message)`` and its kinds (boot-up, identity, SDO, read-back, ...).
+``network``        ``open_bus`` (python-can conventions: -i/-c/-b, config file, CAN_* variables),
+                   ``open_network`` (a connected ``canopen.Network`` that ignores 29-bit frames).
+``sync``           ``SyncProducer``: prebuilt SYNC frames sent by the loop.
+``heartbeat``      ``HeartbeatProducer`` (the master's) and ``HeartbeatConsumer`` (supervision of devices).
+``emcy``           ``EmcyMonitor``: EMCY records with their meaning.
+``device``         ``CanopenDevice``: NMT reset/boot-up, identity, SDO with read-back, PDO set-up (CiA 301).
+``cia402``         ``Cia402Drive`` (start-up in cyclic synchronous torque) and ``PowerControl``
+                   (the power state machine through the cyclic controlword).
+``gauge``          ``StrainGauge``: the CiA 401 strain-gauge node.
+``cyclic_io``      ``CyclicIO`` / ``Feedback``: SYNC, TPDOs decoded to SI, RPDOs encoded from SI.
+``master``         ``Master``: the robot's devices started up and run as one cyclic I/O unit.
+
+Typical use::
+
+    bus = open_bus(args.interface, args.channel, args.bitrate)
+    network = open_network(bus)
+    master = Master(network, cfg)
+    try:
+        master.startup()                       # DeviceError on any device problem
+        master.run_power_sequence()            # all drives OPERATION ENABLED
+        while running:
+            t = master.io.send_sync()
+            fb = master.io.wait_feedback(t + budget)
+            cw = master.controlwords(fb)
+            master.io.send_commands(torque_nm, cw)
+            alerts = master.check()
+    finally:
+        master.close()
+        network.disconnect()
+
+The same code drives real devices on ``can0`` and the plant simulator on
+``vcan0`` or python-can ``virtual``.
+"""

@@ -29,8 +29,8 @@ from fivebar_hil.config import RobotConfig
 
 from .cia402_states import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN, State,
                             controlword_towards, decode_statusword)
-from .device import DRIVE_EDS, CanopenDevice, DeviceReport, StartupOptions
-from .errors import ConfigurationError, StateTimeout
+from .device import DRIVE_EDS, CanopenDevice, DeviceReport, StartupOptions, describe_layout
+from .errors import ConfigurationError, DeviceError, StateTimeout
 from .objects import MODE_CST, Obj, PdoSpec, SUPPORTED_MODES_CST_BIT, drive_rpdos, drive_tpdos
 from .units import JointScaling
 
@@ -150,7 +150,7 @@ class Cia402Drive(CanopenDevice):
                             "the reaction to a lost master heartbeat")
         try:
             self.initial_state = decode_statusword(self.read(Obj.STATUSWORD))
-        except Exception:
+        except DeviceError:
             self.initial_state = None
         if o.verify_only:
             tp, rp = self.read_pdos("tpdo"), self.read_pdos("rpdo")
@@ -160,6 +160,12 @@ class Cia402Drive(CanopenDevice):
         self.tpdos = self.select_tpdos(tp, FEEDBACK_OBJECTS)
         self.rpdos = self.select_rpdos(rp, COMMAND_OBJECTS, {k: "fixed" for k in FIXED_COMMAND_VALUES})
         self.report.tpdos, self.report.rpdos = self.tpdos, self.rpdos
+        if o.verify_only:
+            want_t, want_r = s.layout()
+            for used, want in ((self.tpdos, want_t), (self.rpdos, want_r)):
+                if [describe_layout(x) for x in used] != [describe_layout(x) for x in want]:
+                    self.report.notes.append("using the device's own mapping: "
+                                             + "; ".join(f"{x.name} {describe_layout(x)}" for x in used))
         return self.report
 
     def _wait_mode(self, mode: int, deadline: float) -> None:

@@ -73,8 +73,8 @@ class Feedback:
     (order of ``frames``): ``received`` this cycle, ``rx_time`` (monotonic s,
     NaN if not received).  ``missing``: names of frames not received.
     ``bad``: malformed frames on cyclic COB-IDs this cycle.  ``complete``:
-    every expected frame arrived well-formed.  Arrays are fresh each cycle
-    (``q``, ``qd``, ``torque`` are rows of one (3, n) array).
+    every expected frame arrived well-formed.  Arrays are new each cycle
+    (``q``, ``qd``, ``torque`` are the rows of one (3, n_joints) array).
     """
 
     __slots__ = ("cycle", "sync_time", "q", "qd", "torque", "statusword", "strain", "strain_counts",
@@ -308,6 +308,11 @@ class CyclicIO:
         self._torque_to_device = [d.scaling.torque_to_device for d in self.drives]
 
     # ------------------------------------------------------------ cycle
+    @property
+    def arrived(self) -> int:
+        """Well-formed cyclic frames received so far in the current cycle (of ``len(frames)``)."""
+        return self._count
+
     def send_sync(self) -> float:
         """Open a new cycle (clear the slots) and send SYNC; returns the send time (monotonic s)."""
         m = len(self.frames)

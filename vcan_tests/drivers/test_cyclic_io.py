@@ -42,6 +42,13 @@ def raw(rig):
     return bus
 
 
+def wait_until(cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.002)
+
+
 def make_io(rig, *a, **kw) -> CyclicIO:
     io = CyclicIO(rig.network, *a, **kw)
     rig.on_close(io.close)
@@ -89,7 +96,8 @@ def test_missing_frame_holds_value_and_flags_it(rig, raw):
     assert io.wait_feedback(time.monotonic() + 5.0).complete
     io.send_sync()
     send(raw, 0x181, tpdo1(0x0233, 200, 20))          # TPDO2 (velocity) and the gauge stay silent
-    fb = io.wait_feedback(time.monotonic() + 0.2)
+    wait_until(lambda: io.arrived == 1)
+    fb = io.wait_feedback(time.monotonic())
     assert not fb.complete and fb.missing == ("node1.tpdo2", "node4.tpdo1")
     assert fb.stale.tolist() == [True] and fb.statusword_stale.tolist() == [False] and fb.strain_stale
     assert fb.q[0] == pytest.approx(200 * SCALING.rad_per_increment)       # fresh
@@ -111,13 +119,14 @@ def test_before_first_frame_values_are_nan(rig):
 def test_malformed_frames_counted_not_decoded(rig, raw):
     io = make_io(rig, drives(3), gauge())
     io.send_sync()
+    for j in range(3):
+        send(raw, 0x281 + j, struct.pack("<i", 9))
     send(raw, 0x181, tpdo1(0x0237, 1, 1)[:7])                          # wrong DLC
     send(raw, 0x182, b"", is_remote_frame=True, dlc=8)                 # RTR on a TPDO COB-ID
     send(raw, 0x183, tpdo1(0x0237, 3, 3), ext=True)                    # 29-bit ID, same number
     send(raw, 0x184, b"\x01\x02\x03")                                  # gauge frame too long
-    for j in range(3):
-        send(raw, 0x281 + j, struct.pack("<i", 9))
-    fb = io.wait_feedback(time.monotonic() + 0.3)
+    wait_until(lambda: sum(io.bad_frames) == 4)                         # frames are handled in order
+    fb = io.wait_feedback(time.monotonic())
     assert fb.bad == 4 and not fb.complete
     assert fb.missing == ("node1.tpdo1", "node2.tpdo1", "node3.tpdo1", "node4.tpdo1")
     assert io.bad_frames == [1, 0, 1, 0, 1, 0, 1]
@@ -205,7 +214,8 @@ def test_late_and_duplicate_frames_counted(rig, raw):
     io.send_sync()
     send(raw, 0x181, tpdo1(0x0237, 1, 0))
     send(raw, 0x181, tpdo1(0x0237, 2, 0))
-    fb = io.wait_feedback(time.monotonic() + 0.2)
+    wait_until(lambda: io.duplicate_frames == 1)
+    fb = io.wait_feedback(time.monotonic())
     assert fb.missing == ("node1.tpdo2",)
     send(raw, 0x281, struct.pack("<i", 0))           # after the feedback was taken
     deadline = time.monotonic() + 5.0

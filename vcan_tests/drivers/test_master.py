@@ -35,7 +35,7 @@ def started(rig, cfg=CFG, **kw):
     return m, fakes, gauge
 
 
-BUDGET = 0.05   # s to wait for each cycle's TPDOs: generous, the machine is shared
+BUDGET = 0.25   # s to wait at most for a cycle's TPDOs (a complete cycle returns at once): the machine is shared
 
 
 def controlwords(rig, cob_id, n=1):

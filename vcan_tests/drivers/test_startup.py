@@ -83,7 +83,7 @@ def test_drive_startup_frames_and_resulting_od(rig):
     # the CiA 301 order for a PDO: invalidate, count 0, entries, count, validate
     seq = [(i, s, v) for kind, i, s, v in reqs if kind == "w" and i in (0x1800, 0x1A00)]
     assert seq == [(0x1800, 1, 0x182 | 1 << 31), (0x1800, 2, 1), (0x1A00, 0, 0), (0x1A00, 1, 0x60410010),
-                   (0x1A00, 2, 0x60640020), (0x1A00, 3, 0x60770010), (0x1A00, 3 - 3, 3), (0x1800, 1, 0x182)]
+                   (0x1A00, 2, 0x60640020), (0x1A00, 3, 0x60770010), (0x1A00, 0, 3), (0x1800, 1, 0x182)]
     assert report.identity.vendor_id == 0x0FB5 and report.identity.profile == 402
     assert [s.cob_id for s in drv.tpdos] == [0x182, 0x282] and [s.cob_id for s in drv.rpdos] == [0x202]
 

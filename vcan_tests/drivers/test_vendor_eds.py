@@ -49,7 +49,7 @@ def test_vendor_identity_and_harness_layout_written(rig):
     assert fake.get(0x6060) == 10 and fake.get(0x6072) == CFG.drives[0].max_torque_permille
     assert fake.get(0x1016, 1) == (CFG.bus.master_node_id << 16) | CFG.bus.heartbeat_consumer_ms
     assert fake.get(0x1016, 2) == 0           # other consumer entries left alone
-    fb = m.run_power_sequence()
+    fb = m.run_power_sequence(feedback_budget=0.25)
     assert fb.complete and m.power[0].operation_enabled
 
 
@@ -63,17 +63,19 @@ def test_vendor_mapping_verified_and_used(rig):
     assert [(s.cob_id, [e.word for e in s.entries]) for s in d.rpdos] == [(0x201, [0x60400010, 0x60710010,
                                                                                   0x60600008])]
     assert any(n.startswith("tpdo3 (0x1802/0x1A02)") and "ignored" in n for n in d.report.notes)
+    assert any(n.startswith("using the device's own mapping: tpdo1 COB-ID 0x181, type 1, [6041:00/16 6061:00/8 "
+                            "6077:00/16]") for n in d.report.notes)
     # no mapping object was written
     pdo_writes = [mm for mm in rig.sniffer.frames(0x601)
                   if mm.data[0] & 0xE0 == 0x20 and 0x1400 <= struct.unpack_from("<H", mm.data, 1)[0] <= 0x1BFF]
     assert pdo_writes == []
-    m.run_power_sequence()
+    m.run_power_sequence(feedback_budget=0.25)
     # hand-computed SI: 16384 increments/rev, gear 10 -> 163840 increments per joint turn
     fake.position, fake.velocity = 81920, -16384         # pi rad, -0.2*pi rad/s
     gauge.counts = -1200
     rig.sniffer.clear()
-    m.cycle(np.array([0.6]))                               # 0.6 N*m / (0.3 N*m * 10 / 1000) = 200 per-mille
-    fb = m.cycle(np.array([0.6]))
+    m.cycle(np.array([0.6]), 0.25)                               # 0.6 N*m / (0.3 N*m * 10 / 1000) = 200 per-mille
+    fb = m.cycle(np.array([0.6]), 0.25)
     assert fb.complete
     assert fb.q[0] == pytest.approx(math.pi, rel=1e-12)
     assert fb.qd[0] == pytest.approx(-0.2 * math.pi, rel=1e-12)
