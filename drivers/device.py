@@ -433,21 +433,26 @@ class CanopenDevice:
         if not (self.has(ci) and self.has(mi)):
             raise self.fail(f"the EDS has no {kind}{number} (0x{ci:04X}/0x{mi:04X}) for {describe_layout(spec)}",
                             MappingError)
-        cur = self.read(ci, 1)
-        rtr = cur & COB_NO_RTR
-        if not cur & COB_INVALID:
-            self.write(ci, 1, cur | COB_INVALID)
-        if cur & 0x1FFFFFFF != spec.cob_id:
-            self.write(ci, 1, spec.cob_id | rtr | COB_INVALID)
-        self.write(ci, 2, spec.transmission_type)
-        self.write(mi, 0, 0)
-        for s, e in enumerate(spec.entries, start=1):
+        for s in range(1, len(spec.entries) + 1):
             if not self.has(mi, s):
                 raise self.fail(f"{kind}{number}: the EDS has no mapping entry 0x{mi:04X}:{s:02X} for "
                                 f"{describe_layout(spec)}", MappingError)
-            self.write(mi, s, e.word)
-        self.write(mi, 0, len(spec.entries))
-        self.write(ci, 1, spec.cob_id | rtr)
+        cur = self.read(ci, 1)
+        rtr = cur & COB_NO_RTR
+        try:
+            if not cur & COB_INVALID:
+                self.write(ci, 1, cur | COB_INVALID)
+            if cur & 0x1FFFFFFF != spec.cob_id:
+                self.write(ci, 1, spec.cob_id | rtr | COB_INVALID)
+            self.write(ci, 2, spec.transmission_type)
+            self.write(mi, 0, 0)
+            for s, e in enumerate(spec.entries, start=1):
+                self.write(mi, s, e.word)
+            self.write(mi, 0, len(spec.entries))
+            self.write(ci, 1, spec.cob_id | rtr)
+        except SdoError as e:
+            raise self.fail(f"{e.message}; if this device's PDO mapping is fixed, start with verify_only to use "
+                            "it as it is", SdoError) from None
         got = self.read_pdo(kind, number)
         if not got.enabled or not _same_layout(got.spec, spec):
             state = "" if got.enabled else " (COB-ID still invalid)"

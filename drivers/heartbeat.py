@@ -57,7 +57,7 @@ class HeartbeatProducer:
         return self._msg.data[0]
 
     def start(self) -> None:
-        """Start sending (the first heartbeat goes out at once)."""
+        """Start sending every ``period`` s."""
         if self._task is None:
             self._task = self.bus.send_periodic(self._msg, self.period)
 
