@@ -105,7 +105,8 @@ class _JointSubsetController:
             raise ValueError("friction coefficients must have one entry per controlled joint")
 
     def _pick(self, *vectors: ArrayLike) -> list[np.ndarray]:
-        idx = list(self.joints)
+        j = self.joints
+        idx = slice(j[0], j[-1] + 1) if list(j) == list(range(j[0], j[-1] + 1)) else list(j)
         return [np.asarray(v, dtype=float)[idx] for v in vectors]
 
     def _scatter(self, like: ArrayLike, tau_sub: np.ndarray) -> np.ndarray:
@@ -166,6 +167,16 @@ class RigidJointController(_JointSubsetController):
         qs, qds, qr, qdr, qddr, g, m = self._pick(q, qd, q_ref, qd_ref, qdd_ref, gravity, inertia_diag)
         tau = m * (qddr + self.kp * (qr - qs) + self.kd * (qdr - qds)) + g + self._friction(qdr)
         return self._scatter(q, tau)
+
+    def torque_of(self, i: int, q: float, qd: float, q_ref: float, qd_ref: float, qdd_ref: float,
+                  gravity: float, inertia: float) -> float:
+        """The same law for the ``i``-th controlled joint, on plain floats (the loop's fast path; no friction)."""
+        return inertia * (qdd_ref + self._kp[i] * (q_ref - q) + self._kd[i] * (qd_ref - qd)) + gravity
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        object.__setattr__(self, "_kp", [float(v) for v in self.kp])
+        object.__setattr__(self, "_kd", [float(v) for v in self.kd])
 
     def design_poles(self) -> np.ndarray:
         """Poles (1/s) of the error dynamics ``s^2 + kd s + kp``, shape (n_controlled, 2)."""

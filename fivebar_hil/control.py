@@ -86,13 +86,19 @@ class ControllerManager:
         self.viscous = np.array([j.viscous for j in cfg.joints])
         self.coulomb = np.array([j.coulomb for j in cfg.joints])
         self._zero_g = np.zeros(self.n)
+        # plain-float copies for the per-cycle path
+        self._visc = [float(v) for v in self.viscous]
+        self._coul = [float(v) for v in self.coulomb]
+        self._inertia = [float(v) for v in self.inertia]
+        self._tau_max = [float(v) for v in self.tau_max]
 
     def prepare(self, n_cycles: int) -> None:
         """Sample the trajectory at every SYNC time k*P (k = 0..n_cycles) before the loop starts."""
         ts = np.arange(n_cycles + 2) * self.period
         q, qd, qdd = self.trajectory.sample_many(ts)
         self._ref = (np.ascontiguousarray(q), np.ascontiguousarray(qd), np.ascontiguousarray(qdd))
-        self._jerk1 = np.gradient(qdd[:, 0], self.period)
+        self._jerk1 = np.gradient(qdd[:, 0], self.period).tolist()
+        self._ref_lists = list(zip(q.tolist(), qd.tolist(), qdd.tolist()))
 
     def reference(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Reference (q, qd, qdd) at SYNC k (precomputed by :meth:`prepare`, else sampled)."""
@@ -106,35 +112,48 @@ class ControllerManager:
 
     def update(self, k: int, q: np.ndarray, qd: np.ndarray, strain: float) -> StepResult:
         """Cycle k (SYNC at t = k*P) with the SYNC-time measurements (rad, rad/s, strain)."""
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and math.isfinite(strain)):
+        ql, qdl = q.tolist(), qd.tolist()
+        if not (all(map(math.isfinite, ql)) and all(map(math.isfinite, qdl)) and math.isfinite(strain)):
             raise UnsafeCommand("measurement not finite")
-        q2, q3 = (float(q[1]), float(q[2])) if self.n > 1 else (0.0, 0.0)
-        s_hat = self.estimator.correct(np.array([q[0], strain]), q2, q3)
-        if not np.all(np.isfinite(s_hat)) or abs(s_hat[0] - q[0]) > 0.5:
+        q2, q3 = (ql[1], ql[2]) if self.n > 1 else (0.0, 0.0)
+        fast = self.estimator.mode == "fast"
+        sched = self.design.bank.at(q2, q3)  # every scheduled table, interpolated once
+        y = np.array([ql[0], strain])
+        s_hat = self.estimator.correct_with(y, sched["gain"]) if fast else self.estimator.correct(y, q2, q3)
+        if not math.isfinite(s_hat.sum()) or abs(s_hat[0] - ql[0]) > 0.5:
             raise UnsafeCommand("estimate diverged (not finite or joint-1 estimate 0.5 rad off the encoder)")
         q_ref = self.reference(k)[0]
         # the torque sent now acts from the next SYNC: feed forward the reference of that cycle
-        q_nx, qd_nx, qdd_nx = self.reference(k + 1)
-        j1 = float(self.design.joint1_inertia.at(q2, q3)[0])
-        u_ff = j1 * qdd_nx[0] + self._friction_ff(0, qd_nx[0])
+        refs = getattr(self, "_ref_lists", None)
+        if refs is not None and k + 1 < len(refs):
+            r_q, r_qd, r_qdd = refs[k + 1]
+        else:
+            r_q, r_qd, r_qdd = (a.tolist() for a in self.reference(k + 1))
+        j1 = float(sched["j1"][0])
+        vis, cou = self._visc, self._coul
+        ff = [vis[j] * r_qd[j] + cou[j] * math.tanh(r_qd[j] * 100.0) for j in range(self.n)]
+        u_ff = j1 * r_qdd[0] + ff[0]
+        tau = [0.0] * self.n
         if self.ctrl23 is not None:
             g = self.rigid.gravity(q2, q3)
-            tau = self.ctrl23.torques(q, qd, q_nx, qd_nx, qdd_nx, g, self.inertia)
-            tau[1] += self._friction_ff(1, qd_nx[1])
-            tau[2] += self._friction_ff(2, qd_nx[2])
-        else:
-            tau = np.zeros(self.n)
+            c, m = self.ctrl23, self._inertia
+            for i, j in enumerate((1, 2)):
+                tau[j] = c.torque_of(i, ql[j], qdl[j], r_q[j], r_qd[j], r_qdd[j], float(g[j]), m[j]) + ff[j]
         if self.damping:
             jerk = self._jerk1[k + 1] if k + 1 < len(self._jerk1) else 0.0
-            s_ref = reference_state(self.design.damping.n, q_nx[0], qd_nx[0], qdd_nx[0], jerk,
-                                    self.design.modal_gain.at(q2, q3), u_ff)
-            tau[0] = self.design.damping.torque(s_hat, s_ref, u_ff, q2, q3)
+            s_ref = reference_state(self.design.damping.n, r_q[0], r_qd[0], r_qdd[0], jerk,
+                                    sched["modal_gain"], u_ff)
+            tau[0] = u_ff - float(sched["k"][0] @ (s_hat - s_ref))
         else:
-            self.inertia[0] = j1
-            tau[0] = self.ctrl1_pd.torques(q, qd, q_nx, qd_nx, qdd_nx, self._zero_g, self.inertia)[0] \
-                + self._friction_ff(0, qd_nx[0])
-        if not np.all(np.isfinite(tau)):
-            raise UnsafeCommand("commanded torque not finite")
-        tau = np.clip(tau, -self.tau_max, self.tau_max)
-        self.estimator.predict(float(tau[0]), q2, q3)
-        return StepResult(tau, q_ref, self.estimator.tip_deflection(), s_hat)
+            tau[0] = self.ctrl1_pd.torque_of(0, ql[0], qdl[0], r_q[0], r_qd[0], r_qdd[0], 0.0, j1) + ff[0]
+        lim = self._tau_max
+        for j in range(self.n):
+            t = tau[j]
+            if not math.isfinite(t):
+                raise UnsafeCommand(f"commanded torque of joint {j + 1} not finite")
+            tau[j] = lim[j] if t > lim[j] else -lim[j] if t < -lim[j] else t
+        if fast:
+            self.estimator.predict_with(tau[0], sched["ad"], sched["bd"])
+        else:
+            self.estimator.predict(tau[0], q2, q3)
+        return StepResult(np.array(tau), q_ref, self.estimator.tip_deflection(), s_hat)

@@ -18,7 +18,7 @@ from drivers.units import GaugeScaling, JointScaling
 from .config import RobotConfig
 from .estimator import EstimatorDesign, NoiseModel, steady_state_gain
 from .model.beam import BeamModes, modes_for
-from .model.joint1 import DiscreteJoint1, Joint1Model, Scheduled, ScheduleGrid, discretise
+from .model.joint1 import DiscreteJoint1, Joint1Model, ScheduleBank, Scheduled, ScheduleGrid, discretise
 
 
 def joint1_model(cfg: RobotConfig, q2: float, q3: float, modes: BeamModes, model=None) -> Joint1Model:
@@ -80,6 +80,13 @@ class LoopDesign:
     joint1_inertia: Scheduled   # (1,) J1(q2, q3) = M11 + hub (kg*m^2), for feed-forward and the no-damping PD
     modal_gain: Scheduled       # (N,) -c / omega^2: quasi-static modal deflection per rad/s^2 of joint 1
     discrete: list              # DiscreteJoint1 per grid point, row-major (for analysis)
+    bank: ScheduleBank | None = None  # all cyclic tables, interpolated together once per cycle
+
+    def __post_init__(self) -> None:
+        if self.bank is None:
+            self.bank = ScheduleBank(self.grid, {"ad": self.estimator.ad, "bd": self.estimator.bd,
+                                                 "gain": self.estimator.gain, "k": self.damping.gains,
+                                                 "j1": self.joint1_inertia, "modal_gain": self.modal_gain})
 
 
 def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: DampingWeights | None = None,

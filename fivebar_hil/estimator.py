@@ -130,6 +130,17 @@ class ModalEstimator:
         self.x = np.asarray(kf.x).ravel().copy()
         return self.x
 
+    def correct_with(self, y: np.ndarray, gain: np.ndarray) -> np.ndarray:
+        """Fast-path measurement update with an already interpolated gain (see ScheduleBank)."""
+        innov = y - self.design.c @ self.x
+        self.x = self.x + gain @ innov
+        self.last_innovation = innov
+        return self.x
+
+    def predict_with(self, u: float, ad: np.ndarray, bd: np.ndarray) -> None:
+        """Fast-path time update with already interpolated model matrices."""
+        self.x = ad @ self.x + bd[:, 0] * u
+
     def predict(self, u: float, q2: float, q3: float) -> None:
         """Time update with the torque u (N*m) commanded this cycle."""
         if self._kf is None:

@@ -17,6 +17,7 @@ acting now, s_k = [z_k, z'_k, u_{k-1}], and
 """
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 from typing import Callable
 
@@ -116,20 +117,23 @@ class ScheduleGrid:
 
     def locate(self, q2: float, q3: float) -> tuple[int, int, float, float]:
         """Cell indices and fractional position (clamped to the grid)."""
-        i, fx = _cell(self.q2, q2)
-        j, fy = _cell(self.q3, q3)
+        i, fx = _cell(self._g2, q2)
+        j, fy = _cell(self._g3, q3)
         return i, j, fx, fy
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_g2", [float(v) for v in self.q2])
+        object.__setattr__(self, "_g3", [float(v) for v in self.q3])
 
-def _cell(grid: np.ndarray, v: float) -> tuple[int, float]:
-    if len(grid) == 1:
-        return 0, 0.0
-    if v <= grid[0]:
+
+def _cell(grid, v: float) -> tuple[int, float]:
+    n = len(grid)
+    if n == 1 or v <= grid[0]:
         return 0, 0.0
     if v >= grid[-1]:
-        return len(grid) - 2, 1.0
-    i = int(np.searchsorted(grid, v) - 1)
-    return i, float((v - grid[i]) / (grid[i + 1] - grid[i]))
+        return n - 2, 1.0
+    i = bisect.bisect_right(grid, v) - 1
+    return i, (v - grid[i]) / (grid[i + 1] - grid[i])
 
 
 class Scheduled:
@@ -157,3 +161,50 @@ class Scheduled:
         j1 = min(j + 1, t.shape[1] - 1)
         return ((1 - fx) * (1 - fy)) * t[i, j] + (fx * (1 - fy)) * t[i1, j] \
             + ((1 - fx) * fy) * t[i, j1] + (fx * fy) * t[i1, j1]
+
+
+class ScheduleBank:
+    """Several tables on one grid, interpolated together: one cell lookup and one blend per cycle.
+
+    ``at(q2, q3)`` returns a dict name -> array (views into one blended vector, overwritten by
+    the next call: copy what must outlive the cycle).
+    The four corner rows of every cell are stacked ahead of time, so the blend
+    is a single (4,) x (4, total) product.
+    """
+
+    def __init__(self, grid: ScheduleGrid, tables: dict[str, Scheduled]):
+        self.grid = grid
+        self.names = list(tables)
+        n2, n3 = len(grid.q2), len(grid.q3)
+        flat = [tables[k].table.reshape(n2, n3, -1) for k in self.names]
+        self.layout = []
+        o = 0
+        for name, f in zip(self.names, flat):
+            shape = tables[name].table.shape[2:]
+            self.layout.append((name, slice(o, o + f.shape[2]), shape))
+            o += f.shape[2]
+        self.flat = np.ascontiguousarray(np.concatenate(flat, axis=2))
+        self._single = n2 == 1 and n3 == 1
+        if self._single:
+            self._fixed = self._split(self.flat[0, 0])
+            return
+        self._cells = [[np.ascontiguousarray(np.stack([self.flat[i, j], self.flat[i + 1, j],
+                                                       self.flat[i, j + 1], self.flat[i + 1, j + 1]]))
+                        for j in range(max(n3 - 1, 1))] for i in range(max(n2 - 1, 1))] \
+            if n2 > 1 and n3 > 1 else None
+        if self._cells is None:
+            raise ValueError("a schedule grid needs one point, or at least two points on both axes")
+        # one output buffer and fixed views into it: a blend allocates nothing but the weights
+        self._out = np.empty(self.flat.shape[2])
+        self._views = self._split(self._out)
+
+    def _split(self, v: np.ndarray) -> dict[str, np.ndarray]:
+        return {name: v[sl].reshape(shape) for name, sl, shape in self.layout}
+
+    def at(self, q2: float, q3: float) -> dict[str, np.ndarray]:
+        if self._single:
+            return self._fixed
+        i, j, fx, fy = self.grid.locate(q2, q3)
+        w = np.array([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
+        np.dot(w, self._cells[i][j], out=self._out)
+        return self._views
