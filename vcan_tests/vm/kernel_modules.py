@@ -8,9 +8,10 @@ ELF object whose ``.modinfo`` section lists ``name=`` and ``depends=``; that is 
 from __future__ import annotations
 
 import lzma
-import struct
 from dataclasses import dataclass
 from pathlib import Path
+
+from elf_info import ElfError, modinfo
 
 
 class ModuleError(Exception):
@@ -34,33 +35,6 @@ def module_bytes(path: Path) -> bytes:
     if path.name.endswith(".ko"):
         return data
     raise ModuleError(f"{path}: unsupported module compression (need .ko or .ko.xz)")
-
-
-def modinfo(elf: bytes) -> dict[str, str]:
-    """The ``key=value`` pairs of the ``.modinfo`` section of a 64-bit little-endian ELF."""
-    if elf[:4] != b"\x7fELF" or elf[4] != 2 or elf[5] != 1:
-        raise ModuleError("not a 64-bit little-endian ELF object")
-    shoff, = struct.unpack_from("<Q", elf, 0x28)
-    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", elf, 0x3A)
-
-    def section(i: int) -> tuple[int, int, int]:
-        base = shoff + i * shentsize
-        name_off, = struct.unpack_from("<I", elf, base)
-        offset, size = struct.unpack_from("<QQ", elf, base + 0x18)
-        return name_off, offset, size
-
-    _, str_off, _ = section(shstrndx)
-    for i in range(shnum):
-        name_off, offset, size = section(i)
-        end = elf.index(b"\0", str_off + name_off)
-        if elf[str_off + name_off:end] == b".modinfo":
-            info: dict[str, str] = {}
-            for entry in elf[offset:offset + size].split(b"\0"):
-                key, sep, value = entry.decode("utf-8", "replace").partition("=")
-                if sep and key not in info:
-                    info[key] = value
-            return info
-    raise ModuleError("no .modinfo section")
 
 
 def _canonical(name: str) -> str:
@@ -107,7 +81,10 @@ def load_order(moddir: Path, wanted: list[str]) -> list[KernelModule]:
         if path is None:
             raise ModuleError(f"module {name} (needed by {needed_by}) is not in {moddir}")
         visiting.add(name)
-        info = modinfo(module_bytes(path))
+        try:
+            info = modinfo(module_bytes(path))
+        except ElfError as exc:
+            raise ModuleError(f"{path}: {exc}") from None
         deps = tuple(d for d in info.get("depends", "").split(",") if d)
         for dep in deps:
             visit(dep, name)
