@@ -116,7 +116,8 @@ class Master:
     def cycle(self, torque_nm: np.ndarray | Sequence[float], feedback_budget: float | None = None) -> Feedback:
         """One cycle: SYNC, feedback (waiting at most ``feedback_budget`` s, default half a period),
         controlwords from the power controllers, RPDOs with ``torque_nm`` (N*m)."""
-        assert self.io is not None, "startup() first"
+        if self.io is None:
+            raise RuntimeError("Master.cycle() before startup()")
         budget = 0.5 * self.period if feedback_budget is None else feedback_budget
         t = self.io.send_sync()
         fb = self.io.wait_feedback(t + budget)

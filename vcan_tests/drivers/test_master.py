@@ -103,8 +103,9 @@ def test_stuck_fault_times_out_with_repeated_edges(rig):
     with pytest.raises(StateTimeout, match=r"node 1: CiA 402: no transition from FAULT towards OPERATION ENABLED "
                                            r"within 0.1 s"):
         m.run_power_sequence(timeout=5.0, feedback_budget=BUDGET)
-    cws = controlwords(rig, 0x201, 4)
-    assert steps(cws)[:4] == [0x0080, 0x0000, 0x0080, 0x0000]
+    cws = steps(controlwords(rig, 0x201, 2))
+    # fault reset edges for as many cycles as fitted in the timeout: 0x80, 0x00, 0x80, ...
+    assert len(cws) >= 2 and cws == [0x0080 if k % 2 == 0 else 0x0000 for k in range(len(cws))]
 
 
 def test_quick_stop_and_disable(rig):

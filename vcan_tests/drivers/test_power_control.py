@@ -70,3 +70,13 @@ def test_quick_stop_and_shutdown_targets():
     assert cws == [0x06, 0x06] and state is State.READY_TO_SWITCH_ON
     with pytest.raises(ValueError):
         pc.request(State.SWITCHED_ON)
+
+
+def test_fault_that_does_not_clear_gets_repeated_edges_then_times_out():
+    pc = PowerControl(4, transition_timeout=0.01)
+    pc.request(State.OPERATION_ENABLED, now=0.0)
+    fault = statusword_for(State.FAULT)
+    assert [pc.update(fault, k * 0.002) for k in range(5)] == [0x80, 0x00, 0x80, 0x00, 0x80]
+    with pytest.raises(StateTimeout, match=r"node 4: CiA 402: no transition from FAULT towards OPERATION ENABLED "
+                                           r"within 0.01 s \(controlword 0x0080, statusword 0x0008\)"):
+        pc.update(fault, 0.011)
