@@ -1,6 +1,6 @@
 """Speed of the cyclic path's computing part: decode a full cycle's TPDOs to SI + encode the RPDOs.
 
-Run with ``python -m pytest vcan_tests/drivers/test_benchmark_cyclic.py -m benchmark -s``; figures are
+Run with ``python -m pytest vcan_tests/drivers/test_cyclic_io_benchmark.py -m benchmark -s``; figures are
 printed (best of several repeats), not asserted.
 """
 from __future__ import annotations
