@@ -9,24 +9,16 @@ runs the drivers' start-up first, and is paced by the wall clock.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-import math
-import signal
 import sys
-import time
-import uuid
 from pathlib import Path
 
-import can
 import numpy as np
 
-from drivers.errors import DeviceError
-from drivers.network import add_bus_arguments, open_bus, open_network
+from drivers.network import add_bus_arguments
 
-from ..busload import check_rate, require_fits
-from ..config import RobotConfig, load_config
-from ..errors import UserError
+from ..config import RobotConfig
+from ..session import Session, SessionOptions
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -47,16 +39,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots at the end")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     return p
-
-
-def _with_rate(cfg: RobotConfig, rate: float | None) -> RobotConfig:
-    if rate is None:
-        return cfg
-    if not (math.isfinite(rate) and 0 < rate <= 10000):
-        raise UserError(f"--rate {rate:g}: must be a number of Hz in (0, 10000]")
-    period_us = 1e6 / rate
-    window = min(cfg.bus.sync_window_us, int(0.9 * period_us))
-    return dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, rate_hz=rate, sync_window_us=window))
 
 
 def _rms(x: np.ndarray) -> float | None:
@@ -96,113 +78,43 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
     return out
 
 
+def options_from_args(args: argparse.Namespace, **overrides) -> SessionOptions:
+    """Session options from the command line (shared with ``timing``)."""
+    kw = dict(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
+              bitrate=args.bitrate, duration=args.duration, seed=args.seed, log_dir=args.log_dir,
+              force=args.force)
+    kw.update(overrides)
+    return SessionOptions(**kw)
+
+
 def run(args: argparse.Namespace) -> int:
-    from ..control import ControllerManager
-    from ..design import design_loop
-    from ..hardware import CanopenHardware
-    from ..loop import ControlLoop, log_columns
-    from ..runlog import CycleLog, plot_run, write_summary
-    from controllers.trajectory import trajectory_from_spec
+    from ..runlog import plot_run, write_summary
 
-    cfg = _with_rate(load_config(args.config), args.rate)
-    rate = cfg.bus.rate_hz
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise UserError(f"--duration {args.duration:g}: must be a positive number of seconds")
-    embedded = args.interface is None and args.channel is None
-    warn = require_fits(check_rate(cfg), args.force)
-    if warn:
-        print(f"warning: {warn}", file=sys.stderr)
-
-    torque_fn = limit = None
-    if cfg.kind == "fivebar":
-        from ..model.rigid import RigidFiveBar
-        from drivers.units import JointScaling
-
-        rigid = RigidFiveBar(cfg, friction=True)
-        hubs = np.array([j.hub_inertia for j in cfg.joints])
-
-        def torque_fn(q, qd, qdd):  # rigid-model inverse dynamics (N*m) for the limit check
-            m = rigid.mass_matrix(q[1], q[2]) + np.diag(hubs)
-            return m @ qdd + rigid.forces(q, qd)
-
-        limit = np.array([JointScaling.from_params(d).max_torque for d in cfg.drives])
-    traj, _ = trajectory_from_spec(args.trajectory, cfg, torque_fn, limit)
-    duration = args.duration if args.duration is not None else traj.duration
-    n_cycles = int(round(duration * rate))
-    design = design_loop(cfg, rate)
-    manager = ControllerManager(cfg, design, traj, damping=not args.no_damping, estimator_mode=args.estimator)
-
-    log_dir = Path(args.log_dir) if args.log_dir else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    opts = options_from_args(args, trajectory=args.trajectory, damping=not args.no_damping,
+                             realtime=args.realtime, estimator=args.estimator)
+    status = _StatusLine(0, 0.0, quiet=args.json)
+    session = Session(opts, status=status)
+    status.n, status.rate = session.n_cycles, session.rate
+    if session.warning:
+        print(f"warning: {session.warning}", file=sys.stderr)
     try:
-        log_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UserError(f"--log-dir {log_dir}: cannot create the run directory: {e.strerror}") from None
-
-    plant = plant_bus = None
-    if embedded:
-        from ..plant.simulator import PlantSimulator
-
-        channel = f"fivebar-embedded-{uuid.uuid4().hex[:8]}"
-        plant_bus = can.Bus(interface="virtual", channel=channel)
-        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
-        plant = PlantSimulator(plant_bus, cfg, seed=args.seed)
-        plant.start()
-    else:
-        # own frames come back so that the CAN trace holds both directions
-        bus = open_bus(args.interface, args.channel, args.bitrate, receive_own_messages=True)
-    network = open_network(bus)
-    log = CycleLog(log_dir, log_columns(cfg.n_joints), capacity=n_cycles + 2)
-    network.notifier.add_listener(_TraceListener(log))
-    from drivers.master import Master
-
-    hw = CanopenHardware(Master(network, cfg), plant)
-    realtime = args.realtime or not embedded
-    status = _StatusLine(n_cycles, rate, quiet=args.json)
-    loop = ControlLoop(hw, manager, log, 1.0 / rate, realtime=realtime, status=status)
-    old = {s: signal.signal(s, lambda num, frm: loop.request_stop(signal.Signals(num).name))
-           for s in (signal.SIGINT, signal.SIGTERM)}
-    res = None
-    try:
-        try:
-            hw.start()
-        except DeviceError as e:
-            raise UserError(f"start-up failed: {e}") from None
-        res = loop.run(n_cycles)
+        res = session.execute()
     finally:
-        stop_s = None
-        try:
-            stop_s = hw.safe_stop()
-        except Exception as e:  # the bus may be gone; the summary says so
-            print(f"warning: safe stop incomplete: {e}", file=sys.stderr)
-        for s, h in old.items():
-            signal.signal(s, h)
         status.done()
-        hw.close()
-        network.disconnect()  # stops the notifier (and the trace) before the log closes
-        log.close()
-        if plant is not None:
-            plant.stop()
-            plant_bus.shutdown()
-    summary = summarize(log, res, cfg, traj, rate, not args.no_damping, log_dir)
-    summary["safe_stop_s"] = stop_s
-    write_summary(log_dir, summary)
+    log = session.log
+    summary = summarize(log, res, session.cfg, session.trajectory, session.rate, opts.damping, session.log_dir)
+    summary["safe_stop_s"] = session.safe_stop_s
+    write_summary(session.log_dir, summary)
     if not args.no_plots and log.n:
-        plot_run(log, cfg.n_joints, log_dir)
+        plot_run(log, session.cfg.n_joints, session.log_dir)
     if args.json:
         print(json.dumps(summary))
     else:
         _print_summary(summary)
+    if session.startup_error:
+        print(f"fivebar-hil run: error: {session.startup_error}", file=sys.stderr)
+        return 2
     return 0 if res.stopped_by == "completed" else 1
-
-
-class _TraceListener(can.Listener):
-    """Feeds every frame on the bus to the run's candump log."""
-
-    def __init__(self, log):
-        self.log = log
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.log.on_message(msg)
 
 
 class _StatusLine:
