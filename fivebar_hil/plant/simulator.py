@@ -51,6 +51,8 @@ __all__ = ["PlantSimulator", "PlantTruth", "PlantCounters", "EMCY_SIMULATION_DIV
 
 #: EMCY / 0x603F code of the drives when the mechanics' state stops being finite
 EMCY_SIMULATION_DIVERGED = 0x6100
+#: longest wait of the receive thread in one call (s): bounds how long stop() takes
+NOTIFIER_CYCLE = 0.05
 #: heartbeat supervision period (s)
 SUPERVISION_PERIOD = 0.005
 #: the TPDO sender sleeps until this long (s) before the deadline, then yields in a loop
@@ -121,6 +123,7 @@ class PlantSimulator:
         self.tpdo_delay = tpdo_delay_us * 1e-6
         self.lock = threading.RLock()
         self.network = canopen.Network(bus)
+        self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE
         self.listener = GuardedListener(self.network, self.lock)
         self.network.listeners = [self.listener]
         self.rng = np.random.default_rng(seed)

@@ -1,0 +1,167 @@
+"""Fixtures of the plant tests: a running plant and an independent canopen master on the same bus.
+
+On the default ``virtual`` interface the plant is a :class:`PlantSimulator` in this
+process on its own bus handle; with ``--can-interface socketcan`` (or any interface that
+reaches other processes) it is started as its own process, ``fivebar-hil plant -i IFACE
+-c CHANNEL``, and the tests talk to it over the bus only.  Either way
+:meth:`PlantHandle.stop` stops it and returns its counters (cross-process: parsed from
+the summary line the command prints on exit, whose exit status must be 0).
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterator
+
+import can
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from canopen_master import Master  # noqa: E402
+
+READY_TIMEOUT = 30.0
+
+
+def plant_command() -> list[str]:
+    """How to start the plant command (the installed script, else the module)."""
+    exe = shutil.which("fivebar-hil")
+    return [exe] if exe else [sys.executable, "-m", "fivebar_hil.cli"]
+
+
+def parse_summary(line: str) -> dict[str, float]:
+    """Counters from the plant command's ``stopped:`` line."""
+    out: dict[str, float] = {}
+    for k, v in re.findall(r"(\w+)=([-0-9.]+)s?", line):
+        out[k] = float(v)
+    return out
+
+
+@dataclass
+class PlantHandle:
+    """A running plant: in this process (``sim``) or as a subprocess (``proc``)."""
+
+    sim: object | None = None
+    bus: can.BusABC | None = None
+    proc: subprocess.Popen | None = None
+    stderr: list[str] = field(default_factory=list)
+    result: dict[str, float] | None = None
+
+    def stop(self) -> dict[str, float]:
+        if self.result is not None:
+            return self.result
+        if self.sim is not None:
+            self.sim.stop()
+            self.bus.shutdown()
+            self.result = {k: float(v) for k, v in self.sim.counters().as_dict().items()}
+            return self.result
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = self.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise AssertionError("the plant did not stop on SIGTERM")
+        self._reader.join(timeout=5)
+        assert rc == 0, f"plant exited with {rc}: {self.stderr[-5:]}"
+        stopped = [ln for ln in self.stderr if ": stopped:" in ln]
+        assert stopped, f"no summary line from the plant: {self.stderr[-5:]}"
+        self.result = parse_summary(stopped[-1])
+        return self.result
+
+    def start_reader(self) -> threading.Event:
+        ready = threading.Event()
+
+        def read() -> None:
+            assert self.proc is not None and self.proc.stderr is not None
+            for line in self.proc.stderr:
+                self.stderr.append(line.rstrip("\n"))
+                if ": ready:" in line:
+                    ready.set()
+        self._reader = threading.Thread(target=read, daemon=True)
+        self._reader.start()
+        return ready
+
+
+def start_plant(interface: str, channel: str, cross_process: bool, config: str = "fivebar", seed: int = 0,
+                tpdo_delay_us: float = 0.0) -> PlantHandle:
+    if not cross_process:
+        from fivebar_hil.config import load_config
+        from fivebar_hil.plant.simulator import PlantSimulator
+
+        bus = can.Bus(interface=interface, channel=channel)
+        sim = PlantSimulator(bus, load_config(config), seed=seed, tpdo_delay_us=tpdo_delay_us)
+        sim.start()
+        return PlantHandle(sim=sim, bus=bus)
+    cmd = plant_command() + ["plant", "-i", interface, "-c", channel, "--config", config, "--seed", str(seed),
+                             "--tpdo-delay-us", str(tpdo_delay_us)]
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    h = PlantHandle(proc=proc)
+    ready = h.start_reader()
+    if not ready.wait(READY_TIMEOUT):
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"plant not ready within {READY_TIMEOUT} s: {h.stderr[-5:]}")
+    return h
+
+
+@pytest.fixture
+def plant_factory(can_interface: str, can_channel: str, cross_process: bool
+                  ) -> Iterator[Callable[..., PlantHandle]]:
+    """``start(config="fivebar", seed=0, tpdo_delay_us=0.0) -> PlantHandle``; all stopped at teardown."""
+    handles: list[PlantHandle] = []
+
+    def start(**kw: object) -> PlantHandle:
+        h = start_plant(can_interface, can_channel, cross_process, **kw)
+        handles.append(h)
+        return h
+    yield start
+    for h in handles:
+        if h.result is None:
+            try:
+                h.stop()
+            except AssertionError:
+                pass
+        if h.proc is not None and h.proc.poll() is None:
+            h.proc.kill()
+            h.proc.wait()
+
+
+@pytest.fixture
+def master_factory(can_interface: str, can_channel: str) -> Iterator[Callable[[], Master]]:
+    masters: list[Master] = []
+
+    def make() -> Master:
+        m = Master(can_interface, can_channel)
+        masters.append(m)
+        return m
+    yield make
+    for m in masters:
+        m.close()
+
+
+@pytest.fixture
+def single(plant_factory, master_factory) -> tuple[PlantHandle, Master]:
+    """The single-link rig (drive 1, gauge 4) and a master, nodes started (OPERATIONAL), drive in mode 10."""
+    p = plant_factory(config="single_link")
+    m = master_factory()
+    time.sleep(0.02)
+    for n in (1,):
+        m.node(n).sdo[0x6060].raw = 10
+    m.nmt(0x01)
+    _settle(m)
+    return p, m
+
+
+def _settle(m: Master) -> None:
+    """Wait until an SDO round trip to node 1 completes (the NMT command before it has been handled)."""
+    m.node(1).sdo[0x1000].raw
