@@ -147,21 +147,3 @@ def master_factory(can_interface: str, can_channel: str) -> Iterator[Callable[[]
     yield make
     for m in masters:
         m.close()
-
-
-@pytest.fixture
-def single(plant_factory, master_factory) -> tuple[PlantHandle, Master]:
-    """The single-link rig (drive 1, gauge 4) and a master, nodes started (OPERATIONAL), drive in mode 10."""
-    p = plant_factory(config="single_link")
-    m = master_factory()
-    time.sleep(0.02)
-    for n in (1,):
-        m.node(n).sdo[0x6060].raw = 10
-    m.nmt(0x01)
-    _settle(m)
-    return p, m
-
-
-def _settle(m: Master) -> None:
-    """Wait until an SDO round trip to node 1 completes (the NMT command before it has been handled)."""
-    m.node(1).sdo[0x1000].raw

@@ -1,0 +1,160 @@
+"""The simulated drive's CiA 402 behaviour: power state machine, CST torque, quick stop, faults, heartbeat loss."""
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from canopen_master import HEARTBEAT, NMT_START, TPDO1, sw_state
+
+MASTER = 127
+
+
+@pytest.fixture
+def rig(plant_factory, master_factory):
+    """Single-link rig, drive 1 in mode 10, nodes OPERATIONAL."""
+    p = plant_factory(config="single_link")
+    m = master_factory()
+    d = m.node(1)
+    d.sdo[0x6060].raw = 10
+    m.nmt(NMT_START)
+    d.sdo[0x1000].raw
+    return p, m, d
+
+
+def states(m, seq, torque=0):
+    return [sw_state(m.drive_cycle([1], cw, torque)[1][0]) for cw in seq]
+
+
+def test_power_state_machine_over_rpdo(rig):
+    _, m, _ = rig
+    assert states(m, [0x00, 0x06, 0x07, 0x0F, 0x07, 0x06, 0x00]) == [
+        "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "SWITCHED ON",
+        "READY TO SWITCH ON", "SWITCH ON DISABLED"]
+    # 3 + 4 in one step; disable voltage from OPERATION ENABLED; enable from SWITCH ON DISABLED refused
+    assert states(m, [0x06, 0x0F, 0x0D, 0x0F, 0x06, 0x0F]) == [
+        "READY TO SWITCH ON", "OPERATION ENABLED", "SWITCH ON DISABLED", "SWITCH ON DISABLED",
+        "READY TO SWITCH ON", "OPERATION ENABLED"]
+    # quick stop from a state other than OPERATION ENABLED: straight to SWITCH ON DISABLED
+    assert states(m, [0x06, 0x02]) == ["READY TO SWITCH ON", "SWITCH ON DISABLED"]
+
+
+def test_controlword_by_sdo(rig):
+    _, _, d = rig
+    for cw, state in ((0x06, "READY TO SWITCH ON"), (0x07, "SWITCHED ON"), (0x0F, "OPERATION ENABLED"),
+                      (0x00, "SWITCH ON DISABLED")):
+        d.sdo[0x6040].raw = cw
+        assert sw_state(d.sdo[0x6041].raw) == state
+
+
+def test_no_torque_unless_enabled_in_cst(rig):
+    _, m, d = rig
+    for cw in (0x06, 0x07):
+        _, _, torque, _ = m.drive_cycle([1], cw, 400)[1]
+        assert torque == 0
+    sw, _, torque, _ = m.drive_cycle([1], 0x0F, 400)[1]
+    assert (sw_state(sw), torque) == ("OPERATION ENABLED", 400)
+    d.sdo[0x6060].raw = 0                       # no mode: enabled, but no torque
+    sw, _, torque, _ = m.drive_cycle([1], 0x0F, 400)[1]
+    assert (sw_state(sw), torque, sw & 0x1000) == ("OPERATION ENABLED", 0, 0)
+    d.sdo[0x6060].raw = 10
+    assert m.drive_cycle([1], 0x0F, 400)[1][2] == 400
+
+
+@pytest.mark.parametrize("option", [1, 2, 3])
+def test_quick_stop_ramps_the_torque_to_zero_then_disables(rig, option):
+    _, m, d = rig
+    d.sdo[0x605A].raw = option
+    m.enable([1])
+    assert m.drive_cycle([1], 0x0F, 700)[1][2] == 700
+    seen = []
+    for _ in range(12):
+        sw, _, torque, _ = m.drive_cycle([1], 0x02, 700)[1]
+        seen.append((sw_state(sw), torque))
+        if seen[-1][0] == "SWITCH ON DISABLED":
+            break
+    names = [s for s, _ in seen]
+    torques = [t for _, t in seen]
+    assert names[-1] == "SWITCH ON DISABLED" and torques[-1] == 0
+    qsa = [t for s, t in seen if s == "QUICK STOP ACTIVE"]
+    assert len(qsa) >= 2 and qsa[-1] == 0 and all(a > b for a, b in zip(qsa, qsa[1:]))
+    assert set(names[:-1]) == {"QUICK STOP ACTIVE"}
+    # enable operation during the stop does not resume it
+    m.enable([1])
+    assert m.drive_cycle([1], 0x0F, 100)[1][2] == 100
+
+
+def test_quick_stop_option_0_disables_at_once(rig):
+    _, m, d = rig
+    d.sdo[0x605A].raw = 0
+    m.enable([1])
+    m.drive_cycle([1], 0x0F, 500)
+    sw, _, torque, _ = m.drive_cycle([1], 0x02, 500)[1]
+    assert (sw_state(sw), torque) == ("SWITCH ON DISABLED", 0)
+
+
+def _lose_heartbeat(m, d, option):
+    d.sdo[0x6007].raw = option
+    d.sdo[0x1016][1].raw = (MASTER << 16) | 150
+    task = m.network.bus.send_periodic(
+        __import__("can").Message(arbitration_id=HEARTBEAT + MASTER, data=b"\x05", is_extended_id=False), 0.02)
+    m.enable([1])
+    fb = m.drive_cycle([1], 0x0F, 300)[1]
+    assert sw_state(fb[0]) == "OPERATION ENABLED"
+    time.sleep(0.3)                              # heartbeats keep coming: nothing happens
+    assert m.emcys(1) == []
+    mark = m.log.mark()
+    task.stop()
+    return mark
+
+
+QSA, SOD = "QUICK STOP ACTIVE", "SWITCH ON DISABLED"
+
+
+@pytest.mark.parametrize("option,expect", [(0, ["OPERATION ENABLED"] * 6), (1, ["FAULT"] * 6), (2, [SOD] * 6),
+                                           (3, [QSA, QSA] + [SOD] * 4)])
+def test_heartbeat_loss_reaction(rig, option, expect):
+    _, m, d = rig
+    mark = _lose_heartbeat(m, d, option)
+    m.wait_emcy(1, 0x8130, mark, timeout=3)
+    codes = [c for c, _, _ in m.emcys(1, mark)]
+    assert codes == [0x8130]
+    # the master goes on commanding enable + 300 per-mille: the reaction holds
+    fb = [m.drive_cycle([1], 0x0F, 300)[1] for _ in range(6)]
+    assert [sw_state(f[0]) for f in fb] == expect
+    assert [f[2] for f in fb] == ([300] * 6 if option == 0 else [100, 0, 0, 0, 0, 0] if option == 3 else [0] * 6)
+    if option == 1:
+        assert d.sdo[0x603F].raw == 0x8130
+        assert d.sdo[0x1001].raw & 0x11 == 0x11           # generic + communication
+        _, reg, _ = m.emcys(1, mark)[0]
+        assert reg & 0x01
+    assert d.sdo[0x1001].raw & 0x10
+
+
+def test_fault_reset(rig):
+    _, m, d = rig
+    mark = _lose_heartbeat(m, d, 1)
+    m.wait_emcy(1, 0x8130, mark, timeout=3)
+    assert sw_state(m.drive_cycle([1], 0x0F, 300)[1][0]) == "FAULT"
+    assert m.drive_cycle([1], 0x0F, 300)[1][2] == 0
+    reset_mark = m.log.mark()
+    assert sw_state(m.drive_cycle([1], 0x80)[1][0]) == "SWITCH ON DISABLED"     # rising edge of bit 7
+    m.wait_emcy(1, 0x0000, reset_mark)
+    assert d.sdo[0x603F].raw == 0 and d.sdo[0x1001].raw == 0
+    assert [sw_state(m.drive_cycle([1], cw)[1][0]) for cw in (0x06, 0x07, 0x0F)][-1] == "OPERATION ENABLED"
+
+
+def test_heartbeat_supervision_starts_with_the_first_heartbeat(rig):
+    _, m, d = rig
+    d.sdo[0x1016][1].raw = (MASTER << 16) | 50
+    d.sdo[0x6007].raw = 1
+    m.enable([1])
+    time.sleep(0.3)                              # never heard the master: no supervision yet
+    assert sw_state(m.drive_cycle([1], 0x0F)[1][0]) == "OPERATION ENABLED"
+    assert m.emcys(1) == []
+    d.sdo[0x1016][1].raw = 0                     # 0: off
+    m.send(HEARTBEAT + MASTER, b"\x05")
+    time.sleep(0.3)
+    assert sw_state(m.drive_cycle([1], 0x0F)[1][0]) == "OPERATION ENABLED"
+    assert m.emcys(1) == []
+    assert m.log.since(0, TPDO1 + 1)
