@@ -46,10 +46,16 @@ class CanopenHardware:
         self.n = master.n_joints
         self._zero = np.zeros(self.n)
 
-    def start(self, enable_timeout: float = 3.0) -> None:
-        """Start-up of every device and the power sequence to OPERATION ENABLED (zero torque)."""
+    def start(self, enable_timeout: float = 3.0, lockstep: bool = False) -> None:
+        """Start-up of every device and the power sequence to OPERATION ENABLED (zero torque).
+
+        ``lockstep``: each SYNC of the power sequence waits for all its TPDOs (up to
+        ``enable_timeout``), so against the embedded plant the sequence always takes
+        the same number of SYNCs and a seeded run is reproducible.
+        """
         self.master.startup()
-        self.master.run_power_sequence(State.OPERATION_ENABLED, timeout=enable_timeout)
+        budget = enable_timeout / 4 if lockstep else None
+        self.master.run_power_sequence(State.OPERATION_ENABLED, timeout=enable_timeout, feedback_budget=budget)
 
     def sync(self) -> float:
         return self.master.io.send_sync()

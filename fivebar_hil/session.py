@@ -161,7 +161,7 @@ class Session:
                for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             try:
-                hw.start()
+                hw.start(lockstep=not realtime)
             except DeviceError as e:
                 self.startup_error = f"start-up failed: {e}"
                 self.result = LoopResult(stopped_by=self.startup_error)
