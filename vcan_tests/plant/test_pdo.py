@@ -5,7 +5,6 @@ import struct
 import time
 
 import can
-import pytest
 
 from canopen_master import (GAUGE_EDS, NMT_START, RPDO1, SYNC, TPDO1, TPDO2, rpdo1, sw_state, tpdo1)
 

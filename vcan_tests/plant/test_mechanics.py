@@ -1,0 +1,155 @@
+"""The plant's mechanics and sensor models, against independent references."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from drivers.units import GaugeScaling, JointScaling
+from fivebar_hil.config import load_config
+from fivebar_hil.model.beam import modes_for
+from fivebar_hil.model.single_link import single_link_matrices
+from fivebar_hil.plant.physics import (RHO_H_MAX, FiveBarMechanics, SingleLinkMechanics, make_mechanics,
+                                       spectral_radius, substeps_for)
+from fivebar_hil.plant.sensors import Encoder, StrainGauge, TorqueStage
+
+SINGLE = load_config("single_link")
+FIVEBAR = load_config("fivebar")
+DT = SINGLE.bus.period
+
+
+def frictionless(cfg):
+    return dataclasses.replace(cfg, joints=tuple(dataclasses.replace(j, viscous=0.0, coulomb=0.0)
+                                                 for j in cfg.joints))
+
+
+def zoh_reference(cfg, dt):
+    """Exact zero-order-hold discretisation (matrix exponential) of the linear single link."""
+    modes = modes_for(cfg.beam)
+    M, K, B = single_link_matrices(modes, cfg.joints[0].hub_inertia)
+    n = M.shape[0]
+    D = np.diag(np.r_[0.0, 2 * cfg.beam.damping_ratio * modes.omega])
+    mi = np.linalg.inv(M)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-mi @ K, -mi @ D]])
+    big = np.zeros((2 * n + 1, 2 * n + 1))
+    big[:2 * n, :2 * n] = A
+    big[:2 * n, 2 * n] = np.r_[np.zeros(n), mi @ B]
+    e = scipy.linalg.expm(big * dt)
+    return e[:2 * n, :2 * n], e[:2 * n, 2 * n], modes, n
+
+
+def test_single_link_rk4_matches_the_exact_discretisation():
+    cfg = frictionless(SINGLE)
+    m = SingleLinkMechanics(cfg)
+    phi, gam, modes, n = zoh_reference(cfg, DT)
+    gauge = modes.surface_strain(cfg.beam.gauge_position, cfg.beam.thickness)
+    torque = 0.3 * np.sign(np.sin((np.arange(500) + 0.5) * DT * 2 * np.pi * 3))     # 3 Hz square wave
+    x = np.zeros(2 * n)
+    th, th_ref, st, st_ref = [], [], [], []
+    for T in torque:
+        m.step(np.array([T]), DT)
+        x = phi @ x + gam * T
+        th.append(m.q[0]), th_ref.append(x[0]), st.append(m.root_strain), st_ref.append(gauge @ x[1:n])
+    th, th_ref, st, st_ref = map(np.array, (th, th_ref, st, st_ref))
+    assert np.max(np.abs(th - th_ref)) < 1e-6 * np.max(np.abs(th_ref))
+    assert np.max(np.abs(st - st_ref)) < 3e-4 * np.max(np.abs(st_ref))
+    assert m.t == pytest.approx(500 * DT)
+
+
+def test_single_link_angular_momentum_is_the_torque_impulse():
+    """Without friction dL/dt = T exactly, L = (I_h + I_b) theta' + gamma . eta' (damping is internal)."""
+    cfg = frictionless(SINGLE)
+    m = SingleLinkMechanics(cfg)
+    modes = m.modes
+    impulse = 0.0
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        T = rng.uniform(-0.5, 0.5)
+        m.step(np.array([T]), DT)
+        impulse += T * DT
+    x = m.state
+    n = m.n
+    L = (cfg.joints[0].hub_inertia + modes.inertia_about_root) * x[n] + modes.gamma @ x[n + 1:]
+    assert L == pytest.approx(impulse, rel=1e-9, abs=1e-12)
+
+
+def test_single_link_friction_stops_it_and_strain_sign():
+    m = SingleLinkMechanics(SINGLE)
+    m.step(np.array([0.2]), DT)
+    m.step(np.array([0.2]), DT)
+    # the strip lags behind the accelerating hub: w < 0, w'' < 0 at the root, so the gauge side is compressed
+    assert m.qd[0] > 0 and m.tip_deflection < 0 and m.root_strain < 0
+    for _ in range(1500):
+        m.step(np.array([0.0]), DT)
+    assert abs(m.qd[0]) < 1e-3                  # Coulomb + viscous friction brought the hub to rest
+
+
+def test_fivebar_energy_is_conserved_without_losses():
+    m = FiveBarMechanics(FIVEBAR, friction=False, damping=False)
+    e0 = sum(m.model.energy(m.state))
+    for k in range(250):
+        m.step(np.array([0.0, 0.0, 0.0]), DT)
+    kin, pot = m.model.energy(m.state)
+    assert kin > 0.1                            # it did fall
+    assert abs(kin + pot - e0) < 1e-8 * kin
+
+
+def test_fivebar_mechanics_outputs_are_the_models():
+    m = make_mechanics(FIVEBAR)
+    assert isinstance(m, FiveBarMechanics) and m.n_joints == 3
+    for _ in range(20):
+        m.step(np.array([1.0, 0.0, 0.0]), DT)
+    q = m.state[:m.n]
+    assert m.tip_deflection == m.model.tip_deflection(q) != 0
+    assert m.root_strain == pytest.approx(float(m.model.strain(q, FIVEBAR.beam.gauge_position)))
+    assert list(m.q) == list(q[:3])
+    with pytest.raises(ValueError):
+        m.step(np.array([math.nan, 0.0, 0.0]), DT)
+
+
+def test_substeps_bound_the_step():
+    for rho in (1.0, 250.0, 999.0, 1333.0, 5e4):
+        for dt in (1e-3, 2e-3, 1e-2):
+            n = substeps_for(rho, dt)
+            assert rho * dt / n <= RHO_H_MAX
+            assert n == 1 or rho * dt / (n - 1) > RHO_H_MAX
+    m = SingleLinkMechanics(SINGLE)
+    assert m.rho == pytest.approx(spectral_radius(m._f, m.state.tolist()))
+    # the highest mode of the free link is slower than rho (it cannot be faster than the fastest dynamics)
+    modes = modes_for(SINGLE.beam)
+    M, K, _ = single_link_matrices(modes, SINGLE.joints[0].hub_inertia)
+    w_max = math.sqrt(max(scipy.linalg.eigh(K, M, eigvals_only=True)))
+    assert w_max <= m.rho * (1 + 1e-6)
+    assert w_max * DT / m.substeps(DT) <= RHO_H_MAX
+
+
+def test_encoder_and_torque_stage():
+    s = JointScaling.from_params(SINGLE.drives[0])
+    enc = Encoder(s)
+    inc = 2 * math.pi / (s.encoder_increments * s.gear_ratio)
+    assert enc.position(10.4 * inc) == 10 and enc.position(-10.6 * inc) == -11
+    assert enc.velocity(123.4 * inc) == 123
+    assert TorqueStage.command(500, 2000) == (500, False)
+    assert TorqueStage.command(2500, 2000) == (2000, True)
+    assert TorqueStage.command(-32768, 2000) == (-2000, True)
+    assert TorqueStage.command(30000, 65535) == (30000, False)
+    assert TorqueStage(s).to_si(1000) == pytest.approx(s.rated_torque * s.gear_ratio)
+
+
+def test_strain_gauge_noise_and_saturation():
+    p = SINGLE.gauge
+    scale = GaugeScaling.from_params(p)
+    g = StrainGauge(scale, p.noise_std, np.random.default_rng(11))
+    strain = 1000 * p.strain_per_count
+    counts = np.array([g.sample(strain) for _ in range(20000)])
+    assert abs(counts.mean() - 1000) < 0.1
+    # rounding adds 1/12 count^2 of variance to the noise
+    expect = math.sqrt((p.noise_std / p.strain_per_count) ** 2 + 1 / 12)
+    assert counts.std() == pytest.approx(expect, rel=0.03)
+    assert g.sample(1.0) == scale.count_max and g.saturated(scale.count_max)
+    assert g.sample(-1.0) == scale.count_min
+    quiet = StrainGauge(scale, 0.0, np.random.default_rng(0))
+    assert quiet.sample(-2.4 * p.strain_per_count) == -2
