@@ -20,6 +20,7 @@ COMMANDS = {
     "busload": "fivebar_hil.commands.busload",
     "plant": "fivebar_hil.commands.plant",
     "run": "fivebar_hil.commands.run",
+    "timing": "fivebar_hil.commands.timing",
 }
 
 

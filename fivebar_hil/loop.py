@@ -81,8 +81,8 @@ class ControlLoop:
         i_act = [cols[f"tau{j}_actual"] for j in range(1, n + 1)]
         i_true = [cols[f"q{j}_true"] for j in range(1, n + 1)]
         self.mgr.prepare(n_cycles)
-        pacer = Pacer(self.period) if self.realtime else None
         res.conditions = enter_realtime() if self.realtime else None
+        pacer = Pacer(self.period) if self.realtime else None  # t0 after the GC freeze, not before
         # the plant's truth after cycle k's step is the state at SYNC k+1: keep it for the next row
         truth = self.hw.truth()
         wall0 = time.monotonic()

@@ -88,10 +88,12 @@ class Pacer:
     """Absolute schedule t0 + k*P; ``wait(k)`` sleeps until shortly before slot k, then spins.
 
     ``spin_s`` is the final stretch spent spinning (sleep wake-up jitter is
-    typically 50-100 us on a general-purpose kernel).
+    typically 50-100 us on a general-purpose kernel).  The spin yields with
+    ``time.sleep(0)``, which releases the GIL: the bus threads of the same
+    process (the notifiers receiving the TPDOs) must not wait for the loop.
     """
 
-    def __init__(self, period: float, spin_s: float = 200e-6, t0: float | None = None):
+    def __init__(self, period: float, spin_s: float = 150e-6, t0: float | None = None):
         self.period = period
         self.spin_s = spin_s
         self.t0 = time.monotonic() + period if t0 is None else t0
@@ -110,3 +112,4 @@ class Pacer:
             now = time.monotonic()
             if now >= due:
                 return now - due
+            time.sleep(0)

@@ -40,6 +40,8 @@ override :meth:`reset_application`, :meth:`check_value`, :meth:`on_value`,
 """
 from __future__ import annotations
 
+import collections
+
 import logging
 import threading
 import time
@@ -181,6 +183,8 @@ class SimulatedNode:
         self._tpdos: list[_Pdo] = []
         self._latched: dict[int, tuple[tuple[Key, ...], tuple[int, ...]]] = {}
         self._last_sync_ts: float | None = None
+        #: arrival of each synchronous RPDO after the SYNC before it (us, bus time stamps), for the timing suite
+        self.rpdo_arrivals_us: collections.deque[float] = collections.deque(maxlen=1_000_000)
         self._consumers: list[_Consumer] = []
         self._subs: dict[str, list[tuple[int, Callback]]] = {}
         self.node.add_write_callback(self._check_write)
@@ -538,6 +542,8 @@ class SimulatedNode:
                     self._apply(p.codec.keys, vals)
                     continue
                 window = self.sync_window_us()
+                if self._last_sync_ts is not None:
+                    self.rpdo_arrivals_us.append((timestamp - self._last_sync_ts) * 1e6)
                 if window and self._last_sync_ts is not None and (timestamp - self._last_sync_ts) * 1e6 > window:
                     self.counters.late_rpdos += 1
                     self.counters.late_in_row += 1

@@ -195,6 +195,11 @@ class PlantSimulator:
             m = self.mechanics
             return PlantTruth(m.t, m.q, m.qd, m.tip_deflection, m.root_strain, self._applied.copy(), self._syncs)
 
+    def rpdo_arrivals_us(self) -> list[float]:
+        """Every synchronous RPDO's arrival after its SYNC (us), all drives, as the drives saw them."""
+        with self.lock:
+            return [v for d in self.drives for v in d.rpdo_arrivals_us]
+
     def counters(self) -> PlantCounters:
         """Statistics since start."""
         with self.lock:

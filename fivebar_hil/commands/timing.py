@@ -1,0 +1,97 @@
+"""``fivebar-hil timing``: does the real-time loop meet its deadlines on this machine and bus?
+
+Runs the loop paced by the wall clock (embedded plant when no ``-i/-c``,
+else the plant or the drives on the bus), holding the robot still with the
+full controller running, and measures every cycle against its schedule.
+Exit status: 0 within budget, 1 over budget, 2 bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from drivers.network import add_bus_arguments
+
+from ..session import Session, SessionOptions
+from ..timing import default_budget, evaluate, format_table, load_budget, plot_histograms
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("timing", help="measure loop timing against its deadlines",
+                       description=__doc__.splitlines()[0])
+    add_bus_arguments(p)
+    p.add_argument("--config", default=None, help="robot description (TOML file, or 'fivebar' / 'single_link')")
+    p.add_argument("--rate", type=float, default=None, help="loop = SYNC rate in Hz (default: the config's)")
+    p.add_argument("--duration", type=float, default=10.0, help="measurement length in s (default 10)")
+    p.add_argument("--plant-tpdo-delay-us", type=float, default=0.0, dest="tpdo_delay_us",
+                   help="embedded plant: hold the TPDOs this long after SYNC (proves the measurement)")
+    p.add_argument("--budget", default=None, help="TOML file with a [budget] table overriding the defaults")
+    p.add_argument("--report", default=None, help="report directory (default: runs/timing-<date-time>)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the embedded plant's sensor noise")
+    p.add_argument("--force", action="store_true", help="run even if the bus load exceeds the budget")
+    p.add_argument("--json", action="store_true", help="print the report as one JSON object")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    report_dir = Path(args.report) if args.report else Path("runs") / time.strftime("timing-%Y%m%d-%H%M%S")
+    opts = SessionOptions(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
+                          bitrate=args.bitrate, trajectory="hold", duration=args.duration, damping=True,
+                          realtime=True, seed=args.seed, log_dir=str(report_dir), force=args.force,
+                          tpdo_delay_us=args.tpdo_delay_us)
+    session = Session(opts)
+    order = session.busload.order
+    budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s)
+    if args.budget:
+        budget = load_budget(args.budget, budget)
+    if session.warning:
+        print(f"warning: {session.warning}", file=sys.stderr)
+    where = "embedded plant" if opts.embedded else f"{args.interface or 'default'}:{args.channel}"
+    if not args.json:
+        print(f"timing: {session.n_cycles} cycles at {session.rate:g} Hz ({where}) ...", file=sys.stderr)
+    res = session.execute()
+    if session.startup_error:
+        print(f"fivebar-hil timing: error: {session.startup_error}", file=sys.stderr)
+        return 2
+    log = session.log
+    cols = {m: log.column(m) for m in ("sync_lateness_us", "feedback_latency_us", "compute_us",
+                                       "command_latency_us")}
+    if session.plant is not None:
+        cols["rpdo_arrival_us"] = np.asarray(session.plant.rpdo_arrivals_us(), dtype=float)
+    rc = res.conditions
+    conditions = {
+        "kernel": f"{platform.system()} {platform.release()}",
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "policy": rc.policy if rc else "SCHED_OTHER",
+        "priority": rc.priority if rc else 0,
+        "affinity": rc.affinity if rc else [],
+        "mlockall": rc.mlockall if rc else False,
+        "gc_frozen": rc.gc_frozen if rc else False,
+        "notes": rc.notes if rc else [],
+        "rate_hz": session.rate,
+        "interface": "virtual (embedded plant)" if opts.embedded else where,
+        "plant_tpdo_delay_us": args.tpdo_delay_us,
+        "run_length_s": res.cycles / session.rate,
+        "stopped_by": res.stopped_by,
+    }
+    rep = evaluate(cols, res.deadline_misses, session.rate, budget, conditions)
+    if res.stopped_by != "completed":
+        rep.violations.append(f"run stopped early: {res.stopped_by}")
+    out = rep.as_dict()
+    report_dir.mkdir(parents=True, exist_ok=True)
+    plot_histograms(cols, rep, report_dir / "timing.png")
+    (report_dir / "timing.json").write_text(json.dumps(out, indent=2) + "\n")
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(format_table(rep))
+        print(f"report: {report_dir / 'timing.png'}, {report_dir / 'timing.json'}")
+    return 0 if rep.verdict == "pass" else 1

@@ -1,0 +1,105 @@
+"""`fivebar-hil timing`: it measures what it claims (an injected TPDO delay is seen), reports, and judges."""
+import json
+
+import numpy as np
+import pytest
+
+from fivebar_hil.cli import main
+from fivebar_hil.timing import Budget, default_budget, evaluate, load_budget, stats
+from fivebar_hil.errors import UserError
+
+
+def _timing(capsys, tmp_path, name, *extra):
+    rc = main(["timing", "--report", str(tmp_path / name), "--json", *extra])
+    out = capsys.readouterr().out.strip().splitlines()
+    return rc, json.loads(out[-1])
+
+
+@pytest.mark.timing
+def test_injected_tpdo_delay_shifts_feedback_latency(capsys, tmp_path):
+    """The plant holds its TPDOs N us after SYNC: the measured feedback latency moves by N (same run, relative)."""
+    med = {}
+    for n_us in (1000, 4000, 7000):
+        rc, rep = _timing(capsys, tmp_path, f"d{n_us}", "--rate", "50", "--duration", "1.5",
+                          "--plant-tpdo-delay-us", str(n_us))
+        assert rc in (0, 1)  # the verdict may be either on a loaded machine; the measurement is what counts
+        med[n_us] = rep["metrics"]["feedback_latency_us"]["p50"]
+        assert rep["conditions"]["plant_tpdo_delay_us"] == n_us
+    assert med[1000] > 1000
+    assert med[4000] - med[1000] == pytest.approx(3000, abs=1000), med
+    assert med[7000] - med[1000] == pytest.approx(6000, abs=1000), med
+
+
+def test_report_shape_and_files(capsys, tmp_path):
+    rc, rep = _timing(capsys, tmp_path, "r", "--rate", "100", "--duration", "0.5")
+    assert rc in (0, 1)
+    assert set(rep) >= {"samples", "rate_hz", "deadline_misses", "verdict", "metrics", "conditions"}
+    assert rep["samples"] == 50 and rep["rate_hz"] == 100
+    for m in ("sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "rpdo_arrival_us"):
+        s = rep["metrics"][m]
+        assert s["p50"] <= s["p90"] <= s["p99"] <= s["p999"] <= s["max"]
+    # every synchronous RPDO of the 3 drives seen by the plant, after its SYNC
+    assert rep["metrics"]["rpdo_arrival_us"]["n"] >= 3 * 50 and rep["metrics"]["rpdo_arrival_us"]["p50"] > 0
+    c = rep["conditions"]
+    assert {"kernel", "policy", "priority", "affinity", "rate_hz", "interface"} <= set(c)
+    assert (tmp_path / "r" / "timing.png").stat().st_size > 0
+    assert json.loads((tmp_path / "r" / "timing.json").read_text())["samples"] == 50
+
+
+def test_verdict_follows_budget_file(capsys, tmp_path):
+    loose = tmp_path / "loose.toml"
+    loose.write_text("[budget]\nsync_lateness_us = 1e9\nfeedback_latency_us = 1e9\ncompute_us = 1e9\n"
+                     "command_latency_us = 1e9\nrpdo_arrival_us = 1e9\ndeadline_misses = 1000000\n")
+    tight = tmp_path / "tight.toml"
+    tight.write_text("[budget]\ncompute_us = 0\n")
+    rc, rep = _timing(capsys, tmp_path, "l", "--rate", "100", "--duration", "0.3", "--budget", str(loose))
+    assert rc == 0 and rep["verdict"] == "pass"
+    rc, rep = _timing(capsys, tmp_path, "t", "--rate", "100", "--duration", "0.3", "--budget", str(tight))
+    assert rc == 1 and rep["verdict"] == "fail" and any("compute_us" in v for v in rep["violations"])
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[budget]\ncompute = 5\n", "unknown key 'compute'"),
+    ("[budget]\ncompute_us = -1\n", "compute_us = -1"),
+    ("[limits]\ncompute_us = 5\n", "expected one [budget] table"),
+    ("[budget\n", "not valid TOML"),
+])
+def test_bad_budget_file(tmp_path, text, needle):
+    f = tmp_path / "b.toml"
+    f.write_text(text)
+    with pytest.raises(UserError, match=needle.replace("[", r"\[")):
+        load_budget(f, default_budget(0.002, 3e-4, 8e-4))
+
+
+def test_bad_budget_file_cli_one_line(capsys, tmp_path):
+    f = tmp_path / "b.toml"
+    f.write_text("[budget]\ncompute_us = 'fast'\n")
+    rc = main(["timing", "--report", str(tmp_path / "x"), "--budget", str(f), "--duration", "0.2"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "compute_us" in err[0]
+
+
+def test_rate_over_bus_budget_refused(capsys, tmp_path):
+    rc = main(["timing", "--report", str(tmp_path / "x"), "--rate", "1000"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "over the 70 % budget" in err[-1]
+
+
+def test_default_budget_from_period_and_wire_times():
+    b = default_budget(0.002, rpdo_wire_s=285e-6, tpdo_wire_s=820e-6)
+    assert b.command_latency_us == pytest.approx(2000 - 285 - 100)
+    assert b.feedback_latency_us == pytest.approx(820 + 400)
+    assert b.sync_lateness_us == pytest.approx(200) and b.compute_us == pytest.approx(500)
+
+
+def test_stats_and_evaluate_against_numpy():
+    rng = np.random.default_rng(0)
+    x = rng.exponential(100.0, 10000)
+    s = stats(x)
+    assert s["p99"] == pytest.approx(np.percentile(x, 99)) and s["max"] == x.max() and s["n"] == 10000
+    cols = {"sync_lateness_us": x, "feedback_latency_us": x, "compute_us": x, "command_latency_us": x}
+    b = Budget(1e9, 1e9, 10.0, 1e9, 1e9, 0)
+    rep = evaluate(cols, 0, 500.0, b, {})
+    assert rep.verdict == "fail" and rep.violations == [f"compute_us p99 {s['p99']:.0f} us > budget 10 us"]
+    assert evaluate(cols, 3, 500.0, Budget(1e9, 1e9, 1e9, 1e9, 1e9, 2), {}).violations == \
+        ["deadline misses 3 > budget 2"]
