@@ -11,6 +11,8 @@ exit status 0.  A bus that cannot be opened is reported in one line, exit status
 from __future__ import annotations
 
 import argparse
+import gc
+import logging
 import math
 import signal
 import sys
@@ -58,11 +60,35 @@ def _open_bus(kw: dict[str, Any]):
         return can.Bus(**kw)
     except can.CanInterfaceNotImplementedError as e:
         if "interface" not in kw and "None" in str(e):
-            raise UserError("no CAN interface given: use -i, CAN_INTERFACE or a python-can configuration file") \
-                from None
-        raise UserError(f"cannot open the CAN bus ({where}): {e}") from None
+            why = "no CAN interface given: use -i, CAN_INTERFACE or a python-can configuration file"
+        else:
+            why = f"cannot open the CAN bus ({where}): {e}"
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as e:
-        raise UserError(f"cannot open the CAN bus ({where}): {type(e).__name__}: {e}") from None
+        why = f"cannot open the CAN bus ({where}): {type(e).__name__}: {e}"
+    _collect_quietly()
+    raise UserError(why)
+
+
+def _collect_quietly() -> None:
+    """Collect a half-built bus now, without python-can's "not properly shut down" warning."""
+    logger = logging.getLogger("can")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        gc.collect()
+    finally:
+        logger.setLevel(level)
+
+
+def _resolved(kw: dict[str, Any]) -> str:
+    """``interface channel`` as python-can resolved them (given options, then its configuration)."""
+    import can
+
+    try:
+        c = can.util.load_config(config=dict(kw))
+    except Exception:  # noqa: BLE001 - only for the ready line
+        c = dict(kw)
+    return f"{c.get('interface')} {c.get('channel')}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,7 +102,9 @@ def run(args: argparse.Namespace) -> int:
 
     from ..plant.simulator import PlantSimulator
 
-    bus = _open_bus(_bus_kwargs(args))
+    kw = _bus_kwargs(args)
+    bus = _open_bus(kw)
+    resolved = _resolved(kw)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     sim = None
@@ -85,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         sim.start()
         ids = ", ".join(str(d.id) for d in sim.drives)
         print(f"{PROG}: ready: {cfg.name} ({cfg.kind}), drives {ids}, gauge {sim.gauge.id} on "
-              f"{bus.channel_info}; seed {args.seed}", file=sys.stderr, flush=True)
+              f"{resolved}; seed {args.seed}", file=sys.stderr, flush=True)
         while not stop.wait(0.5):
             pass
     finally:

@@ -7,7 +7,9 @@ the tests in this folder and by ``acceptance_master.py`` (run as a script).
 """
 from __future__ import annotations
 
+import shutil
 import struct
+import sys
 import threading
 import time
 from pathlib import Path
@@ -32,6 +34,12 @@ SW_STATES = {
     "OPERATION ENABLED": (0x6F, 0x27), "QUICK STOP ACTIVE": (0x6F, 0x07), "FAULT": (0x4F, 0x08),
     "NOT READY TO SWITCH ON": (0x4F, 0x00), "FAULT REACTION ACTIVE": (0x4F, 0x0F),
 }
+
+
+def plant_command() -> list[str]:
+    """How to start ``fivebar-hil`` (the installed script, else the module with this interpreter)."""
+    exe = shutil.which("fivebar-hil")
+    return [exe] if exe else [sys.executable, "-m", "fivebar_hil.cli"]
 
 
 def sw_state(sw: int) -> str:

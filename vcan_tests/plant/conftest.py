@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -24,15 +23,9 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from canopen_master import Master  # noqa: E402
+from canopen_master import Master, plant_command  # noqa: E402
 
 READY_TIMEOUT = 30.0
-
-
-def plant_command() -> list[str]:
-    """How to start the plant command (the installed script, else the module)."""
-    exe = shutil.which("fivebar-hil")
-    return [exe] if exe else [sys.executable, "-m", "fivebar_hil.cli"]
 
 
 def parse_summary(line: str) -> dict[str, float]:
