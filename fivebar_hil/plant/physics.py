@@ -120,8 +120,10 @@ class _Rk4Mechanics:
 
     n_joints: int
 
-    def __init__(self, rhs_list: RhsList, n: int, n_joints: int, q0: Sequence[float]) -> None:
+    def __init__(self, rhs_list: RhsList, n: int, n_joints: int, q0: Sequence[float],
+                 step_list=None) -> None:
         self._f = rhs_list
+        self._step_list = step_list  # a fused RK4 kernel (x, t1, t2, t3, h, n) -> x, when the model has one
         self.n = n
         self.n_joints = n_joints
         self._substeps: dict[float, int] = {}
@@ -147,7 +149,10 @@ class _Rk4Mechanics:
         if len(tau) != 3 or not all(math.isfinite(v) for v in tau):
             raise ValueError(f"joint torques must be {self.n_joints} finite numbers (N*m), got {tau_joint!r}")
         n = self.substeps(dt)
-        self._x = rk4_list(self._f, self._x, tau, dt / n, n)
+        if self._step_list is not None:
+            self._x = self._step_list(self._x, tau[0], tau[1], tau[2], dt / n, n)
+        else:
+            self._x = rk4_list(self._f, self._x, tau, dt / n, n)
         self._t += dt
 
     @property
@@ -188,7 +193,7 @@ class FiveBarMechanics(_Rk4Mechanics):
         self.model = FlexibleFiveBar(cfg, **model_options)
         if q0 is None:
             q0 = [j.initial_position for j in cfg.joints]
-        super().__init__(self.model.rhs_list, self.model.n, 3, q0)
+        super().__init__(self.model.rhs_list, self.model.n, 3, q0, step_list=self.model.step_list)
 
     @property
     def tip_deflection(self) -> float:
