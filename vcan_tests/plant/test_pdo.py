@@ -195,7 +195,7 @@ def test_frames_a_device_must_ignore(plant_factory, master_factory):
     bus.send(can.Message(arbitration_id=SYNC, is_extended_id=True))                               # 29-bit
     bus.send(can.Message(arbitration_id=RPDO1 + 1, data=rpdo1(0x0F), is_extended_id=True))
     try:
-        bus.send(can.Message(is_error_frame=True, arbitration_id=0x20000004, is_extended_id=True, data=b"\x00" * 8))
+        bus.send(can.Message(is_error_frame=True, arbitration_id=0x004, is_extended_id=True, data=b"\x00" * 8))
     except can.CanError:                      # an interface may refuse to send error frames
         pass
     bus.send(can.Message(arbitration_id=0x7E0, data=b"junk", is_extended_id=False))                # unknown
