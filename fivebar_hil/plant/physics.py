@@ -17,17 +17,21 @@ Two implementations of :class:`Mechanics`:
   Coulomb law as the 5-bar model).  The link turns in a horizontal plane: no gravity.
 
 Both integrate with the fixed-step RK4 of :mod:`fivebar_hil.model.integrate`, splitting
-each cycle into ``substeps`` steps of ``h = P / substeps``.  The number is chosen from
-the spectral radius ``rho`` of the right-hand side's Jacobian at the initial state
-(finite differences; at rest, where the smoothed friction is stiffest): the smallest
-``substeps`` with ``rho h <= 0.5``.  For an undamped mode of frequency ``omega <= rho``
-RK4 then loses at most ``(omega h)^6 / 144 = 1.1e-4`` of its amplitude per step (a
-numerical damping ratio of 2e-4, against the strip's physical 5e-3) and errs in phase by
-``(omega h)^4 / 120 = 5e-4`` relative.  ``rho`` is set by the fastest dynamics: the
-highest retained mode, or the smoothed Coulomb friction at rest (slope
-``coulomb / eps`` over the joint's inertia) where that is faster.  Default robots at
-500 Hz: single link rho = 995 1/s -> 4 substeps; 5-bar rho = 1333 1/s (friction of joints
-2-3; its third mode is at 97 Hz = 611 rad/s) -> 6 substeps.
+each cycle into ``substeps`` steps of ``h = P / substeps``.  The number is chosen from the
+eigenvalues of the right-hand side's Jacobian at the initial state (finite differences;
+at rest, where the smoothed friction is stiffest):
+
+* oscillatory eigenvalues (the modes): ``|lambda| h <= 0.5``.  An undamped mode of
+  frequency ``omega`` then loses at most ``(omega h)^6 / 144 = 1.1e-4`` of its amplitude
+  per step (a numerical damping ratio of 2e-4, against the strip's physical 5e-3) and
+  errs in phase by ``(omega h)^4 / 120 = 5e-4`` relative; the highest retained mode is the
+  fastest of them.
+* real eigenvalues (the smoothed Coulomb friction at rest, slope ``coulomb / eps`` over
+  the joint's inertia, a creep that dies out in a few ms): ``|lambda| h <= 2``, inside
+  RK4's stability interval (-2.78, 0) where its decay factor stays in (0, 1).
+
+Default robots at 500 Hz: single link, highest mode 726 rad/s and friction 995 1/s ->
+3 substeps; 5-bar, third mode 614 rad/s and friction 1333 1/s -> 3 substeps.
 
 Joint limits are not modelled as end stops: the joints move freely beyond
 ``position_min``/``position_max`` (the harness supervises them).
@@ -46,10 +50,12 @@ from ..model.rigid import COULOMB_EPS
 from ..model.single_link import single_link_matrices
 
 __all__ = ["Mechanics", "FiveBarMechanics", "SingleLinkMechanics", "make_mechanics", "substeps_for",
-           "spectral_radius", "RHO_H_MAX"]
+           "jacobian_rates", "OSC_H_MAX", "REAL_H_MAX"]
 
-#: accuracy bound of the RK4 substep: spectral radius of the Jacobian times the step
-RHO_H_MAX = 0.5
+#: bound of |lambda| h for the oscillatory eigenvalues (accuracy of the modes)
+OSC_H_MAX = 0.5
+#: bound of |lambda| h for the real eigenvalues (stable, monotone decay)
+REAL_H_MAX = 2.0
 
 RhsList = Callable[[list, float, float, float], list]
 
@@ -93,8 +99,12 @@ class Mechanics(Protocol):
         """Restore a state saved from :attr:`state` (the time is kept)."""
 
 
-def spectral_radius(f: RhsList, x: Sequence[float], n_tau: int = 3) -> float:
-    """Largest |eigenvalue| of d f / d x at ``x`` with zero torques (central differences), 1/s."""
+def jacobian_rates(f: RhsList, x: Sequence[float], n_tau: int = 3) -> tuple[float, float]:
+    """(largest |lambda| of the oscillatory, largest |lambda| of the real eigenvalues) of d f / d x, 1/s.
+
+    Central differences at ``x`` with zero torques; an eigenvalue counts as oscillatory when
+    its imaginary part exceeds 1e-3 of its modulus.
+    """
     x0 = np.asarray(x, float)
     n = len(x0)
     jac = np.empty((n, n))
@@ -105,14 +115,18 @@ def spectral_radius(f: RhsList, x: Sequence[float], n_tau: int = 3) -> float:
         xp[j] += d
         xm[j] -= d
         jac[:, j] = (np.asarray(f(xp.tolist(), *zero)) - np.asarray(f(xm.tolist(), *zero))) / (2 * d)
-    return float(np.max(np.abs(np.linalg.eigvals(jac))))
+    ev = np.linalg.eigvals(jac)
+    osc = np.abs(ev.imag) > 1e-3 * np.abs(ev)
+    return (float(np.max(np.abs(ev[osc]), initial=0.0)), float(np.max(np.abs(ev[~osc]), initial=0.0)))
 
 
-def substeps_for(rho: float, dt: float) -> int:
-    """RK4 substeps per cycle ``dt`` (s) so that ``rho * dt / substeps <= RHO_H_MAX``."""
+def substeps_for(rates: tuple[float, float], dt: float) -> int:
+    """RK4 substeps per cycle ``dt`` (s) for the (oscillatory, real) rates (1/s) of :func:`jacobian_rates`."""
     if not dt > 0 or not math.isfinite(dt):
         raise ValueError(f"cycle period must be > 0 s, got {dt!r}")
-    return max(1, int(math.ceil(rho * dt / RHO_H_MAX - 1e-12)))
+    osc, real = rates
+    n = max(osc * dt / OSC_H_MAX, real * dt / REAL_H_MAX)
+    return max(1, int(math.ceil(n - 1e-12)))
 
 
 class _Rk4Mechanics:
@@ -128,7 +142,8 @@ class _Rk4Mechanics:
         self.n_joints = n_joints
         self._substeps: dict[float, int] = {}
         self.reset(q0)
-        self.rho = spectral_radius(self._f, self._x)
+        #: (oscillatory, real) eigenvalue moduli of the Jacobian at the initial state, 1/s
+        self.rates = jacobian_rates(self._f, self._x)
 
     def reset(self, q0: Sequence[float]) -> None:
         q0 = [float(v) for v in q0]
@@ -141,7 +156,7 @@ class _Rk4Mechanics:
         """RK4 substeps used for a cycle of ``dt`` (s)."""
         n = self._substeps.get(dt)
         if n is None:
-            n = self._substeps[dt] = substeps_for(self.rho, dt)
+            n = self._substeps[dt] = substeps_for(self.rates, dt)
         return n
 
     def step(self, tau_joint: np.ndarray, dt: float) -> None:

@@ -12,8 +12,8 @@ from drivers.units import GaugeScaling, JointScaling
 from fivebar_hil.config import load_config
 from fivebar_hil.model.beam import modes_for
 from fivebar_hil.model.single_link import single_link_matrices
-from fivebar_hil.plant.physics import (RHO_H_MAX, FiveBarMechanics, SingleLinkMechanics, make_mechanics,
-                                       spectral_radius, substeps_for)
+from fivebar_hil.plant.physics import (OSC_H_MAX, REAL_H_MAX, FiveBarMechanics, SingleLinkMechanics,
+                                       jacobian_rates, make_mechanics, substeps_for)
 from fivebar_hil.plant.sensors import Encoder, StrainGauge, TorqueStage
 
 SINGLE = load_config("single_link")
@@ -111,19 +111,37 @@ def test_fivebar_mechanics_outputs_are_the_models():
 
 
 def test_substeps_bound_the_step():
-    for rho in (1.0, 250.0, 999.0, 1333.0, 5e4):
+    for rates in ((1.0, 0.0), (250.0, 3000.0), (726.0, 995.0), (614.0, 1333.0), (5e4, 10.0)):
         for dt in (1e-3, 2e-3, 1e-2):
-            n = substeps_for(rho, dt)
-            assert rho * dt / n <= RHO_H_MAX
-            assert n == 1 or rho * dt / (n - 1) > RHO_H_MAX
-    m = SingleLinkMechanics(SINGLE)
-    assert m.rho == pytest.approx(spectral_radius(m._f, m.state.tolist()))
-    # the highest mode of the free link is slower than rho (it cannot be faster than the fastest dynamics)
-    modes = modes_for(SINGLE.beam)
-    M, K, _ = single_link_matrices(modes, SINGLE.joints[0].hub_inertia)
-    w_max = math.sqrt(max(scipy.linalg.eigh(K, M, eigvals_only=True)))
-    assert w_max <= m.rho * (1 + 1e-6)
-    assert w_max * DT / m.substeps(DT) <= RHO_H_MAX
+            n = substeps_for(rates, dt)
+            h = dt / n
+            assert rates[0] * h <= OSC_H_MAX and rates[1] * h <= REAL_H_MAX
+            if n > 1:
+                h1 = dt / (n - 1)
+                assert rates[0] * h1 > OSC_H_MAX or rates[1] * h1 > REAL_H_MAX
+
+
+@pytest.mark.parametrize("cfg", [SINGLE, FIVEBAR], ids=["single_link", "fivebar"])
+def test_rates_are_the_modes_and_the_friction(cfg):
+    m = make_mechanics(cfg)
+    osc, real = m.rates
+    assert jacobian_rates(m._f, m.state.tolist()) == pytest.approx((osc, real))
+    if cfg.kind == "single_link":
+        # the oscillatory rate is the free link's highest natural frequency (exact eigenproblem K v = w^2 M v)
+        modes = modes_for(cfg.beam)
+        M, K, _ = single_link_matrices(modes, cfg.joints[0].hub_inertia)
+        w_max = math.sqrt(max(scipy.linalg.eigh(K, M, eigvals_only=True)))
+        assert osc == pytest.approx(w_max, rel=5e-3)     # shifted a little by damping and friction
+        # the real rate: the friction slope at rest over the link's inertia (Schur complement of M)
+        s = 1.0 / np.linalg.inv(M)[0, 0]
+        slope = cfg.joints[0].viscous + cfg.joints[0].coulomb / 1e-3
+        assert real == pytest.approx(slope / s, rel=1e-2)
+    else:
+        # above the strip's highest clamped mode (the linkage only adds to it), below twice it
+        w3 = modes_for(cfg.beam).omega[-1]
+        assert w3 < osc < 2 * w3
+    n = m.substeps(cfg.bus.period)
+    assert osc * cfg.bus.period / n <= OSC_H_MAX
 
 
 def test_encoder_and_torque_stage():
