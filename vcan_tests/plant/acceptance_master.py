@@ -8,7 +8,8 @@ it with SIGTERM at the end).  It then, over the bus only:
 1. resets all nodes (NMT reset node) and waits for the boot-ups of nodes 1-4;
 2. reads 0x1000, 0x1018 and (drives) 0x6502, and every PDO's COB-ID, transmission type
    and mapping by SDO, and loads the PDO maps from the devices (canopen ``PdoMap.read``);
-3. writes 0x6060 = 10 and reads 0x6061 back; starts the nodes (NMT start);
+3. writes 0x6060 = 10 and reads 0x6061 back, switches the sync window 0x1007 off (this
+   master is not real-time); starts the nodes (NMT start);
 4. enables each drive with controlwords 0x06, 0x07, 0x0F in its mapped RPDO, one SYNC
    each, and reads the statusword from its synchronous TPDO;
 5. commands +30 % torque (300 per-mille) on joint 1 for a number of SYNCs, recording
@@ -119,6 +120,10 @@ def run(args: argparse.Namespace) -> dict:
                 dev["tpdo"] = [pdo_config(node, 0x1800 + i, 0x1A00 + i) for i in range(2)]
                 node.sdo[0x6060].raw = 10
                 dev["mode_display"] = node.sdo[0x6061].raw
+                # this master is not a real-time controller (it runs the plant in lockstep, as fast as
+                # Python goes): no sync window, so its RPDOs are never "late"
+                node.sdo[0x1007].raw = 0
+                dev["sync_window"] = node.sdo[0x1007].raw
             else:
                 dev["tpdo"] = [pdo_config(node, 0x1800, 0x1A00)]
             devices[n] = dev

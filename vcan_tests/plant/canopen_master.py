@@ -7,6 +7,7 @@ the tests in this folder and by ``acceptance_master.py`` (run as a script).
 """
 from __future__ import annotations
 
+import re
 import shutil
 import struct
 import sys
@@ -40,6 +41,14 @@ def plant_command() -> list[str]:
     """How to start ``fivebar-hil`` (the installed script, else the module with this interpreter)."""
     exe = shutil.which("fivebar-hil")
     return [exe] if exe else [sys.executable, "-m", "fivebar_hil.cli"]
+
+
+def parse_summary(line: str) -> dict[str, float]:
+    """Counters from the plant command's ``stopped:`` line."""
+    out: dict[str, float] = {}
+    for k, v in re.findall(r"(\w+)=([-0-9.]+)s?", line):
+        out[k] = float(v)
+    return out
 
 
 def sw_state(sw: int) -> str:

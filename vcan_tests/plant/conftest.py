@@ -10,7 +10,6 @@ the summary line the command prints on exit, whose exit status must be 0).
 from __future__ import annotations
 
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -23,17 +22,9 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from canopen_master import Master, plant_command  # noqa: E402
+from canopen_master import Master, parse_summary, plant_command  # noqa: E402
 
 READY_TIMEOUT = 30.0
-
-
-def parse_summary(line: str) -> dict[str, float]:
-    """Counters from the plant command's ``stopped:`` line."""
-    out: dict[str, float] = {}
-    for k, v in re.findall(r"(\w+)=([-0-9.]+)s?", line):
-        out[k] = float(v)
-    return out
 
 
 @dataclass

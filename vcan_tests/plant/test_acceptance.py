@@ -65,7 +65,7 @@ def test_independent_master_drives_the_plant_across_processes(can_interface, can
         assert d["device_type"] == 0x00020192
         assert d["identity"][0] == 0x00000FB5 and d["identity"][3] == n
         assert d["supported_modes"] >> 9 & 1
-        assert d["mode_display"] == 10
+        assert d["mode_display"] == 10 and d["sync_window"] == 0
         rp1, rp2 = d["rpdo"]
         assert (rp1["cob_id"], rp1["transmission_type"], rp1["mapping"]) == (0x200 + n, 1, [0x60400010, 0x60710010])
         assert rp2["cob_id"] & 0x80000000                       # RPDO2 not in use by default

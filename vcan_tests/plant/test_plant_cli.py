@@ -8,9 +8,8 @@ import time
 
 import pytest
 
-from canopen_master import plant_command
+from canopen_master import parse_summary, plant_command
 from fivebar_hil.cli import main
-from conftest import parse_summary
 
 
 def _env(tmp_path, **extra):
