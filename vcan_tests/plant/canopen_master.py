@@ -186,7 +186,7 @@ class Master:
                                      and struct.unpack_from("<H", bytes(m.data))[0] == code for m in fs),
                       mark, timeout)
 
-    # ---- CiA 402 helpers over the default PDOs
+    # ---- CiA 402 over the default PDOs
     def drive_cycle(self, node_ids: Iterable[int], controlword: int, torque: int = 0,
                     timeout: float = 3.0) -> dict[int, tuple[int, int, int, int]]:
         """RPDO1 (controlword, torque) to each drive, then SYNC; per drive (statusword, position, torque, velocity)."""

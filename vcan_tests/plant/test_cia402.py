@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 
+import can
 import pytest
 
 from canopen_master import HEARTBEAT, NMT_START, TPDO1, sw_state
@@ -96,15 +97,15 @@ def test_quick_stop_option_0_disables_at_once(rig):
 def _lose_heartbeat(m, d, option):
     d.sdo[0x6007].raw = option
     d.sdo[0x1016][1].raw = (MASTER << 16) | 150
-    task = m.network.bus.send_periodic(
-        __import__("can").Message(arbitration_id=HEARTBEAT + MASTER, data=b"\x05", is_extended_id=False), 0.02)
+    beat = m.network.bus.send_periodic(
+        can.Message(arbitration_id=HEARTBEAT + MASTER, data=b"\x05", is_extended_id=False), 0.02)
     m.enable([1])
     fb = m.drive_cycle([1], 0x0F, 300)[1]
     assert sw_state(fb[0]) == "OPERATION ENABLED"
     time.sleep(0.3)                              # heartbeats keep coming: nothing happens
     assert m.emcys(1) == []
     mark = m.log.mark()
-    task.stop()
+    beat.stop()
     return mark
 
 
