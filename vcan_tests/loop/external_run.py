@@ -1,0 +1,56 @@
+"""Start `fivebar-hil plant` as its own process on a bus, run `fivebar-hil run` against it, print the run's JSON.
+
+Usage: python external_run.py --interface IFACE --channel CH [run options...]
+The plant process is stopped with SIGTERM at the end; its exit status is reported too.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+
+def main() -> int:
+    args = sys.argv[1:]
+    iface = args[args.index("--interface") + 1]
+    chan = args[args.index("--channel") + 1]
+    rest = [a for i, a in enumerate(args) if a not in ("--interface", "--channel")
+            and (i == 0 or args[i - 1] not in ("--interface", "--channel"))]
+    exe = [sys.executable, "-m", "fivebar_hil.cli"]
+    plant = subprocess.Popen(exe + ["plant", "-i", iface, "-c", chan], stderr=subprocess.PIPE, text=True)
+    ready = threading.Event()
+    lines: list[str] = []
+
+    def read() -> None:
+        for line in plant.stderr:
+            lines.append(line.rstrip())
+            if ": ready:" in line:
+                ready.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    if not ready.wait(60):
+        plant.kill()
+        print(json.dumps({"error": "plant not ready", "plant_stderr": lines[-5:]}))
+        return 1
+    t0 = time.monotonic()
+    r = subprocess.run(exe + ["run", "-i", iface, "-c", chan, "--json", "--no-plots", *rest],
+                       capture_output=True, text=True, timeout=600)
+    plant.send_signal(signal.SIGTERM)
+    try:
+        prc = plant.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        plant.kill()
+        prc = None
+    try:
+        summary = json.loads(r.stdout.strip().splitlines()[-1])
+    except (IndexError, json.JSONDecodeError):
+        summary = None
+    print(json.dumps({"run_rc": r.returncode, "summary": summary, "run_stderr": r.stderr[-1500:],
+                      "plant_rc": prc, "plant_stderr": lines[-3:], "wall_s": time.monotonic() - t0}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""The main use case on a real bus: `fivebar-hil run -i/-c` against `fivebar-hil plant` running as its own process.
+
+With ``--can-interface socketcan --can-channel vcan0`` (the VM stage) both processes use kernel SocketCAN.
+On the default virtual interface, which does not reach other processes, both run inside a private network
+namespace (loopback only) on python-can's udp_multicast interface.
+"""
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SCRIPT = os.path.join(HERE, "external_run.py")
+GROUP = "239.74.163.3"
+
+
+def _namespace_problem() -> str | None:
+    if sys.platform != "linux":
+        return "network namespaces need Linux"
+    for tool in ("unshare", "ip"):
+        if shutil.which(tool) is None:
+            return f"'{tool}' is not installed"
+    r = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True, timeout=20)
+    if r.returncode != 0:
+        return f"unshare -n is not permitted here: {r.stderr.strip() or r.returncode}"
+    return None
+
+
+def _external_run(can_interface, can_channel, cross_process, *run_args):
+    py = [sys.executable, SCRIPT]
+    if cross_process:
+        cmd = py + ["--interface", can_interface, "--channel", can_channel, *run_args]
+    else:
+        problem = _namespace_problem()
+        if problem:
+            pytest.skip(f"no cross-process bus: {problem}")
+        inner = " ".join(py + ["--interface", "udp_multicast", "--channel", GROUP, *run_args])
+        cmd = ["unshare", "-n", "sh", "-c", f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {inner}"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=HERE)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_run_against_plant_process(can_interface, can_channel, cross_process):
+    out = _external_run(can_interface, can_channel, cross_process, "--rate", "100", "--duration", "2",
+                        "--trajectory", "hold")
+    s = out["summary"]
+    assert s is not None, out
+    assert out["run_rc"] == 0 and s["stopped_by"] == "completed", out
+    assert s["cycles"] == 200
+    # holding still against gravity, over the bus, from another process
+    assert s["tracking_rms_rad"][1] < 0.02 and s["tracking_rms_rad"][2] < 0.02, s
+    # no plant truth across processes
+    assert "residual_vibration_rms_m" not in s
+    assert out["plant_rc"] == 0, out
