@@ -6,7 +6,10 @@
   controller + checks, :meth:`ControllerManager.update`) against filterpy's bare
   ``predict`` + ``update`` on the same joint-1 + modal model; ratio = ours / filterpy;
 * ``model``: simulating 10 s of the full flexible 5-bar model (3 modes) with the
-  plant's fixed-step integrator, as CPU seconds and the real-time factor.
+  plant's fixed-step integrator, as CPU seconds and the real-time factor;
+* ``sync``: the real-time loop's p99 SYNC-period error (|t_sync[k] - t_sync[k-1] - P|,
+  the loop with the embedded plant, as ``fivebar-hil timing`` runs it) against a plain
+  ``time.sleep(P)`` loop at the same rate in the same run; ratio = loop / plain.
 """
 from __future__ import annotations
 
@@ -83,11 +86,33 @@ def model_speed(seconds: float = 10.0) -> dict:
     return {"simulated_s": seconds, "cpu_s": cpu, "realtime_factor": seconds / cpu, "modes": cfg.beam.n_modes}
 
 
+def sync_period_ratio(rate: float = 500.0, seconds: float = 5.0) -> dict:
+    import tempfile
+
+    from .session import Session, SessionOptions
+
+    period = 1.0 / rate
+    n = int(seconds * rate)
+    # the plain loop: what one writes without an absolute schedule
+    stamps = np.empty(n)
+    for k in range(n):
+        time.sleep(period)
+        stamps[k] = time.monotonic()
+    plain = np.abs(np.diff(stamps) - period) * 1e6
+    with tempfile.TemporaryDirectory() as d:
+        s = Session(SessionOptions(trajectory="hold", duration=seconds, realtime=True, rate=rate, log_dir=d))
+        s.execute()
+        late = s.log.column("sync_lateness_us")
+    loop = np.abs(np.diff(late[np.isfinite(late)]))
+    p_loop, p_plain = float(np.percentile(loop, 99)), float(np.percentile(plain, 99))
+    return {"rate_hz": rate, "loop_p99_us": p_loop, "plain_sleep_p99_us": p_plain, "ratio": p_loop / p_plain}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fivebar_hil.bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    res = {"compute": compute_ratio(), "model": model_speed()}
+    res = {"compute": compute_ratio(), "model": model_speed(), "sync": sync_period_ratio()}
     if a.json:
         print(json.dumps(res))
     else:
@@ -96,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{c['filterpy_predict_update_us']:.1f} us: ratio {c['ratio']:.2f}")
         print(f"full model, {m['modes']} modes: {m['simulated_s']:.0f} s simulated in {m['cpu_s']:.3f} s CPU "
               f"({m['realtime_factor']:.0f}x real time)")
+        y = res["sync"]
+        print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop {y['loop_p99_us']:.1f} us vs plain time.sleep "
+              f"{y['plain_sleep_p99_us']:.1f} us: ratio {y['ratio']:.2f}")
     return 0
 
 
