@@ -1,7 +1,7 @@
 #!/bin/busybox sh
 # /init of the test VM (busybox, PID 1).  Loads CAN and 9p modules, brings up vcan0,
-# mounts the host's root read-only over 9p at /host with writable tmpfs where the test
-# run needs them, runs the pytest command in a chroot there, and writes its exit
+# mounts the host's root read-only over 9p at /host with writable memory-backed places
+# (tmpfs, overlays on /tmp and /var/tmp), runs the pytest command in a chroot there, and writes its exit
 # status to the console as FIVEBAR_VM_EXIT[<nonce>]=<n> before powering off.
 # /fivebar-vm/config (written by vcan_tests/vm/run) sets FIVEBAR_VM_NONCE;
 # /fivebar-vm/pytest.sh is the command to run inside the chroot.
