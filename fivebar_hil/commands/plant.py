@@ -7,6 +7,11 @@ powers on (boot-up messages), prints a ``ready`` line on stderr and serves the b
 until SIGINT or SIGTERM; it then stops, shuts the bus down and prints one summary
 line on stderr (``key=value`` counters, see :class:`~fivebar_hil.plant.simulator.PlantCounters`),
 exit status 0.  A bus that cannot be opened is reported in one line, exit status 2.
+
+``--fault SPEC`` (repeatable) injects a fault into the run (:mod:`fivebar_hil.plant.faults`:
+e.g. ``heartbeat-stop:node=2:at=1.5``, ``tpdo-drop:node=1:rate=0.2``, ``babble:rate=500``);
+the specs are checked before the bus is opened (a bad one: one line, exit status 2), and
+each injection is printed on stderr when the plant stops (``fault:`` lines).
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ from typing import Any
 
 from ..config import load_config
 from ..errors import UserError
+from ..plant.faults import KINDS, parse_faults
 
 PROG = "fivebar-hil plant"
 
@@ -38,6 +44,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the strain-gauge noise (integer >= 0, default 0)")
     p.add_argument("--tpdo-delay-us", type=float, default=0.0, metavar="N",
                    help="hold the TPDOs N us after each SYNC (default 0)")
+    p.add_argument("--fault", action="append", metavar="SPEC", default=None,
+                   help="inject a fault, KIND[:key=value]... (repeatable); kinds: " + ", ".join(KINDS)
+                        + "; times on the run clock (s), e.g. heartbeat-stop:node=2:at=1.5")
+    p.add_argument("--late-rpdo-limit", type=int, default=None, metavar="N",
+                   help="late synchronous RPDOs in a row after which an enabled drive faults with EMCY 0x8250 "
+                        "(0 = never; default: the simulator's, 10)")
     return p
 
 
@@ -98,7 +110,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--tpdo-delay-us {args.tpdo_delay_us:g}: must be a finite number >= 0 (us)")
     if args.bitrate is not None and args.bitrate <= 0:
         raise UserError(f"--bitrate {args.bitrate}: must be > 0 (bit/s)")
+    if args.late_rpdo_limit is not None and args.late_rpdo_limit < 0:
+        raise UserError(f"--late-rpdo-limit {args.late_rpdo_limit}: must be an integer >= 0 (0 = never)")
     cfg = load_config(args.config)
+    try:
+        faults = parse_faults(args.fault, cfg)
+    except UserError as e:
+        raise UserError(f"--{e}") from None            # "--fault 'SPEC': ..."
 
     from ..plant.simulator import PlantSimulator
 
@@ -109,11 +127,13 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     sim = None
     try:
-        sim = PlantSimulator(bus, cfg, seed=args.seed, tpdo_delay_us=args.tpdo_delay_us)
+        limit = {} if args.late_rpdo_limit is None else {"late_rpdo_limit": args.late_rpdo_limit}
+        sim = PlantSimulator(bus, cfg, seed=args.seed, tpdo_delay_us=args.tpdo_delay_us, faults=faults, **limit)
         sim.start()
         ids = ", ".join(str(d.id) for d in sim.drives)
+        armed = f"; faults: {', '.join(map(str, faults))}" if faults else ""
         print(f"{PROG}: ready: {cfg.name} ({cfg.kind}), drives {ids}, gauge {sim.gauge.id} on "
-              f"{resolved}; seed {args.seed}", file=sys.stderr, flush=True)
+              f"{resolved}; seed {args.seed}{armed}", file=sys.stderr, flush=True)
         while not stop.wait(0.5):
             pass
     finally:
@@ -123,5 +143,8 @@ def run(args: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
     t = sim.truth()
+    for e in sim.injected():
+        node = "" if e["node"] is None else f" node {e['node']}"
+        print(f"{PROG}: fault: t={e['t']:.4f}s {e['kind']}{node}: {e['detail']}", file=sys.stderr, flush=True)
     print(f"{PROG}: stopped: t={t.t:.3f}s {sim.counters().summary()}", file=sys.stderr, flush=True)
     return 0

@@ -26,6 +26,13 @@ Behaviour worth knowing:
   EMCY "error reset" (0x0000).
 * Loss of the master's heartbeat (0x1016): EMCY 0x8130, then per 0x6007: 0 nothing,
   1 fault 0x8130, 2 disable voltage, 3 quick stop.
+* Late commands: ``late_rpdo_limit`` synchronous RPDOs in a row outside the sync window
+  0x1007 (0 = never; the plant's keyword, default 10) while OPERATION ENABLED -> fault
+  0x8250 (EMCY and 0x603F; error register generic + communication).  CiA 301 has no code
+  for "RPDO outside the sync window"; 0x8250 "RPDO timeout" is its monitoring code for
+  commands that did not come in time (CiA 402 adds none), so that is the one used.  In
+  the other states the target torque has no effect and the count only goes on.
+* A crashed drive (fault injection) has its power stage off: no torque.
 * Statusword extras: bit 9 remote always; bit 12 (CST: following the target torque)
   in OPERATION ENABLED with mode 10; bit 11 (internal limit) while the torque is
   saturated.
@@ -49,7 +56,10 @@ from ..config import DriveParams
 from .node import EMCY_ERROR_RESET, EMCY_HEARTBEAT, ERR_COMMUNICATION, ERR_GENERIC, Key, SimulatedNode
 from .sensors import Encoder, TorqueStage
 
-__all__ = ["SimulatedDrive", "QUICK_STOP_SLOPE"]
+__all__ = ["SimulatedDrive", "QUICK_STOP_SLOPE", "EMCY_RPDO_TIMEOUT"]
+
+#: EMCY / 0x603F code of the late-command fault (CiA 301 "RPDO timeout", see the module docstring)
+EMCY_RPDO_TIMEOUT = 0x8250
 
 #: torque slope of the quick-stop ramp (per-mille of rated torque per second): 10 ms from rated torque
 QUICK_STOP_SLOPE = 100_000.0
@@ -112,6 +122,11 @@ class SimulatedDrive(SimulatedNode):
         return self.torque_stage.to_si(self.applied_permille)
 
     @property
+    def in_fault(self) -> bool:
+        """FAULT or FAULT REACTION ACTIVE."""
+        return self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE)
+
+    @property
     def statusword(self) -> int:
         return self.values[_KEY["STATUSWORD"]]
 
@@ -161,6 +176,16 @@ class SimulatedDrive(SimulatedNode):
             self._command(Command.DISABLE_VOLTAGE)
         elif option == 3:
             self._command(Command.QUICK_STOP)
+
+    def on_late_rpdos(self, in_row: int) -> None:
+        if self.state is State.OPERATION_ENABLED:
+            self.error_register |= ERR_COMMUNICATION
+            self.fault(EMCY_RPDO_TIMEOUT)
+            self.counters.late_in_row = 0
+
+    def crash(self) -> None:
+        super().crash()
+        self.applied_permille, self.saturated = 0, False
 
     def on_sync(self, timestamp: float) -> None:
         super().on_sync(timestamp)

@@ -29,6 +29,11 @@ What a device needs beyond that is here:
   is invalid (COB-ID bit 31); the COB-ID of a valid PDO cannot change; unmappable
   objects, lengths over 64 bits and unsupported transmission types are refused with
   the CiA 301 abort codes.
+* **late RPDOs**: after ``late_rpdo_limit`` late synchronous RPDOs in a row (0 = never)
+  :meth:`SimulatedNode.on_late_rpdos` is called (a drive faults, see :mod:`.drive`).
+* **faults** (:mod:`.faults`): the heartbeat producer can be held silent
+  (:meth:`SimulatedNode.mute_heartbeat`), and the node can crash (:meth:`SimulatedNode.crash`:
+  silent and deaf) and reboot (:meth:`SimulatedNode.restart`).
 * **heartbeat consumer** 0x1016 (``node << 16 | ms``, 0 = off): supervision starts
   with the first heartbeat received; a timeout sets the communication bit of 0x1001
   and calls :meth:`SimulatedNode.on_heartbeat_lost` once per loss (EMCY 0x8130 and
@@ -51,6 +56,7 @@ from typing import Callable, ClassVar, Iterable, Mapping
 
 import canopen
 from canopen import objectdictionary as odict
+from canopen.nmt import NmtSlave
 from canopen.node import LocalNode
 from canopen.objectdictionary import datatypes
 from canopen.sdo import SdoAbortedError
@@ -146,12 +152,31 @@ class _Consumer:
     lost: bool = False
 
 
+class MutableNmtSlave(NmtSlave):
+    """canopen's NMT slave whose heartbeat producer can be held silent (``muted``): it then never starts,
+    whatever restarts it (a write of 0x1017, the boot into PRE-OPERATIONAL)."""
+
+    muted = False
+
+    def start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        if self.muted:
+            self._heartbeat_time_ms = heartbeat_time_ms
+            self.stop_heartbeat()
+            return
+        super().start_heartbeat(heartbeat_time_ms)
+
+
 class DeviceNode(LocalNode):
     """A ``LocalNode`` that reports each stored SDO write to its device (after canopen stored it)."""
+
+    nmt: MutableNmtSlave
 
     def __init__(self, node_id: int, od: odict.ObjectDictionary, after_write: Callable[[int, int, bytes], None]):
         super().__init__(node_id, od)
         self._after_write = after_write
+        plain = self.nmt
+        self.nmt = MutableNmtSlave(node_id, self)
+        self._write_callbacks[self._write_callbacks.index(plain.on_write)] = self.nmt.on_write
 
     def set_data(self, index: int, subindex: int, data: bytes, check_writable: bool = False) -> None:
         super().set_data(index, subindex, data, check_writable)
@@ -178,6 +203,10 @@ class SimulatedNode:
         self.od = od
         self.counters = NodeCounters()
         self.nmt_state = NmtState.BOOTUP
+        #: late synchronous RPDOs in a row that call :meth:`on_late_rpdos` (0 = never)
+        self.late_rpdo_limit = 0
+        #: crashed (a fault): silent and deaf until :meth:`restart`
+        self.crashed = False
         self.values: dict[Key, int] = {}
         self._rpdos: list[_Pdo] = []
         self._tpdos: list[_Pdo] = []
@@ -193,6 +222,9 @@ class SimulatedNode:
         # replace canopen's NMT and SDO reception by the state-aware handlers below
         network.unsubscribe(0, self.node.nmt.on_command)
         network.unsubscribe(self.node.sdo.rx_cobid, self.node.sdo.on_request)
+        self._subscribe_base()
+
+    def _subscribe_base(self) -> None:
         self._subscribe("base", 0, self._on_nmt)
         self._subscribe("base", self.node.sdo.rx_cobid, self._on_sdo)
 
@@ -210,6 +242,31 @@ class SimulatedNode:
     @property
     def nmt_state_name(self) -> str:
         return _NMT_NAMES[self.nmt_state]
+
+    # ------------------------------------------------------------------ faults
+    def mute_heartbeat(self, muted: bool) -> None:
+        """Hold the heartbeat producer silent (``True``) or let it run again with 0x1017 (``False``)."""
+        nmt = self.node.nmt
+        nmt.muted = muted
+        if muted:
+            nmt.stop_heartbeat()
+        elif not self.crashed and self.nmt_state is not NmtState.BOOTUP:
+            nmt.start_heartbeat(self._od_read(Obj.PRODUCER_HEARTBEAT))
+
+    def crash(self) -> None:
+        """The device stops dead: no heartbeat, TPDO, EMCY or SDO answer; every frame ignored."""
+        if self.crashed:
+            return
+        self.crashed = True
+        self.shutdown()
+
+    def restart(self) -> None:
+        """After a crash: the device reboots as after power-on (boot-up, PRE-OPERATIONAL, defaults)."""
+        if not self.crashed:
+            return
+        self.crashed = False
+        self._subscribe_base()
+        self.power_on()
 
     # ------------------------------------------------------------------ values
     def value(self, index: int, subindex: int = 0) -> int:
@@ -262,6 +319,9 @@ class SimulatedNode:
     def on_nmt_stopped(self) -> None:
         """The node entered NMT STOPPED."""
 
+    def on_late_rpdos(self, in_row: int) -> None:
+        """``in_row`` (>= ``late_rpdo_limit``) synchronous RPDOs in a row arrived outside the sync window."""
+
     def on_sync(self, timestamp: float) -> None:
         """SYNC: latched synchronous RPDOs take effect (devices extend this)."""
         self.counters.syncs += 1
@@ -273,8 +333,8 @@ class SimulatedNode:
 
     # ------------------------------------------------------------------ EMCY
     def emcy(self, code: int, data: bytes = b"") -> None:
-        """Send an EMCY (where CiA 301 allows it: PRE-OPERATIONAL and OPERATIONAL)."""
-        if self.nmt_state in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
+        """Send an EMCY (where CiA 301 allows it: PRE-OPERATIONAL and OPERATIONAL; never when crashed)."""
+        if not self.crashed and self.nmt_state in (NmtState.PRE_OPERATIONAL, NmtState.OPERATIONAL):
             self.node.emcy.send(code, self.error_register, data)
             self.counters.emcys += 1
 
@@ -393,6 +453,8 @@ class SimulatedNode:
 
     def poll(self, now: float) -> None:
         """Heartbeat supervision (called periodically, ``now`` from ``time.monotonic()``)."""
+        if self.crashed:
+            return
         for c in self._consumers:
             if c.last is not None and not c.lost and now - c.last > c.time_ms / 1000.0:
                 c.lost = True
@@ -547,6 +609,8 @@ class SimulatedNode:
                 if window and self._last_sync_ts is not None and (timestamp - self._last_sync_ts) * 1e6 > window:
                     self.counters.late_rpdos += 1
                     self.counters.late_in_row += 1
+                    if self.late_rpdo_limit and self.counters.late_in_row >= self.late_rpdo_limit:
+                        self.on_late_rpdos(self.counters.late_in_row)
                 else:
                     self.counters.late_in_row = 0
                 self._latched[p.number] = (p.codec.keys, vals)
@@ -557,8 +621,8 @@ class SimulatedNode:
         return self._od_read(Obj.SYNC_WINDOW) if Obj.SYNC_WINDOW in self.od else 0
 
     def tpdo_frames(self) -> list[tuple[int, bytes]]:
-        """The TPDOs due at this SYNC, as ``(cob_id, data)``; none unless OPERATIONAL."""
-        if self.nmt_state is not NmtState.OPERATIONAL:
+        """The TPDOs due at this SYNC, as ``(cob_id, data)``; none unless OPERATIONAL (or when crashed)."""
+        if self.crashed or self.nmt_state is not NmtState.OPERATIONAL:
             return []
         out = []
         for p in self._tpdos:
@@ -594,5 +658,5 @@ def counters_sum(nodes: Iterable[SimulatedNode]) -> NodeCounters:
     return total
 
 
-__all__ = ["SimulatedNode", "DeviceNode", "NodeCounters", "counters_sum", "eds_path", "EMCY_HEARTBEAT",
-           "EMCY_PDO_LENGTH", "EMCY_SYNC_LENGTH", "EMCY_ERROR_RESET", "ERR_GENERIC", "ERR_COMMUNICATION"]
+__all__ = ["SimulatedNode", "DeviceNode", "MutableNmtSlave", "NodeCounters", "counters_sum", "eds_path",
+           "EMCY_HEARTBEAT", "EMCY_PDO_LENGTH", "EMCY_SYNC_LENGTH", "EMCY_ERROR_RESET", "ERR_GENERIC", "ERR_COMMUNICATION"]

@@ -22,6 +22,11 @@ statistics.  A thread supervises the heartbeats the nodes consume (0x1016) every
 
 Frames from one simulated node are not delivered to the other simulated nodes (they
 share one bus handle); the harness's devices only ever talk to the master.
+
+Faults (:mod:`.faults`, ``faults=``) are applied by a :class:`~.faults.FaultInjector`
+on the run clock ``t`` of each SYNC (the SYNCs processed before it times the period:
+the mechanics time); :meth:`PlantSimulator.injected` lists them as they happened.
+Drives fault after ``late_rpdo_limit`` late RPDOs in a row (:mod:`.drive`).
 """
 from __future__ import annotations
 
@@ -40,6 +45,7 @@ from drivers.objects import SYNC_COB_ID
 
 from ..config import RobotConfig
 from .drive import SimulatedDrive
+from .faults import FaultInjector, FaultSpec, check_targets
 from .gauge import SimulatedGauge
 from .guard import GuardedListener
 from .node import SimulatedNode, counters_sum
@@ -57,6 +63,8 @@ NOTIFIER_CYCLE = 0.05
 SUPERVISION_PERIOD = 0.005
 #: the TPDO sender sleeps until this long (s) before the deadline, then yields in a loop
 _SPIN_MARGIN = 0.0005
+#: default number of late synchronous RPDOs in a row after which a drive faults
+LATE_RPDO_LIMIT = 10
 
 
 @dataclass(frozen=True)
@@ -108,15 +116,26 @@ class PlantCounters:
 class PlantSimulator:
     """The simulated robot on ``bus`` (a python-can bus the caller owns and shuts down).
 
-    ``cfg``: the robot description; ``seed``: seeds the gauge noise; ``tpdo_delay_us``:
-    hold the TPDOs this long after each SYNC (us, >= 0).
+    ``cfg``: the robot description; ``seed``: seeds the gauge noise (and the faults' random
+    draws); ``tpdo_delay_us``: hold the TPDOs this long after each SYNC (us, >= 0);
+    ``faults``: the run's faults (:func:`~.faults.parse_faults`; a node not in the robot is a
+    :class:`~fivebar_hil.errors.UserError`); ``late_rpdo_limit``: late synchronous RPDOs in a
+    row after which an enabled drive faults with 0x8250 (0 = never).
     """
 
-    def __init__(self, bus: can.BusABC, cfg: RobotConfig, seed: int = 0, tpdo_delay_us: float = 0.0) -> None:
+    def __init__(self, bus: can.BusABC, cfg: RobotConfig, seed: int = 0, tpdo_delay_us: float = 0.0, *,
+                 faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
+                 late_rpdo_limit: int = LATE_RPDO_LIMIT) -> None:
         if not (isinstance(tpdo_delay_us, (int, float)) and math.isfinite(tpdo_delay_us) and tpdo_delay_us >= 0):
             raise ValueError(f"tpdo_delay_us must be a finite number >= 0 (us), got {tpdo_delay_us!r}")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        if isinstance(late_rpdo_limit, bool) or not isinstance(late_rpdo_limit, int) or late_rpdo_limit < 0:
+            raise ValueError(f"late_rpdo_limit must be an integer >= 0 (0 = never), got {late_rpdo_limit!r}")
+        for f in faults:
+            if not isinstance(f, FaultSpec):
+                raise TypeError(f"faults must be FaultSpec objects (parse_faults), got {f!r}")
+        faults = tuple(check_targets(f, cfg) for f in faults)
         self.cfg = cfg
         self.bus = bus
         self.seed = seed
@@ -137,14 +156,23 @@ class PlantSimulator:
         self.gauge = SimulatedGauge(cfg.gauge, self.network, self.lock, self.rng, heartbeat_ms=bus_cfg.heartbeat_ms,
                                     serial=cfg.gauge.node_id)
         self.nodes: list[SimulatedNode] = [*self.drives, self.gauge]
+        for d in self.drives:
+            d.late_rpdo_limit = late_rpdo_limit
+        self.late_rpdo_limit = late_rpdo_limit
+        self.faults = faults
+        self.injector = FaultInjector(faults, {n.id: n for n in self.nodes}, self.gauge, self._send_raw,
+                                      self.listener.on_message_received, seed)
         self.network.subscribe(SYNC_COB_ID, self._on_sync)
         self._applied = np.zeros(len(self.drives))
+        self._peak = np.zeros(len(self.drives))
+        self._clock = 0.0
         self._syncs = 0
         self._send_errors = 0
         self._diverged = False
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._tx: queue.SimpleQueue | None = None
+        #: TPDO senders by delay (s): one thread each, so every queue's deadlines come in order
+        self._tx: dict[float, queue.SimpleQueue] = {}
         self._state = "created"
 
     # ------------------------------------------------------------------ lifecycle
@@ -158,11 +186,15 @@ class PlantSimulator:
             for n in self.nodes:
                 n.power_on()
         self._threads.append(threading.Thread(target=self._supervise, name="plant-heartbeat", daemon=True))
-        if self.tpdo_delay > 0:
-            self._tx = queue.SimpleQueue()
-            self._threads.append(threading.Thread(target=self._delayed_sender, name="plant-tpdo", daemon=True))
+        delays = {self.tpdo_delay} | {us * 1e-6 for us in self.injector.delays_us}
+        for delay in sorted(d for d in delays if d > 0):
+            q: queue.SimpleQueue = queue.SimpleQueue()
+            self._tx[delay] = q
+            self._threads.append(threading.Thread(target=self._delayed_sender, args=(q,),
+                                                  name=f"plant-tpdo-{delay * 1e6:g}us", daemon=True))
         for t in self._threads:
             t.start()
+        self.injector.start()
 
     def stop(self) -> None:
         """Stop producing and receiving (the bus itself stays open: its owner shuts it down)."""
@@ -171,8 +203,9 @@ class PlantSimulator:
             return
         self._state = "stopped"
         self._stop.set()
-        if self._tx is not None:
-            self._tx.put(None)
+        self.injector.stop()
+        for q in self._tx.values():
+            q.put(None)
         for t in self._threads:
             t.join(timeout=2.0)
         with self.lock:
@@ -194,6 +227,17 @@ class PlantSimulator:
         with self.lock:
             m = self.mechanics
             return PlantTruth(m.t, m.q, m.qd, m.tip_deflection, m.root_strain, self._applied.copy(), self._syncs)
+
+    def injected(self) -> list[dict]:
+        """The faults injected so far, in order: ``{"kind", "node", "t", "detail"}`` each (``t``: run clock, s;
+        ``node`` None for the bus faults).  A continuous fault has one entry when it starts and one when it ends
+        (``until``)."""
+        return self.injector.injected()
+
+    def peak_torque(self) -> np.ndarray:
+        """Largest |torque| (N*m) each drive has applied over any cycle since start (joint order)."""
+        with self.lock:
+            return self._peak.copy()
 
     def rpdo_arrivals_us(self) -> list[float]:
         """Every synchronous RPDO's arrival after its SYNC (us), all drives, as the drives saw them."""
@@ -231,10 +275,13 @@ class PlantSimulator:
         t_rx = time.perf_counter()
         if len(data) > 1:
             for n in self.nodes:
-                n.bad_sync()
+                if not n.crashed:
+                    n.bad_sync()
             return
+        self.injector.at_sync(self._clock)
         self._syncs += 1
-        for n in self.nodes:
+        live = [n for n in self.nodes if not n.crashed]
+        for n in live:
             n.on_sync(timestamp)
         m = self.mechanics
         tau = np.array([d.applied_torque for d in self.drives])
@@ -242,12 +289,22 @@ class PlantSimulator:
         for i, d in enumerate(self.drives):
             d.sample(float(q[i]), float(qd[i]))
         self.gauge.sample(m.root_strain)
-        frames = [f for n in self.nodes for f in n.tpdo_frames()]
-        if self._tx is None:
-            self._send(frames)
-        else:
-            self._tx.put((t_rx + self.tpdo_delay, frames))
+        self.injector.after_sample()
+        by_delay: dict[float, list[tuple[int, bytes]]] = {}
+        for n in live:
+            due = n.tpdo_frames()
+            frames, delay_us = self.injector.route(n.id, due)
+            n.counters.tpdos -= len(due) - len(frames)      # dropped by a fault: not sent
+            if frames:
+                by_delay.setdefault(self.tpdo_delay if delay_us is None else delay_us * 1e-6, []).extend(frames)
+        for delay, frames in by_delay.items():
+            if delay > 0:
+                self._tx[delay].put((t_rx + delay, frames))
+            else:
+                self._send(frames)
         self._applied = tau
+        np.maximum(self._peak, np.abs(tau), out=self._peak)
+        self._clock += self.drives[0].period
         if not self._diverged:
             self._step(tau)
 
@@ -270,10 +327,20 @@ class PlantSimulator:
                 self._send_errors += 1
                 log.warning("TPDO 0x%03X not sent: %s", cob_id, e)
 
-    def _delayed_sender(self) -> None:
-        assert self._tx is not None
+    def _send_raw(self, msg: can.Message) -> bool:
+        """One frame on the bus as it is (error frames, the babbler's frames); False if it was refused."""
+        try:
+            with self.network.send_lock:
+                self.bus.send(msg)
+            return True
+        except (can.CanError, OSError, ValueError) as e:
+            self._send_errors += 1
+            (log.debug if self._send_errors > 1 else log.warning)("frame not sent: %s", e)
+            return False
+
+    def _delayed_sender(self, q: queue.SimpleQueue) -> None:
         while True:
-            item = self._tx.get()
+            item = q.get()
             if item is None:
                 return
             deadline, frames = item

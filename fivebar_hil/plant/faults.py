@@ -1,0 +1,536 @@
+"""Faults injected into the plant simulator: the ``--fault SPEC`` language and the injector.
+
+A spec is ``KIND[:key=value]...``; numbers are decimal or ``0x`` hex, times are on the
+run clock (s) and a fault given ``at=T`` starts at the first SYNC whose run time is
+``>= T`` (default 0: the first SYNC).  The run clock of SYNC ``k`` (1-based) is
+``(k - 1) * P``: the SYNCs processed before it times the cycle period ``P`` (0x1006),
+i.e. the plant's mechanics time ``mechanics.t`` at that SYNC (the time of the state the
+SYNC samples).  Nothing is injected before the first SYNC, so a master's start-up is
+never disturbed.
+
+======================  =======================================  ===========================================
+kind                    keys (required; optional)                effect on the plant
+======================  =======================================  ===========================================
+``heartbeat-stop``      node; at, until                          the node's heartbeat producer stops (its
+                                                                 other services go on); resumes at ``until``
+``node-crash``          node; at, until                          the node goes silent and deaf: no heartbeat,
+                                                                 TPDO, EMCY or SDO answer, every frame
+                                                                 ignored; a drive's power stage is off (no
+                                                                 torque).  At ``until`` it reboots (boot-up,
+                                                                 PRE-OPERATIONAL, defaults), as after a
+                                                                 watchdog reset
+``tpdo-drop``           node, rate; at, until                    each TPDO of the node is dropped with
+                                                                 probability ``rate`` (seeded)
+``tpdo-delay``          node, us; at, until                      the node's TPDOs are sent ``us`` us after
+                                                                 the SYNC was received
+``emcy``                node, code; at                           a drive sends EMCY ``code`` and goes to
+                                                                 FAULT with 0x603F = ``code``; the gauge
+                                                                 sends the EMCY only
+``fault-state``         node; at                                 a drive faults with the generic error
+                                                                 0x1000 (FAULT, 0x603F, EMCY)
+``encoder-glitch``      node; at, counts                         one cycle's position actual 0x6064 of a
+                                                                 drive is off by ``counts`` increments
+                                                                 (default 2**20), the next is right again
+``strain-saturate``     -; at, until, node                       the gauge reads ADC full scale (positive)
+``bus-error``           -; at, frames                            a burst of ``frames`` error frames
+                                                                 (default 16) on the bus
+``babble``              rate; at, until                          random data frames at ``rate`` Hz: random
+                                                                 11-bit IDs, DLC and data, avoiding nothing
+======================  =======================================  ===========================================
+
+``until`` (> ``at``) ends the continuous faults (the first six rows but the one-shots
+``emcy``, ``fault-state``, ``encoder-glitch`` and ``bus-error``).  The random draws
+(``tpdo-drop``, ``babble``) come from generators seeded with the plant's seed and the
+fault's position in the list, so a run repeats; they leave the gauge noise's generator
+alone.
+
+The babbler and the error frames are another device on the bus: their frames go out on
+the plant's bus handle and are also handed to the plant's own receiver, since a bus
+handle does not receive what it sends itself -- so the simulated nodes see them as every
+other node does, and a babbled frame that happens to be a valid command (an RPDO of the
+right length on a drive's COB-ID, an NMT command, a SYNC) is obeyed: CAN has no sender
+authentication.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import random
+import re
+import threading
+import time
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
+
+import can
+
+from drivers.objects import Obj, emcy_meaning
+
+from ..errors import UserError
+
+if TYPE_CHECKING:  # pragma: no cover - the spec language stays light to import (the CLI parses first)
+    from ..config import RobotConfig
+    from .drive import SimulatedDrive
+    from .gauge import SimulatedGauge
+    from .node import SimulatedNode
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FaultSpec", "FaultInjector", "parse_fault", "parse_faults", "check_targets", "KINDS",
+           "GENERIC_ERROR", "GLITCH_COUNTS", "ERROR_BURST", "BABBLE_MAX_HZ"]
+
+#: 0x603F / EMCY code of ``fault-state`` (CiA 301: generic error)
+GENERIC_ERROR = 0x1000
+#: default jump of ``encoder-glitch`` (increments)
+GLITCH_COUNTS = 1 << 20
+#: default number of error frames of ``bus-error``
+ERROR_BURST = 16
+#: highest ``babble`` rate: about what a 1 Mbit/s CAN bus carries (shortest frames, ~50 bit each)
+BABBLE_MAX_HZ = 20_000.0
+#: largest ``tpdo-delay`` (us)
+MAX_DELAY_US = 1_000_000.0
+#: largest ``bus-error`` burst
+MAX_BURST = 1000
+#: run-clock comparisons tolerate the rounding of summed periods (s)
+_EPS = 1e-9
+#: SocketCAN error-frame class and detail (linux/can/error.h): protocol violation, bus error, bit stuffing
+_CAN_ERR_PROT, _CAN_ERR_BUSERROR, _CAN_ERR_PROT_STUFF = 0x08, 0x80, 0x04
+_INT32 = 1 << 32
+
+
+@dataclass(frozen=True)
+class _Kind:
+    required: tuple[str, ...]
+    optional: tuple[str, ...]
+    continuous: bool
+    target: str                 # "node": any node, "drive", "gauge" (node optional), "bus" (no node)
+
+
+#: the fault kinds: required and optional keys, continuous (takes ``until``), what they apply to
+KINDS: dict[str, _Kind] = {
+    "heartbeat-stop": _Kind(("node",), ("at", "until"), True, "node"),
+    "node-crash": _Kind(("node",), ("at", "until"), True, "node"),
+    "tpdo-drop": _Kind(("node", "rate"), ("at", "until"), True, "node"),
+    "tpdo-delay": _Kind(("node", "us"), ("at", "until"), True, "node"),
+    "emcy": _Kind(("node", "code"), ("at",), False, "node"),
+    "fault-state": _Kind(("node",), ("at",), False, "drive"),
+    "encoder-glitch": _Kind(("node",), ("at", "counts"), False, "drive"),
+    "strain-saturate": _Kind((), ("at", "until", "node"), True, "gauge"),
+    "bus-error": _Kind((), ("at", "frames"), False, "bus"),
+    "babble": _Kind(("rate",), ("at", "until"), True, "bus"),
+}
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One fault of a run (parsed from ``--fault``; see the module docstring for the kinds).
+
+    ``kind``: one of :data:`KINDS`; ``node``: node ID it applies to (``None`` for the bus
+    faults, and for ``strain-saturate`` until bound to the gauge by :func:`check_targets`);
+    ``at`` / ``until``: run-clock start / end (s; ``until`` ``None`` = to the end of the
+    run); ``rate``: drop probability (``tpdo-drop``, 0-1) or frames per second
+    (``babble``, Hz); ``us``: TPDO hold after SYNC (``tpdo-delay``, us); ``code``: EMCY /
+    0x603F error code (``emcy``; ``fault-state``: 0x1000); ``counts``: position jump
+    (``encoder-glitch``, increments); ``frames``: error frames in the burst
+    (``bus-error``); ``text``: the spec as written.
+    """
+
+    kind: str
+    node: int | None = None
+    at: float = 0.0
+    until: float | None = None
+    rate: float | None = None
+    us: float | None = None
+    code: int | None = None
+    counts: int | None = None
+    frames: int | None = None
+    text: str = ""
+
+    @property
+    def continuous(self) -> bool:
+        """True for the faults that last (from ``at`` to ``until``), False for the one-shots."""
+        return KINDS[self.kind].continuous
+
+    def __str__(self) -> str:
+        return self.text or self.kind
+
+
+# --------------------------------------------------------------------------- parsing
+_HEX = re.compile(r"[+-]?0[xX][0-9a-fA-F]+\Z")
+_DEC_INT = re.compile(r"[+-]?[0-9]+\Z")
+
+
+def _fail(spec: str, why: str) -> UserError:
+    return UserError(f"fault {spec!r}: {why}")
+
+
+def _integer(spec: str, key: str, text: str) -> int:
+    if _HEX.match(text):
+        return int(text, 16)
+    if _DEC_INT.match(text):
+        return int(text, 10)
+    raise _fail(spec, f"{key}={text}: must be an integer (decimal or 0x hex)")
+
+
+def _real(spec: str, key: str, text: str) -> float:
+    if _HEX.match(text):
+        return float(int(text, 16))
+    try:
+        v = float(text)
+    except ValueError:
+        raise _fail(spec, f"{key}={text}: must be a number (decimal or 0x hex)") from None
+    if not math.isfinite(v):
+        raise _fail(spec, f"{key}={text}: must be a finite number")
+    return v
+
+
+def parse_fault(spec: str, cfg: "RobotConfig | None" = None) -> FaultSpec:
+    """One ``--fault`` spec -> :class:`FaultSpec`; raises :class:`~fivebar_hil.errors.UserError` (one line).
+
+    With ``cfg`` the node is also checked against the robot (:func:`check_targets`);
+    without it only its range (1-127).
+    """
+    if not isinstance(spec, str):
+        raise UserError(f"fault {spec!r}: must be a string KIND[:key=value]...")
+    text = spec.strip()
+    parts = [p.strip() for p in text.split(":")]
+    kind_name = parts[0]
+    kinds = ", ".join(KINDS)
+    if not kind_name:
+        raise _fail(spec, f"no fault kind; kinds: {kinds}")
+    kind = KINDS.get(kind_name)
+    if kind is None:
+        raise _fail(spec, f"unknown kind {kind_name!r}; kinds: {kinds}")
+    allowed = kind.required + kind.optional
+    takes = f"{kind_name} takes {', '.join(allowed)}" if allowed else f"{kind_name} takes no keys"
+    raw: dict[str, str] = {}
+    for item in parts[1:]:
+        key, eq, value = item.partition("=")
+        key, value = key.strip(), value.strip()
+        if not eq or not key or not value:
+            raise _fail(spec, f"{item!r} is not key=value")
+        if key == "until" and not kind.continuous:
+            cont = ", ".join(k for k, v in KINDS.items() if v.continuous)
+            raise _fail(spec, f"until: {kind_name} is a one-shot fault (until applies to {cont})")
+        if key not in allowed:
+            raise _fail(spec, f"unknown key {key!r}; {takes}")
+        if key in raw:
+            raise _fail(spec, f"{key} given twice")
+        raw[key] = value
+    missing = [k for k in kind.required if k not in raw]
+    if missing:
+        raise _fail(spec, f"missing {', '.join(k + '=' for k in missing)}; {takes}")
+
+    f: dict[str, object] = {"kind": kind_name, "text": text}
+    if "node" in raw:
+        node = _integer(spec, "node", raw["node"])
+        if not 1 <= node <= 127:
+            raise _fail(spec, f"node={raw['node']}: must be a CANopen node ID 1-127")
+        f["node"] = node
+    for key in ("at", "until"):
+        if key in raw:
+            v = _real(spec, key, raw[key])
+            if v < 0:
+                raise _fail(spec, f"{key}={raw[key]}: must be a time >= 0 (s, run clock)")
+            f[key] = v
+    if "until" in f and f["until"] <= f.get("at", 0.0):  # type: ignore[operator]
+        raise _fail(spec, f"until={raw['until']}: must be later than at={f.get('at', 0.0):g} (s)")
+    if "rate" in raw:
+        v = _real(spec, "rate", raw["rate"])
+        if kind_name == "tpdo-drop" and not 0.0 <= v <= 1.0:
+            raise _fail(spec, f"rate={raw['rate']}: must be a probability within [0, 1]")
+        if kind_name == "babble" and not 0.0 < v <= BABBLE_MAX_HZ:
+            raise _fail(spec, f"rate={raw['rate']}: must be > 0 and <= {BABBLE_MAX_HZ:g} (frames/s)")
+        f["rate"] = v
+    if "us" in raw:
+        v = _real(spec, "us", raw["us"])
+        if not 0.0 < v <= MAX_DELAY_US:
+            raise _fail(spec, f"us={raw['us']}: must be > 0 and <= {MAX_DELAY_US:g} (us after SYNC)")
+        f["us"] = v
+    if "code" in raw:
+        v = _integer(spec, "code", raw["code"])
+        if not 0x0001 <= v <= 0xFFFF:
+            raise _fail(spec, f"code={raw['code']}: must be an EMCY error code 0x0001-0xFFFF "
+                              f"(0x0000 is the error reset)")
+        f["code"] = v
+    elif kind_name == "fault-state":
+        f["code"] = GENERIC_ERROR
+    if kind_name == "encoder-glitch":
+        v = _integer(spec, "counts", raw["counts"]) if "counts" in raw else GLITCH_COUNTS
+        if v == 0 or not -(1 << 31) < v < (1 << 31):
+            raise _fail(spec, f"counts={raw.get('counts')}: must be a non-zero jump within +/-(2^31 - 1) "
+                              f"(increments)")
+        f["counts"] = v
+    if kind_name == "bus-error":
+        v = _integer(spec, "frames", raw["frames"]) if "frames" in raw else ERROR_BURST
+        if not 1 <= v <= MAX_BURST:
+            raise _fail(spec, f"frames={raw.get('frames')}: must be 1-{MAX_BURST} (error frames in the burst)")
+        f["frames"] = v
+    fault = FaultSpec(**f)  # type: ignore[arg-type]
+    return check_targets(fault, cfg) if cfg is not None else fault
+
+
+def parse_faults(specs: Iterable[str] | None, cfg: "RobotConfig | None" = None) -> tuple[FaultSpec, ...]:
+    """Every spec of a repeated ``--fault`` (``None``: none), in order; see :func:`parse_fault`."""
+    return tuple(parse_fault(s, cfg) for s in (specs or ()))
+
+
+def _robot_nodes(cfg: "RobotConfig") -> tuple[list[int], int]:
+    return [d.node_id for d in cfg.drives[:cfg.n_joints]], cfg.gauge.node_id
+
+
+def check_targets(fault: FaultSpec, cfg: "RobotConfig") -> FaultSpec:
+    """The fault checked against the robot's nodes (``strain-saturate`` bound to the gauge); UserError if wrong."""
+    drives, gauge = _robot_nodes(cfg)
+    names = ", ".join(map(str, drives))
+    nodes = f"drive{'s' if len(drives) > 1 else ''} {names}, strain gauge {gauge}"
+    spec = fault.text or fault.kind
+    target = KINDS[fault.kind].target
+    if target == "bus":
+        return fault
+    if target == "gauge":
+        if fault.node is None:
+            return replace(fault, node=gauge)
+        if fault.node != gauge:
+            raise _fail(spec, f"node={fault.node}: {fault.kind} applies to the strain gauge, node {gauge} "
+                              f"(nodes: {nodes})")
+        return fault
+    assert fault.node is not None
+    if fault.node not in drives and fault.node != gauge:
+        raise _fail(spec, f"node={fault.node}: not in the robot {cfg.name!r} (nodes: {nodes})")
+    if target == "drive" and fault.node not in drives:
+        raise _fail(spec, f"node={fault.node}: {fault.kind} needs a drive ({names}); node {gauge} is the "
+                          f"strain gauge")
+    return fault
+
+
+# --------------------------------------------------------------------------- injection
+@dataclass
+class _Live:
+    """The run-time state of one fault."""
+
+    spec: FaultSpec
+    index: int
+    state: str = "pending"          # pending -> active -> ended (continuous) | done (one-shot)
+    rng: random.Random | None = None
+    seen: int = 0                   # tpdo-drop: TPDOs seen while active; babble: frames sent
+    hit: int = 0                    # tpdo-drop: TPDOs dropped
+    on: threading.Event | None = None
+
+
+class FaultInjector:
+    """Applies a run's faults to the simulated nodes, SYNC by SYNC.
+
+    The plant calls :meth:`at_sync` first thing on every SYNC with the SYNC's run time,
+    :meth:`after_sample` once the sensors are sampled, :meth:`route` for each node's
+    TPDOs, and :meth:`start` / :meth:`stop` with its own start and stop.  Everything but
+    the babbler's thread runs in the plant's SYNC handler, under the plant's lock.
+
+    ``nodes``: the simulated nodes by ID; ``gauge``: the strain-gauge node; ``send``:
+    puts one frame on the bus (False if the interface refused it); ``receive``: hands a
+    frame to the plant's own receiver; ``seed``: seeds the random draws.
+    """
+
+    def __init__(self, faults: Sequence[FaultSpec], nodes: dict[int, "SimulatedNode"], gauge: "SimulatedGauge",
+                 send: Callable[[can.Message], bool], receive: Callable[[can.Message], None], seed: int = 0) -> None:
+        from .drive import SimulatedDrive
+        from .gauge import COUNTS
+        from .node import ERR_GENERIC
+
+        self._drive_type = SimulatedDrive
+        self._err_generic = ERR_GENERIC
+        self._counts_key = COUNTS
+        self.faults = tuple(faults)
+        self._nodes = nodes
+        self._gauge = gauge
+        self._send = send
+        self._receive = receive
+        self._live = [_Live(f, i) for i, f in enumerate(self.faults)]
+        for lv in self._live:
+            if lv.spec.kind in ("tpdo-drop", "babble"):
+                lv.rng = random.Random(f"fivebar-hil fault {seed} {lv.index} {lv.spec.kind}")
+            if lv.spec.kind == "babble":
+                lv.on = threading.Event()
+        self._log: list[dict] = []
+        self._log_lock = threading.Lock()
+        self._glitch: list[_Live] = []
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    @property
+    def delays_us(self) -> set[float]:
+        """The TPDO delays (us) the ``tpdo-delay`` faults may need (one sender each)."""
+        return {f.us for f in self.faults if f.kind == "tpdo-delay" and f.us is not None}
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Start the babblers' threads (idle until their fault starts)."""
+        for lv in self._live:
+            if lv.spec.kind == "babble":
+                t = threading.Thread(target=self._babble, args=(lv,), name=f"plant-babble-{lv.index}", daemon=True)
+                self._threads.append(t)
+                t.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+
+    def injected(self) -> list[dict]:
+        """Each injection as it happened: ``{"kind", "node", "t", "detail"}`` (``t``: run clock, s)."""
+        with self._log_lock:
+            return [dict(e) for e in self._log]
+
+    def _record(self, spec: FaultSpec, t: float, detail: str) -> None:
+        with self._log_lock:
+            self._log.append({"kind": spec.kind, "node": spec.node, "t": t, "detail": detail})
+        log.info("fault %s at t = %.4f s: %s", spec, t, detail)
+
+    # ------------------------------------------------------------------ per SYNC
+    def at_sync(self, t: float) -> None:
+        """SYNC with run time ``t`` (s): start the faults due, end those past ``until``."""
+        self._glitch = []
+        for lv in self._live:
+            spec = lv.spec
+            if lv.state == "pending" and t >= spec.at - _EPS:
+                lv.state = "active" if spec.continuous else "done"
+                self._begin(lv, t)
+            if lv.state == "active" and spec.until is not None and t >= spec.until - _EPS:
+                lv.state = "ended"
+                self._end(lv, t)
+
+    def after_sample(self) -> None:
+        """The sensors were sampled for this SYNC: override what the faults change."""
+        for lv in self._glitch:
+            drive = self._drive(lv.spec)
+            pos = drive.value(Obj.POSITION_ACTUAL)
+            glitched = (pos + lv.spec.counts + (1 << 31)) % _INT32 - (1 << 31)   # int32 counter wraps
+            drive.set_value(Obj.POSITION_ACTUAL, 0, glitched)
+        for lv in self._live:
+            if lv.spec.kind == "strain-saturate" and lv.state == "active":
+                g = self._gauge
+                g.set_value(*self._counts_key, g.sensor.scaling.count_max)
+
+    def route(self, node_id: int, frames: list[tuple[int, bytes]]) -> tuple[list[tuple[int, bytes]], float | None]:
+        """This SYNC's TPDOs of ``node_id`` after the faults: (frames to send, delay in us or None = as usual)."""
+        delay = None
+        for lv in self._live:
+            spec = lv.spec
+            if lv.state != "active" or spec.node != node_id:
+                continue
+            if spec.kind == "tpdo-drop":
+                kept = []
+                assert lv.rng is not None and spec.rate is not None
+                for fr in frames:
+                    lv.seen += 1
+                    if lv.rng.random() < spec.rate:
+                        lv.hit += 1
+                    else:
+                        kept.append(fr)
+                frames = kept
+            elif spec.kind == "tpdo-delay":
+                delay = spec.us
+        return frames, delay
+
+    # ------------------------------------------------------------------ the faults
+    def _drive(self, spec: FaultSpec) -> "SimulatedDrive":
+        node = self._nodes[spec.node]  # type: ignore[index]
+        assert isinstance(node, self._drive_type)
+        return node
+
+    def _begin(self, lv: _Live, t: float) -> None:
+        spec = lv.spec
+        kind = spec.kind
+        node = self._nodes.get(spec.node) if spec.node is not None else None
+        if kind == "heartbeat-stop":
+            node.mute_heartbeat(True)
+            detail = "heartbeat producer stopped"
+        elif kind == "node-crash":
+            node.crash()
+            detail = "node silent: no heartbeat, TPDO, EMCY or SDO answer; every frame ignored"
+        elif kind == "tpdo-drop":
+            detail = f"each TPDO dropped with probability {spec.rate:g}"
+        elif kind == "tpdo-delay":
+            detail = f"TPDOs held {spec.us:g} us after SYNC"
+        elif kind in ("emcy", "fault-state"):
+            sent = node.counters.emcys
+            if isinstance(node, self._drive_type) and node.in_fault:
+                # a further error of a faulted drive: recorded in 0x603F (the last error) and signalled
+                node.set_value(Obj.ERROR_CODE, 0, spec.code)
+                node.error_register |= self._err_generic
+                node.emcy(spec.code)
+                what = f"already in FAULT; 0x603F = 0x{spec.code:04X}"
+            elif isinstance(node, self._drive_type):
+                node.fault(spec.code)
+                what = f"FAULT with 0x603F = 0x{spec.code:04X}"
+            else:
+                node.emcy(spec.code)
+                what = "EMCY only (not a drive)"
+            tx = "sent" if node.counters.emcys > sent else f"not sent (NMT {node.nmt_state_name})"
+            detail = f"EMCY 0x{spec.code:04X} ({emcy_meaning(spec.code)}) {tx}; {what}"
+        elif kind == "encoder-glitch":
+            self._glitch.append(lv)
+            detail = f"position actual off by {spec.counts:+d} increments for one cycle"
+        elif kind == "strain-saturate":
+            detail = f"ADC at full scale ({self._gauge.sensor.scaling.count_max} counts)"
+        elif kind == "bus-error":
+            sent = 0
+            for _ in range(spec.frames or 0):
+                msg = can.Message(is_error_frame=True, arbitration_id=_CAN_ERR_PROT | _CAN_ERR_BUSERROR,
+                                  is_extended_id=True, dlc=8,
+                                  data=bytes([0, 0, _CAN_ERR_PROT_STUFF, 0, 0, 0, 0, 0]))
+                sent += self._send(msg)
+                self._receive(msg)
+            detail = f"{sent} of {spec.frames} error frames sent"
+        elif kind == "babble":
+            assert lv.on is not None
+            lv.on.set()
+            detail = f"random frames at {spec.rate:g} Hz"
+        else:  # pragma: no cover - KINDS and this list are kept together
+            raise AssertionError(kind)
+        self._record(spec, t, detail)
+
+    def _end(self, lv: _Live, t: float) -> None:
+        spec = lv.spec
+        node = self._nodes.get(spec.node) if spec.node is not None else None
+        kind = spec.kind
+        if kind == "heartbeat-stop":
+            node.mute_heartbeat(False)
+            detail = "heartbeat producer resumed"
+        elif kind == "node-crash":
+            node.restart()
+            detail = "node rebooted (boot-up, PRE-OPERATIONAL)"
+        elif kind == "tpdo-drop":
+            detail = f"ended: {lv.hit} of {lv.seen} TPDOs dropped"
+        elif kind == "babble":
+            assert lv.on is not None
+            lv.on.clear()
+            detail = f"ended: {lv.seen} frames sent"
+        else:
+            detail = "ended"
+        self._record(spec, t, detail)
+
+    def _babble(self, lv: _Live) -> None:
+        """A babbling node: random frames at ``rate`` per second while the fault is active."""
+        assert lv.rng is not None and lv.on is not None and lv.spec.rate is not None
+        rng, rate = lv.rng, lv.spec.rate
+        backlog_max = max(1, int(rate * 0.1))           # after a stall, catch up at most 100 ms of frames
+        while not self._stop.is_set():
+            if not lv.on.wait(0.05):
+                continue
+            t0, sent = time.perf_counter(), 0
+            while lv.on.is_set() and not self._stop.is_set():
+                due = int((time.perf_counter() - t0) * rate) + 1
+                if due - sent > backlog_max:
+                    sent = due - backlog_max                # frames the babbler never got out
+                while sent < due:
+                    n = rng.randrange(9)
+                    msg = can.Message(arbitration_id=rng.randrange(0x800), is_extended_id=False,
+                                      data=bytes(rng.randrange(256) for _ in range(n)), timestamp=time.time())
+                    self._send(msg)
+                    self._receive(msg)
+                    lv.seen += 1
+                    sent += 1
+                wait = t0 + sent / rate - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
