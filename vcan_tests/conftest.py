@@ -1,4 +1,4 @@
-"""Suite-wide options: which CAN interface and channel the bus tests use.
+"""Suite-wide fixtures: which CAN interface and channel the bus tests use (options: ../conftest.py).
 
 By default every bus test runs on python-can's in-process ``virtual``
 interface.  ``--can-interface socketcan --can-channel vcan0`` runs the same
@@ -12,14 +12,6 @@ import itertools
 import pytest
 
 _counter = itertools.count()
-
-
-def pytest_addoption(parser: pytest.Parser) -> None:
-    group = parser.getgroup("fivebar-hil")
-    group.addoption("--can-interface", default="virtual",
-                    help="python-can interface for bus tests (default: virtual, in-process)")
-    group.addoption("--can-channel", default="fivebar-test",
-                    help="python-can channel for bus tests (default: fivebar-test)")
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,12 @@
+"""Test-suite options, registered at the repository root so that they work with or without a path argument.
+
+``--can-interface`` / ``--can-channel`` select the bus of the bus tests (see vcan_tests/conftest.py).
+"""
+
+
+def pytest_addoption(parser):
+    group = parser.getgroup("fivebar-hil")
+    group.addoption("--can-interface", default="virtual",
+                    help="python-can interface for bus tests (default: virtual, in-process)")
+    group.addoption("--can-channel", default="fivebar-test",
+                    help="python-can channel for bus tests (default: fivebar-test)")
