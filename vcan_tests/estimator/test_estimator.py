@@ -8,7 +8,7 @@ from fivebar_hil.design import design_loop
 from fivebar_hil.estimator import ModalEstimator
 
 
-def _simulate(design, steps, seed, mode):
+def _simulate(design, steps, seed, mode, burn_in=200):
     """Simulate the filter's own discrete model with its Q and R, run the filter, collect NEES and NIS."""
     rng = np.random.default_rng(seed)
     est = design.estimator
@@ -31,7 +31,7 @@ def _simulate(design, steps, seed, mode):
     for k in range(steps):
         y = c @ x + rng.multivariate_normal(np.zeros(2), r)
         xh = kf.correct(y, 0.0, 0.0)
-        if k > 200:
+        if k >= burn_in:
             e = x - xh
             pp = p_post if mode == "fast" else kf.covariance
             nees.append(e @ np.linalg.pinv(pp, rcond=1e-12) @ e)
@@ -43,21 +43,30 @@ def _simulate(design, steps, seed, mode):
     return np.array(nees), np.array(nis), np.linalg.matrix_rank(p_post, tol=1e-14)
 
 
+def _monte_carlo(design, runs, steps, seed, mode):
+    """NEES and NIS of ``runs`` independent runs (rows) over ``steps`` cycles (columns), plus the NEES rank."""
+    nees, nis = [], []
+    rank = None
+    for r in range(runs):
+        e, i, rank = _simulate(design, steps, seed=seed + r, mode=mode, burn_in=steps // 2)
+        nees.append(e)
+        nis.append(i)
+    return np.array(nees), np.array(nis), rank
+
+
 @pytest.mark.parametrize("mode", ["fast", "filterpy"])
-def test_nis_within_chi_square_bounds(mode):
+def test_nees_nis_within_chi_square_bounds(mode):
+    """Bar-Shalom's test: the across-run average NEES (NIS) at each time lies in the 95 % chi-square band
+    of ``runs * dim`` degrees of freedom for (about) 95 % of the time steps."""
     design = design_loop(load_config("single_link"))
-    _, nis, _ = _simulate(design, 3000, seed=3, mode=mode)
-    n = len(nis)
-    lo, hi = chi2.ppf([0.005, 0.995], df=2 * n) / n  # 99 % bounds of the time-averaged NIS (2 measurements)
-    assert lo < nis.mean() < hi, (nis.mean(), lo, hi)
-
-
-def test_nees_within_chi_square_bounds():
-    design = design_loop(load_config("single_link"))
-    nees, _, rank = _simulate(design, 3000, seed=5, mode="fast")
-    n = len(nees)
-    lo, hi = chi2.ppf([0.005, 0.995], df=rank * n) / n
-    assert lo < nees.mean() < hi, (nees.mean(), lo, hi, rank)
+    runs = 40
+    nees, nis, rank = _monte_carlo(design, runs, 400, seed=11, mode=mode)
+    for values, dof in ((nees, rank), (nis, 2)):
+        avg = values.mean(axis=0)
+        lo, hi = chi2.ppf([0.025, 0.975], df=runs * dof) / runs
+        inside = np.mean((avg > lo) & (avg < hi))
+        assert inside >= 0.85, (dof, inside, avg.mean(), lo, hi)
+        assert lo < avg.mean() < hi
 
 
 def test_fast_path_matches_filterpy_in_steady_state():
