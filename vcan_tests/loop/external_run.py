@@ -30,7 +30,7 @@ def main() -> int:
                 ready.set()
 
     threading.Thread(target=read, daemon=True).start()
-    if not ready.wait(60):
+    if not ready.wait(240):
         plant.kill()
         print(json.dumps({"error": "plant not ready", "plant_stderr": lines[-5:]}))
         return 1

@@ -44,13 +44,17 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+#: the emulated VM (vcan_tests/vm/run) runs Python ~20x slower: a slower loop there
+RATE, SECONDS = (20, 4) if os.environ.get("FIVEBAR_VM") else (100, 2)
+
+
 def test_run_against_plant_process(can_interface, can_channel, cross_process):
-    out = _external_run(can_interface, can_channel, cross_process, "--rate", "100", "--duration", "2",
+    out = _external_run(can_interface, can_channel, cross_process, "--rate", str(RATE), "--duration", str(SECONDS),
                         "--trajectory", "hold")
     s = out["summary"]
     assert s is not None, out
     assert out["run_rc"] == 0 and s["stopped_by"] == "completed", out
-    assert s["cycles"] == 200
+    assert s["cycles"] == RATE * SECONDS
     # holding still against gravity, over the bus, from another process
     assert s["tracking_rms_rad"][1] < 0.02 and s["tracking_rms_rad"][2] < 0.02, s
     # no plant truth across processes
