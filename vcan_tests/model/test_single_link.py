@@ -158,7 +158,7 @@ def test_exact_frequencies_with_tip_body(ratio, mp, jp, beam_fe):
     # a many-mode truncated model converges to it from above
     many = natural_frequencies_hz(modes(24, mp, jp), ih)[:5]
     np.testing.assert_allclose(many, exact, rtol=1e-6)
-    assert np.all(many >= exact * (1 - 1e-9)  # 24 modes: converged to eigen-solver round-off)
+    assert np.all(many >= exact * (1 - 1e-9))  # 24 modes: converged to eigen-solver round-off
     few = natural_frequencies_hz(modes(6, mp, jp), ih)[:5]
     assert np.all(few >= exact * (1 - 1e-12))
 
