@@ -13,29 +13,164 @@ boot-up awaited (``options.bootup_timeout`` for all together); each device
 configured (SDO, read back); the cyclic path built from the read-back
 mappings; NMT start of each device, confirmed by its heartbeat; heartbeat
 supervision on.
+
+Supervision (:meth:`Master.poll_alerts`, once a cycle): heartbeat lost or a
+device reset or leaving OPERATIONAL (monitored devices), every EMCY other
+than an error reset, and the bus itself (:class:`BusErrorMonitor`: error
+frames as python-can delivers them, bus-off).
+
+Safe stop (:meth:`Master.safe_stop`): quick stop (controlword 0x0002) with zero
+torque to every drive at once, one cycle per period until each drive reports
+a state without torque, then disable voltage (0x0000) until it confirms
+SWITCH ON DISABLED; bounded in cycles, and a drive that stops answering is not
+waited for.
 """
 from __future__ import annotations
 
+import math
+import threading
 import time
 from collections import deque
+from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
+import can
 import canopen
 import numpy as np
 
 from fivebar_hil.config import RobotConfig
 
 from .cia402 import Cia402Drive, DriveSetup, PowerControl
-from .cia402_states import State
+from .cia402_states import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, State, decode_statusword
 from .cyclic_io import CyclicIO, Feedback
 from .device import CanopenDevice, DeviceReport, StartupOptions
 from .emcy import EmcyMonitor, EmcyRecord
 from .errors import StateTimeout
 from .gauge import GaugeSetup, StrainGauge
 from .heartbeat import HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer
+from .objects import NmtState
 from .sync import SyncProducer
 
-__all__ = ["Master", "CyclicIO", "Feedback"]
+__all__ = ["Master", "CyclicIO", "Feedback", "BusAlert", "BusErrorMonitor", "SafeStopReport"]
+
+#: SocketCAN error class bit "bus off" in an error frame's identifier (linux/can/error.h)
+CAN_ERR_BUSOFF = 0x00000040
+#: power states in which a CiA 402 drive produces no torque
+NO_TORQUE_STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON,
+                    State.SWITCHED_ON, State.FAULT)
+#: states that end the safe stop of a drive once disable voltage (0x0000) has been sent
+_STOPPED_STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.FAULT)
+
+
+@dataclass(frozen=True)
+class BusAlert:
+    """Trouble of the bus itself: ``kind`` ``"error-frames"`` (``count`` error frames within ``window`` s)
+    or ``"bus-off"`` (the interface reports bus-off); ``time`` on :func:`time.monotonic` (s)."""
+
+    kind: str
+    count: int
+    window: float
+    time: float
+
+    def __str__(self) -> str:
+        if self.kind == "bus-off":
+            return "bus: bus-off (the CAN controller stopped taking part in bus traffic)"
+        return f"bus: {self.count} error frames within {self.window:g} s"
+
+
+class BusErrorMonitor(can.Listener):
+    """Counts the error frames the interface delivers and notices bus-off.
+
+    python-can hands error frames to listeners as messages with ``is_error_frame``
+    (SocketCAN: when the socket's error mask lets them through; the identifier
+    carries the error class, :data:`CAN_ERR_BUSOFF` for bus-off).  ``limit``
+    error frames within ``window`` s, or one bus-off frame, or ``bus.state`` =
+    ``ERROR`` (interfaces that report their controller state; read at most every
+    ``state_poll`` s) give a :class:`BusAlert` from :meth:`check`.  A healthy bus
+    carries no error frames at all; a few can come from a connector being
+    plugged, so a single one is counted, not acted on.
+    """
+
+    def __init__(self, bus: can.BusABC, limit: int = 10, window: float = 1.0, state_poll: float = 0.1):
+        if limit < 1 or not window > 0:
+            raise ValueError(f"error-frame limit {limit} within {window} s: need limit >= 1 and window > 0")
+        self.bus = bus
+        self.limit = limit
+        self.window = window
+        self.state_poll = state_poll
+        #: error frames received since construction
+        self.count = 0
+        self._times: deque[float] = deque(maxlen=limit)
+        self._busoff = False
+        self._lock = threading.Lock()
+        self._next_state_poll = 0.0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if not msg.is_error_frame:
+            return
+        now = time.monotonic()
+        with self._lock:
+            self.count += 1
+            self._times.append(now)
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                self._busoff = True
+
+    def on_error(self, exc: Exception) -> None:  # receive errors are the notifier's business
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def check(self, now: float | None = None) -> BusAlert | None:
+        """A :class:`BusAlert` if the bus is in trouble (each episode reported once), else ``None``."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if self._busoff:
+                self._busoff = False
+                self._times.clear()
+                return BusAlert("bus-off", self.count, self.window, now)
+            if len(self._times) >= self.limit and now - self._times[0] <= self.window:
+                self._times.clear()
+                return BusAlert("error-frames", self.limit, self.window, now)
+        if now >= self._next_state_poll:
+            self._next_state_poll = now + self.state_poll
+            try:
+                state = self.bus.state
+            except (NotImplementedError, can.CanError, OSError):
+                return None
+            if state is can.BusState.ERROR:
+                return BusAlert("bus-off", self.count, self.window, now)
+        return None
+
+
+@dataclass
+class SafeStopReport:
+    """What :meth:`Master.safe_stop` did.
+
+    ``cycles``: SYNCs it sent; ``duration_s``: wall time (s); ``states``: node ID -> last
+    CiA 402 state seen (``"no answer"`` if none); ``silent``: drives that gave no
+    statusword for ``silent_cycles`` in a row (not waited for; their last command
+    is the quick stop); ``coasted``: drives still in QUICK STOP ACTIVE (or OPERATION
+    ENABLED) at the quick-stop limit, disabled (torque off) without the end of the
+    ramp; ``send_errors``: frames the bus refused; ``complete``: every drive that
+    answers confirmed a state without torque after disable voltage.
+    """
+
+    cycles: int = 0
+    duration_s: float = 0.0
+    states: dict = field(default_factory=dict)
+    silent: list = field(default_factory=list)
+    coasted: list = field(default_factory=list)
+    send_errors: int = 0
+    complete: bool = False
+
+    def problems(self) -> list[str]:
+        """One line per drive the stop could not confirm (empty when all is well)."""
+        out = [f"node {n}: no answer during the safe stop (its last command: quick stop)" for n in self.silent]
+        out += [f"node {n}: quick stop not finished within the limit; disabled (torque off)" for n in self.coasted]
+        if self.send_errors:
+            out.append(f"bus: {self.send_errors} frames of the safe stop not sent")
+        return out
 
 
 class Master:
@@ -70,9 +205,11 @@ class Master:
         self.emcy = EmcyMonitor(network, [d.node_id for d in self.devices])
         self.sync = SyncProducer(network.bus, counter_overflow=sync_counter)
         self.power = [PowerControl(d.node_id, transition_timeout) for d in self.drives]
-        self._alerts: deque[str] = deque(maxlen=256)
+        self._alerts: deque[Any] = deque(maxlen=256)
         self.peers.add_callback(self._alert)
         self.emcy.add_callback(self._alert)
+        self.bus_errors = BusErrorMonitor(network.bus)
+        self._bus_listening = False
         self.io: CyclicIO | None = None
         self.period = b.period
 
@@ -86,6 +223,9 @@ class Master:
         self.heartbeat.start()
         self.peers.start()
         self.emcy.start()
+        if not self._bus_listening and self.network.notifier is not None:
+            self.network.notifier.add_listener(self.bus_errors)
+            self._bus_listening = True
         self.peers.unmonitor()
         before = [d.request_reset() for d in self.devices]
         deadline = time.monotonic() + self.options.bootup_timeout
@@ -153,26 +293,140 @@ class Master:
                 t_next = time.monotonic()
 
     def _alert(self, event: Any) -> None:
-        if isinstance(event, HeartbeatEvent) and not (event.monitored and event.kind in ("bootup", "expired")):
-            return
+        if isinstance(event, HeartbeatEvent):
+            leaving = event.kind == "state" and event.previous == NmtState.OPERATIONAL
+            if not (event.monitored and (event.kind in ("bootup", "expired") or leaving)):
+                return
         if isinstance(event, EmcyRecord) and event.is_reset:
             return
-        self._alerts.append(str(event))
+        self._alerts.append(event)
 
-    def check(self, now: float | None = None) -> list[str]:
-        """Supervision alerts since the last call, one line each: heartbeat lost or device reset (monitored
-        devices), EMCYs other than error resets.  Polls the heartbeat consumer for expiries (call once a cycle)."""
+    def poll_alerts(self, now: float | None = None) -> list[Any]:
+        """Supervision events since the last call, oldest first: :class:`~drivers.heartbeat.HeartbeatEvent`
+        (heartbeat lost, boot-up = device reset, NMT state leaving OPERATIONAL; monitored devices),
+        :class:`~drivers.emcy.EmcyRecord` (every EMCY but error resets) and :class:`BusAlert`.
+        Polls the heartbeat consumer for expiries and the bus monitor (call once a cycle)."""
         self.peers.poll(now)
+        bus = self.bus_errors.check(now)
+        if bus is not None:
+            self._alerts.append(bus)
         out = []
         while self._alerts:
             out.append(self._alerts.popleft())
         return out
+
+    def check(self, now: float | None = None) -> list[str]:
+        """:meth:`poll_alerts` as one line each (node, and for an EMCY its code and meaning)."""
+        return [str(e) for e in self.poll_alerts(now)]
+
+    # ------------------------------------------------------------ safe stop
+    def safe_stop(self, quick_stop_timeout: float = 0.1, silent_cycles: int = 3, confirm_cycles: int = 3,
+                  pace: bool = True) -> SafeStopReport:
+        """Stop every drive: quick stop with zero torque, then disable voltage; returns what happened.
+
+        The first quick-stop RPDOs go out at once (before the next SYNC).  Then, once
+        per period: SYNC, feedback (waiting at most one period), and per drive the
+        controlword: 0x0002 (quick stop) while it shows OPERATION ENABLED or QUICK STOP
+        ACTIVE (the drive ramps its torque down), 0x0000 (disable voltage) from the
+        cycle it shows a state without torque; the drive is done when, after 0x0000
+        was sent, it shows SWITCH ON DISABLED, NOT READY TO SWITCH ON or FAULT (no
+        fault reset here: a fault stays for the operator to see).  Torque is zero in
+        every RPDO.  A drive without statusword for ``silent_cycles`` SYNCs in a row is
+        given up on (it keeps the quick stop as its last command; when the master's
+        heartbeat stops, its abort connection option 0x6007 applies too).  A drive
+        still ramping after ``quick_stop_timeout`` s is disabled.
+
+        Bound, in cycles after the call: ``R + 2`` SYNCs with every drive answering,
+        ``R`` being the SYNCs a drive's quick-stop ramp takes to reach zero torque
+        (its own parameter); at most ``ceil(quick_stop_timeout / period) +
+        confirm_cycles`` whatever happens.  ``pace``: one SYNC per period (as the
+        drives expect), else back to back.
+        """
+        rep = SafeStopReport()
+        io = self.io
+        t0 = time.monotonic()
+        if io is None:
+            rep.complete = True
+            return rep
+        n = len(self.drives)
+        nodes = [d.node_id for d in self.drives]
+        zero = np.zeros(n)
+        cw = [CW_QUICK_STOP] * n
+        disabled_at: list[int | None] = [None] * n   # stop cycle whose RPDO first carried 0x0000
+        done = [False] * n
+        quiet = [0] * n
+        coasted: set[int] = set()
+        rep.states = {node: "no answer" for node in nodes}
+        failures = 0
+
+        def send(i: int) -> bool:
+            nonlocal failures
+            try:
+                io.send_commands(zero, cw)
+            except can.CanError:
+                rep.send_errors += n
+                failures += 1
+                return False
+            failures = 0
+            for j in range(n):
+                if cw[j] == CW_DISABLE_VOLTAGE and disabled_at[j] is None:
+                    disabled_at[j] = i
+            return True
+
+        send(0)
+        max_qs = max(1, math.ceil(quick_stop_timeout / self.period - 1e-9))
+        for i in range(1, max_qs + confirm_cycles + 1):
+            if failures >= 3:
+                break      # the bus takes nothing: the drives' own heartbeat reaction is all that is left
+            try:
+                t_sync = io.send_sync()
+            except can.CanError:
+                rep.send_errors += 1
+                failures += 1
+                t_sync = time.monotonic()
+                fb = None
+            else:
+                rep.cycles += 1
+                fb = io.wait_feedback(t_sync + self.period)
+            for j in range(n):
+                sw = fb.statusword_of(j) if fb is not None else None
+                if sw is None:
+                    quiet[j] += 1
+                    continue
+                quiet[j] = 0
+                state = decode_statusword(sw)
+                rep.states[nodes[j]] = state.value
+                if disabled_at[j] is not None and disabled_at[j] < i and state in _STOPPED_STATES:
+                    done[j] = True
+                elif state in NO_TORQUE_STATES:
+                    cw[j] = CW_DISABLE_VOLTAGE
+                elif i >= max_qs:                # still ramping at the limit: torque off
+                    cw[j] = CW_DISABLE_VOLTAGE
+                    coasted.add(nodes[j])
+            if all(done[j] or quiet[j] >= silent_cycles for j in range(n)):
+                break
+            send(i)
+            if pace:
+                delay = t_sync + self.period - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+        rep.silent = [nodes[j] for j in range(n) if not done[j] and quiet[j] >= silent_cycles]
+        rep.coasted = sorted(coasted)
+        rep.complete = all(done)
+        rep.duration_s = time.monotonic() - t0
+        return rep
 
     def close(self) -> None:
         """Stop the cyclic path, heartbeats and supervision (devices are left as they are: a drive that
         loses the master heartbeat reacts with its abort connection option)."""
         if self.io is not None:
             self.io.close()
+        if self._bus_listening and self.network.notifier is not None:
+            try:
+                self.network.notifier.remove_listener(self.bus_errors)
+            except ValueError:
+                pass
+            self._bus_listening = False
         self.heartbeat.stop()
         self.peers.stop()
         self.emcy.stop()

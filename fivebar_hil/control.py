@@ -156,4 +156,23 @@ class ControllerManager:
             self.estimator.predict_with(tau[0], sched["ad"], sched["bd"])
         else:
             self.estimator.predict(tau[0], q2, q3)
+        self._last = (sched, q2, q3)
         return StepResult(np.array(tau), q_ref, self.estimator.tip_deflection(), s_hat)
+
+    def hold(self, k: int, tau: np.ndarray) -> StepResult:
+        """Cycle k without usable measurements: the torque ``tau`` (N*m) already commanded is kept.
+
+        Nothing is computed from the stale feedback: the filter only predicts one
+        period with the joint-1 torque that acts (no correction), scheduled at the
+        configuration of the last good cycle.  Returns ``tau`` unchanged.
+        """
+        last = getattr(self, "_last", None)
+        t1 = float(tau[0])
+        if last is not None:
+            sched, q2, q3 = last
+            if self.estimator.mode == "fast":
+                self.estimator.predict_with(t1, sched["ad"], sched["bd"])
+            else:
+                self.estimator.predict(t1, q2, q3)
+        return StepResult(np.asarray(tau, dtype=float), self.reference(k)[0], self.estimator.tip_deflection(),
+                          self.estimator.x.copy())

@@ -3,9 +3,16 @@
 :class:`CanopenHardware` wraps :class:`drivers.master.Master`: ``sync()`` sends
 the SYNC, ``read(deadline)`` returns the cycle's feedback in SI, ``write(tau)``
 sends the torques with this cycle's controlwords.  It also owns the start-up
-(NMT, SDO configuration, power state machine to OPERATION ENABLED) and the safe
-stop (quick stop with zero torque, then disable voltage).  With an embedded
-plant, ``truth()`` gives the plant's true state for the run's report.
+(NMT, SDO configuration, power state machine to OPERATION ENABLED), the
+supervision of each cycle (:meth:`CanopenHardware.check_faults`: heartbeats,
+EMCYs, the bus, this cycle's statuswords) and the safe stop (quick stop with
+zero torque, then disable voltage: :meth:`drivers.master.Master.safe_stop`).
+With an embedded plant, ``truth()`` gives the plant's true state for the run's
+report.
+
+A bus that refuses a frame (``can.CanError`` from ``send``: bus-off, a full
+transmit queue, an interface gone) raises :class:`HardwareFault` from
+``sync``/``write``: the loop stops on it.
 """
 from __future__ import annotations
 
@@ -13,10 +20,62 @@ import math
 import time
 from dataclasses import dataclass
 
+import can
 import numpy as np
 
-from drivers.cia402_states import State
-from drivers.master import Master
+from drivers.cia402_states import State, decode_statusword
+from drivers.emcy import EmcyRecord
+from drivers.heartbeat import HeartbeatEvent
+from drivers.master import BusAlert, Master, SafeStopReport
+
+
+@dataclass(frozen=True)
+class Fault:
+    """A reason to stop the robot, as the master saw it.
+
+    ``kind``: ``heartbeat`` (lost), ``reset`` (a device's boot-up message), ``nmt``
+    (a device left OPERATIONAL), ``emcy``, ``statusword`` (FAULT or OPERATION ENABLED
+    left), ``feedback`` (TPDOs missing), ``bus`` (error frames, bus-off, send
+    failure), ``estimate`` (NaN or divergence), ``limit`` (joint position or
+    velocity), ``saturation`` (torque at the limit too long), ``signal`` (SIGINT,
+    SIGTERM), ``exception`` (an error in the loop), ``start-up``, ``safe-stop``.
+    ``detail``: one line naming the node (and for an EMCY the code and its CiA
+    301/402 meaning).  ``t``: the run clock (s) of the cycle it was acted on.
+    """
+
+    kind: str
+    detail: str
+    node: int | None = None
+    code: int | None = None
+    meaning: str | None = None
+    t: float | None = None
+
+    def as_dict(self) -> dict:
+        d = {"source": "master", "kind": self.kind, "node": self.node, "t": self.t, "detail": self.detail}
+        if self.code is not None:
+            d["code"] = f"0x{self.code:04X}"
+            d["meaning"] = self.meaning
+        return d
+
+
+class HardwareFault(Exception):
+    """The hardware cannot carry on (the bus refused a frame): ``fault`` says why."""
+
+    def __init__(self, fault: Fault):
+        self.fault = fault
+        super().__init__(fault.detail)
+
+
+def fault_of(event) -> Fault:
+    """The :class:`Fault` of a supervision event of :meth:`drivers.master.Master.poll_alerts`."""
+    if isinstance(event, EmcyRecord):
+        return Fault("emcy", str(event), event.node, event.code, event.meaning)
+    if isinstance(event, HeartbeatEvent):
+        kind = {"expired": "heartbeat", "bootup": "reset"}.get(event.kind, "nmt")
+        return Fault(kind, str(event), event.node)
+    if isinstance(event, BusAlert):
+        return Fault("bus", str(event))
+    return Fault("supervision", str(event))
 
 
 @dataclass
@@ -35,16 +94,23 @@ class CycleFeedback:
 
 
 class CanopenHardware:
-    """The master's devices as the loop's hardware interface."""
+    """The master's devices as the loop's hardware interface.
 
-    def __init__(self, master: Master, plant=None, max_missing_cycles: int = 3):
+    ``quick_stop_timeout`` (s): how long the safe stop lets a drive ramp its torque
+    down before disabling it (see :meth:`drivers.master.Master.safe_stop`).
+    """
+
+    def __init__(self, master: Master, plant=None, max_missing_cycles: int = 3, quick_stop_timeout: float = 0.1):
         self.master = master
         self.plant = plant
         self.max_missing_cycles = max_missing_cycles
+        self.quick_stop_timeout = quick_stop_timeout
         self._fb = None
         self._missing_run = 0
         self.n = master.n_joints
         self._zero = np.zeros(self.n)
+        self._nodes = [d.node_id for d in master.drives]
+        self.stop_report: SafeStopReport | None = None
 
     def start(self, enable_timeout: float = 3.0, lockstep: bool = False) -> None:
         """Start-up of every device and the power sequence to OPERATION ENABLED (zero torque).
@@ -57,8 +123,16 @@ class CanopenHardware:
         budget = enable_timeout / 4 if lockstep else None
         self.master.run_power_sequence(State.OPERATION_ENABLED, timeout=enable_timeout, feedback_budget=budget)
 
+    @property
+    def syncs_sent(self) -> int:
+        """SYNCs the master has sent since its start-up began (the run clock counts them)."""
+        return self.master.sync.count
+
     def sync(self) -> float:
-        return self.master.io.send_sync()
+        try:
+            return self.master.io.send_sync()
+        except can.CanError as e:
+            raise HardwareFault(Fault("bus", f"bus: SYNC not sent ({_one_line(e)})")) from e
 
     def read(self, deadline: float) -> CycleFeedback:
         fb = self.master.io.wait_feedback(deadline)
@@ -73,41 +147,50 @@ class CanopenHardware:
         """Send the torques (N*m) with this cycle's controlwords; returns the time the last RPDO was sent."""
         cws = self.master.controlwords(self._fb)
         powered = all(p.operation_enabled for p in self.master.power)
-        return self.master.io.send_commands(tau if powered else self._zero, cws)
+        try:
+            return self.master.io.send_commands(tau if powered else self._zero, cws)
+        except can.CanError as e:
+            raise HardwareFault(Fault("bus", f"bus: RPDO not sent ({_one_line(e)})")) from e
 
-    def check_faults(self, fb: CycleFeedback) -> str | None:
-        """A one-line reason to stop, or None: supervision alerts (heartbeat, EMCY) and drive faults."""
-        alerts = self.master.check()
+    def check_faults(self, fb: CycleFeedback) -> Fault | None:
+        """A reason to stop, or None: supervision alerts (heartbeat, NMT, EMCY, bus) and this cycle's statuswords.
+
+        A statusword counts in the cycle it arrives: FAULT (or FAULT REACTION ACTIVE),
+        or any state other than OPERATION ENABLED, stops the run.
+        """
+        alerts = self.master.poll_alerts()
         if alerts:
-            return alerts[0]
-        for p in self.master.power:
-            if p.state is State.FAULT or p.fault_latched:
-                return f"node {p.node_id}: drive in FAULT (statusword 0x{p.statusword or 0:04X})"
-            if p.target is State.OPERATION_ENABLED and p.state is not None and not p.operation_enabled:
-                return f"node {p.node_id}: drive left OPERATION ENABLED ({p.state.value})"
+            return fault_of(alerts[0])
+        raw = fb.raw
+        for j, node in enumerate(self._nodes):
+            sw = raw.statusword_of(j)
+            if sw is None:
+                continue
+            state = decode_statusword(sw)
+            if state is State.OPERATION_ENABLED:
+                continue
+            if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                return Fault("statusword", f"node {node}: drive in FAULT (statusword 0x{sw:04X})", node)
+            return Fault("statusword", f"node {node}: drive left OPERATION ENABLED ({state.value}, "
+                                       f"statusword 0x{sw:04X})", node)
         return None
 
     def truth(self) -> dict | None:
         return None if self.plant is None else self.plant.truth()
 
-    def safe_stop(self, timeout: float = 0.5) -> float:
-        """Quick stop with zero torque on every drive, then disable voltage; returns the time it took (s)."""
+    def safe_stop(self) -> float:
+        """Quick stop with zero torque on every drive, then disable voltage; returns the time it took (s).
+
+        The report (cycles, states, drives that did not answer) is :attr:`stop_report`.
+        """
         t0 = time.monotonic()
-        io = self.master.io
-        if io is None:
-            return 0.0
-        for target in (State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED):
-            self.master.request_power(target)
-            end = time.monotonic() + timeout
-            while time.monotonic() < end:
-                t = io.send_sync()
-                fb = io.wait_feedback(t + self.master.period)
-                self._fb = fb
-                io.send_commands(self._zero, self.master.controlwords(fb))
-                if all(p.reached for p in self.master.power):
-                    break
-                time.sleep(self.master.period)
+        self.stop_report = self.master.safe_stop(self.quick_stop_timeout)
         return time.monotonic() - t0
 
     def close(self) -> None:
         self.master.close()
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__

@@ -1,8 +1,8 @@
-"""The cyclic loop: SYNC -> decode -> estimate -> control -> encode, once per period.
+"""The cyclic loop: SYNC -> decode -> checks -> estimate -> control -> encode, once per period.
 
-The loop owns the schedule and the records; the hardware interface
-(:class:`fivebar_hil.hardware.CanopenHardware`) owns the bus; the controller
-manager (:class:`fivebar_hil.control.ControllerManager`) owns the math.
+The loop owns the schedule, the per-cycle checks and the records; the hardware
+interface (:class:`fivebar_hil.hardware.CanopenHardware`) owns the bus; the
+controller manager (:class:`fivebar_hil.control.ControllerManager`) owns the math.
 
 Pacing:
 
@@ -13,33 +13,152 @@ Pacing:
   the wall clock (absolute schedule, sleep then spin, never re-based after an
   overrun); a cycle whose commands are not sent before the next SYNC is due
   is a deadline miss.
+
+Reactions (each ends the loop; the session then runs the safe stop):
+
+* supervision, every cycle (:meth:`CanopenHardware.check_faults`): a device's
+  heartbeat lost (consumer time ``[bus] heartbeat_consumer_ms``), a device reset
+  or leaving NMT OPERATIONAL, any EMCY other than an error reset, error frames
+  (10 within 1 s) or bus-off, a statusword showing FAULT or any state other than
+  OPERATION ENABLED;
+* feedback unusable for :attr:`SafetyLimits.max_missing_cycles` cycles in a
+  row (default 3): a TPDO missing or malformed, the strain gauge at its ADC's
+  full scale (saturated), or a joint position that moved more since the last
+  good cycle than the speed limit allows (``velocity_max * VELOCITY_FACTOR``
+  per period plus ``STEP_TOLERANCE``: an encoder glitch).  The cycles before that
+  *hold the last command*: the torque sent in the last cycle with usable
+  feedback is repeated, nothing is computed from the bad values, the filter only
+  predicts (:meth:`ControllerManager.hold`).  Holding rather than zero torque: a
+  robot holding against gravity would drop on one lost frame, and the allowance
+  bounds how long a held command can act (2 periods at the default);
+* a joint position outside ``[position_min - POSITION_MARGIN, position_max +
+  POSITION_MARGIN]`` (0.05 rad: the trajectory is checked within the limits
+  before the run, so the margin is tracking error plus vibration of joint 1)
+  or a joint speed over ``velocity_max * VELOCITY_FACTOR`` (1.2; the default
+  moves stay under 0.5 of the limit);
+* a commanded torque at a drive's limit for ``SATURATION_S`` (0.2 s) in a row;
+* the control law's own checks (:class:`~fivebar_hil.control.UnsafeCommand`:
+  a measurement or torque not finite, the estimate diverged);
+* the bus refusing a frame (:class:`~fivebar_hil.hardware.HardwareFault`);
+* a stop request (SIGINT, SIGTERM through :meth:`ControlLoop.request_stop`);
+* any other exception in a cycle: kept with its traceback in the result.
+
+Times of faults and ``stop_time_s`` are on the *run clock*: SYNC number ``s``
+(1-based, counting the start-up's SYNCs too) at ``(s - 1) * P``, the clock of
+the plant's fault specs (``at=``).  ``cycles.csv``'s ``t`` counts from the
+loop's first SYNC; ``LoopResult.loop_start_s`` is that SYNC on the run clock.
 """
 from __future__ import annotations
 
 import math
 import time
+import traceback
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
 from .control import ControllerManager, UnsafeCommand
+from .hardware import Fault, HardwareFault
 from .realtime import Pacer, RealtimeConditions, enter_realtime, leave_realtime
 from .runlog import CycleLog
 
+#: joint position margin beyond the configured limits (rad)
+POSITION_MARGIN = 0.05
+#: joint speed limit factor on ``velocity_max``
+VELOCITY_FACTOR = 1.2
+#: longest continuous torque saturation at a drive's limit (s)
+SATURATION_S = 0.2
+#: default allowance of consecutive cycles with unusable feedback (the last one stops)
+MAX_MISSING_CYCLES = 3
+#: position change between two good cycles beyond the speed limit still taken as plausible (rad)
+STEP_TOLERANCE = 1e-3
+
 
 def log_columns(n_joints: int) -> list[str]:
-    """The columns of cycles.csv."""
-    cols = ["t", "cycle", "sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "miss"]
+    """The columns of cycles.csv.
+
+    ``held``: 1 when the cycle's feedback was incomplete and the last command was
+    repeated (its stale measurements are left empty); ``tau{j}_plant``: the torque
+    the embedded plant applied from this cycle's SYNC on (its truth, empty without
+    one): the command of the cycle before, quantised by the drive.
+    """
+    cols = ["t", "cycle", "sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "miss",
+            "held"]
     for j in range(1, n_joints + 1):
-        cols += [f"q{j}", f"qd{j}", f"q{j}_ref", f"tau{j}", f"tau{j}_actual", f"q{j}_true"]
+        cols += [f"q{j}", f"qd{j}", f"q{j}_ref", f"tau{j}", f"tau{j}_actual", f"q{j}_true", f"tau{j}_plant"]
     cols += ["strain", "tip_est", "tip_true"]
     return cols
 
 
+@dataclass(frozen=True)
+class SafetyLimits:
+    """The loop's checks outside the control law (SI; margins already applied)."""
+
+    position_min: tuple[float, ...]      # rad
+    position_max: tuple[float, ...]      # rad
+    velocity_max: tuple[float, ...]      # rad/s
+    torque_max: tuple[float, ...]        # N*m, the drives' limit
+    saturation_cycles: int               # consecutive cycles at the torque limit that stop the run
+    max_missing_cycles: int = MAX_MISSING_CYCLES
+    nodes: tuple[int, ...] = ()
+    gauge_node: int | None = None
+    period: float = 0.0                  # s
+
+    @classmethod
+    def from_config(cls, cfg, period: float, torque_max, max_missing_cycles: int = MAX_MISSING_CYCLES,
+                    position_margin: float = POSITION_MARGIN, velocity_factor: float = VELOCITY_FACTOR,
+                    saturation_s: float = SATURATION_S) -> "SafetyLimits":
+        """From ``cfg.joints`` (``period`` s, ``torque_max`` N*m per joint)."""
+        js = cfg.joints[:cfg.n_joints]
+        return cls(tuple(j.position_min - position_margin for j in js),
+                   tuple(j.position_max + position_margin for j in js),
+                   tuple(j.velocity_max * velocity_factor for j in js),
+                   tuple(float(t) for t in torque_max),
+                   max(1, math.ceil(saturation_s / period - 1e-9)), max_missing_cycles,
+                   tuple(d.node_id for d in cfg.drives[:cfg.n_joints]), cfg.gauge.node_id, period)
+
+    def node(self, j: int) -> int | None:
+        return self.nodes[j] if j < len(self.nodes) else None
+
+    def measurement_fault(self, q: list[float], qd: list[float]) -> Fault | None:
+        """A position or speed out of bounds (a Fault naming joint and node), else None."""
+        for j in range(len(self.position_min)):
+            v = q[j]
+            if v < self.position_min[j] or v > self.position_max[j]:
+                return Fault("limit", f"joint {j + 1} (node {self.node(j)}): position {v:.4f} rad outside "
+                                      f"[{self.position_min[j]:.4f}, {self.position_max[j]:.4f}] (limits "
+                                      f"+/- {POSITION_MARGIN:g} rad)", self.node(j))
+            w = qd[j]
+            if abs(w) > self.velocity_max[j]:
+                return Fault("limit", f"joint {j + 1} (node {self.node(j)}): speed {w:.3f} rad/s over "
+                                      f"{self.velocity_max[j]:.3f} rad/s ({VELOCITY_FACTOR:g} x velocity_max)",
+                             self.node(j))
+        return None
+
+    def step_problem(self, q: list[float], last: list[float], cycles: int) -> tuple[str, int | None] | None:
+        """(what, node) for a joint position that moved more in ``cycles`` periods since ``last`` than its speed
+        limit allows, else None."""
+        for j in range(len(self.position_min)):
+            d = q[j] - last[j]
+            allowed = self.velocity_max[j] * self.period * cycles + STEP_TOLERANCE
+            if abs(d) > allowed:
+                return (f"joint {j + 1} (node {self.node(j)}): position step {d:+.4f} rad in {cycles} cycle(s), "
+                        f"over the {allowed:.4f} rad its speed limit allows (encoder glitch)", self.node(j))
+        return None
+
+
 @dataclass
 class LoopResult:
-    """What a run produced, for the summary."""
+    """What a run produced, for the summary.
+
+    ``stopped_by``: ``"completed"`` or the stop reason in one line; ``fault``: the
+    stop reason as a :class:`~fivebar_hil.hardware.Fault` (``None`` when completed);
+    ``stop_time_s``: run clock of the cycle the stop was decided in; ``faults``: what
+    was detected (dicts, :meth:`Fault.as_dict`); ``loop_start_s``: the loop's first
+    SYNC on the run clock; ``held_cycles``: cycles that repeated the last command;
+    ``exception`` / ``traceback``: an error raised in a cycle.
+    """
 
     cycles: int = 0
     deadline_misses: int = 0
@@ -48,14 +167,33 @@ class LoopResult:
     wall_s: float = 0.0
     conditions: RealtimeConditions | None = None
     faults: list = field(default_factory=list)
+    fault: Fault | None = None
+    loop_start_s: float = 0.0
+    held_cycles: int = 0
+    exception: BaseException | None = None
+    traceback: str | None = None
+
+    def stop(self, fault: Fault) -> None:
+        """Record the reason the loop stops (the first one counts)."""
+        if self.fault is None:
+            self.fault = fault
+            self.stopped_by = fault.detail
+            self.stop_time_s = fault.t
+        self.faults.append(fault.as_dict())
 
 
 class ControlLoop:
-    """Runs ``manager`` against ``hardware`` for ``n_cycles`` SYNC periods."""
+    """Runs ``manager`` against ``hardware`` for ``n_cycles`` SYNC periods.
+
+    ``limits``: the checks outside the control law (default: from the manager's
+    config); ``on_start``: called once right before the first cycle (the loop's
+    clock starts then).
+    """
 
     def __init__(self, hardware, manager: ControllerManager, log: CycleLog, period: float, *,
                  realtime: bool, status: Callable[[int, float, int, float], None] | None = None,
-                 status_every: int = 50):
+                 status_every: int = 50, limits: SafetyLimits | None = None,
+                 on_start: Callable[[], None] | None = None):
         self.hw = hardware
         self.mgr = manager
         self.log = log
@@ -63,15 +201,21 @@ class ControlLoop:
         self.realtime = realtime
         self.status = status
         self.status_every = status_every
+        self.limits = limits if limits is not None else SafetyLimits.from_config(
+            manager.cfg, period, manager.tau_max, getattr(hardware, "max_missing_cycles", MAX_MISSING_CYCLES))
+        self.on_start = on_start
         self.stop_request: str | None = None
 
     def request_stop(self, reason: str) -> None:
         """Ask the loop to stop safely at the next cycle (signal handlers call this)."""
-        self.stop_request = reason
+        if self.stop_request is None:
+            self.stop_request = reason
 
     def run(self, n_cycles: int) -> LoopResult:
         res = LoopResult()
         n = self.mgr.n
+        P = self.period
+        lim = self.limits
         cols = self.log.index
         row = np.full(len(self.log.columns), np.nan)
         i_q = [cols[f"q{j}"] for j in range(1, n + 1)]
@@ -80,48 +224,94 @@ class ControlLoop:
         i_tau = [cols[f"tau{j}"] for j in range(1, n + 1)]
         i_act = [cols[f"tau{j}_actual"] for j in range(1, n + 1)]
         i_true = [cols[f"q{j}_true"] for j in range(1, n + 1)]
+        i_plant = [cols[f"tau{j}_plant"] for j in range(1, n + 1)]
+        i_held, i_strain = cols["held"], cols["strain"]
+        tau_lim = [0.999999 * t for t in lim.torque_max]
+        sat_run = [0] * n
         self.mgr.prepare(n_cycles)
+        s0 = int(getattr(self.hw, "syncs_sent", 0))   # SYNCs of the start-up: the run clock's offset
+        res.loop_start_s = s0 * P
         res.conditions = enter_realtime() if self.realtime else None
-        pacer = Pacer(self.period) if self.realtime else None  # t0 after the GC freeze, not before
+        pacer = Pacer(P) if self.realtime else None  # t0 after the GC freeze, not before
         # the plant's truth after cycle k's step is the state at SYNC k+1: keep it for the next row
         truth = self.hw.truth()
+        plant_s0 = truth.syncs if truth is not None else 0
+        last_tau = np.zeros(n)
+        last_q: list[float] | None = None        # positions of the last cycle with usable feedback
+        bad_run = 0                               # consecutive cycles with unusable feedback
         wall0 = time.monotonic()
-        timeout = self.period if self.realtime else max(1.0, 50 * self.period)
+        timeout = P if self.realtime else max(1.0, 50 * P)
+        k = 0
+        if self.on_start is not None:
+            self.on_start()
         try:
             for k in range(n_cycles):
+                t_run = round((s0 + k) * P, 9)
                 if self.stop_request:
-                    res.stopped_by = self.stop_request
-                    res.stop_time_s = k * self.period
+                    res.stop(Fault("signal", self.stop_request, t=t_run))
                     break
-                t = k * self.period
+                t = k * P
                 lateness = pacer.wait(k) if pacer else 0.0
                 t_sync = self.hw.sync()
                 fb = self.hw.read(t_sync + timeout)
                 t_fb = time.monotonic()
                 miss = 0
+                fault = self.hw.check_faults(fb)
+                if fault is not None:
+                    res.stop(_at(fault, t_run))
+                    break
+                raw = fb.raw
+                bad = None
                 if not fb.complete:
                     miss = 1
                     res.deadline_misses += 1
-                    fault = self.hw.check_faults(fb)
-                    if fault:
-                        res.stopped_by, res.stop_time_s = fault, t
-                        break
-                    if fb.missing_cycles > self.hw.max_missing_cycles:
-                        res.stopped_by = f"feedback missing for {fb.missing_cycles} cycles ({fb.missing})"
-                        res.stop_time_s = t
-                        break
+                    bad = (", ".join(fb.missing) + " missing") if fb.missing else f"{raw.bad} malformed frames"
+                    bad_node = _node_of(fb.missing)
+                elif raw.strain_saturated:
+                    bad, bad_node = f"strain gauge (node {lim.gauge_node}) at its ADC's full scale", lim.gauge_node
                 else:
-                    fault = self.hw.check_faults(fb)
-                    if fault:
-                        res.stopped_by, res.stop_time_s = fault, t
+                    ql, qdl = fb.q.tolist(), fb.qd.tolist()
+                    step = lim.step_problem(ql, last_q, bad_run + 1) if last_q is not None else None
+                    if step is not None:
+                        bad, bad_node = step
+                if bad is not None:
+                    bad_run += 1
+                    if bad_run >= lim.max_missing_cycles:
+                        res.stop(Fault("feedback", f"feedback unusable for {bad_run} cycle(s) in a row: {bad}",
+                                       bad_node, t=t_run))
                         break
-                try:
-                    out = self.mgr.update(k, fb.q, fb.qd, fb.strain)
-                except UnsafeCommand as e:
-                    res.stopped_by, res.stop_time_s = e.reason, t
-                    break
+                    out = self.mgr.hold(k, last_tau)
+                    res.held_cycles += 1
+                else:
+                    bad_run = 0
+                    last_q = ql
+                    fault = lim.measurement_fault(ql, qdl)
+                    if fault is not None:
+                        res.stop(_at(fault, t_run))
+                        break
+                    try:
+                        out = self.mgr.update(k, fb.q, fb.qd, fb.strain)
+                    except UnsafeCommand as e:
+                        kind = "estimate" if "estimate" in e.reason else "command"
+                        res.stop(Fault(kind, e.reason, t=t_run))
+                        break
+                    tl = out.tau.tolist()
+                    for j in range(n):
+                        if abs(tl[j]) >= tau_lim[j]:
+                            sat_run[j] += 1
+                            if sat_run[j] >= lim.saturation_cycles:
+                                fault = Fault("saturation", f"joint {j + 1} (node {lim.node(j)}): torque at the "
+                                                            f"drive's limit {lim.torque_max[j]:g} N*m for "
+                                                            f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
+                                              lim.node(j), t=t_run)
+                        else:
+                            sat_run[j] = 0
+                    if fault is not None:
+                        res.stop(fault)
+                        break
                 t_cmp = time.monotonic()
                 t_cmd = self.hw.write(out.tau)
+                last_tau = out.tau
                 if pacer and t_cmd > pacer.due(k + 1):
                     miss = 1
                     res.deadline_misses += 1
@@ -132,26 +322,63 @@ class ControlLoop:
                 row[4] = (t_cmp - t_fb) * 1e6
                 row[5] = (t_cmd - t_sync) * 1e6
                 row[6] = miss
-                row[i_q] = fb.q
-                row[i_qd] = fb.qd
                 row[i_ref] = out.q_ref
                 row[i_tau] = out.tau
-                row[i_act] = fb.torque
-                row[cols["strain"]] = fb.strain
                 row[cols["tip_est"]] = out.tip_estimate
+                if bad is None:
+                    row[i_held] = 0
+                    row[i_q] = fb.q
+                    row[i_qd] = fb.qd
+                    row[i_act] = fb.torque
+                    row[i_strain] = fb.strain
+                else:                      # what arrived is logged; held values are left empty
+                    stale = raw.stale
+                    row[i_held] = 1
+                    row[i_q] = np.where(stale, np.nan, fb.q)
+                    row[i_qd] = np.where(stale, np.nan, fb.qd)
+                    row[i_act] = np.where(stale, np.nan, fb.torque)
+                    row[i_strain] = math.nan if raw.strain_stale else fb.strain
                 if truth is not None:
                     row[i_true] = truth.q[:n]
                     row[cols["tip_true"]] = truth.tip_deflection
-                self.log.record(row)
                 truth = self.hw.truth()
+                if truth is not None and truth.syncs == plant_s0 + k + 1:
+                    row[i_plant] = truth.torque[:n]
+                else:
+                    row[i_plant] = math.nan
+                self.log.record(row)
                 res.cycles = k + 1
                 if self.status and (k % self.status_every == 0 or k == n_cycles - 1):
                     self.status(k, t, res.deadline_misses, out.tip_estimate)
+        except HardwareFault as e:
+            res.stop(_at(e.fault, round((s0 + k) * P, 9)))
         except KeyboardInterrupt:
-            res.stopped_by = "SIGINT"
-            res.stop_time_s = res.cycles * self.period
+            res.stop(Fault("signal", "SIGINT", t=round((s0 + k) * P, 9)))
+        except Exception as e:  # noqa: BLE001 - any error: stop safely, report it in one line
+            res.exception = e
+            res.traceback = traceback.format_exc()
+            text = " ".join(str(e).split())
+            res.stop(Fault("exception", f"error in cycle {k}: {type(e).__name__}" + (f": {text}" if text else ""),
+                           t=round((s0 + k) * P, 9)))
         finally:
             if res.conditions is not None:
                 leave_realtime(res.conditions)
             res.wall_s = time.monotonic() - wall0
         return res
+
+
+def _at(fault: Fault, t: float) -> Fault:
+    """``fault`` stamped with the run clock ``t`` (s)."""
+    from dataclasses import replace
+
+    return replace(fault, t=t)
+
+
+def _node_of(missing: tuple) -> int | None:
+    """The node of the missing frames when they are all one node's (names ``node<N>.<pdo>``)."""
+    nodes = {m.split(".")[0] for m in missing}
+    if len(nodes) == 1:
+        name = nodes.pop()
+        if name.startswith("node") and name[4:].isdigit():
+            return int(name[4:])
+    return None

@@ -4,17 +4,30 @@
   and the measurements, estimates, commands and time stamps of that cycle;
 * ``can.log``: the CAN trace in candump format through python-can's
   ``CanutilsLogWriter`` (python-can's ``LogReader`` reads it back);
-* ``summary.json``: the run summary, written at the end;
+* ``summary.json``: the run summary, written at the end (atomically: a temporary
+  file renamed), with the faults detected and injected;
+* ``error.txt``: the traceback of an exception that stopped the run (if any);
 * PNG plots at the end (joint angles and references, tip deflection true vs
   estimated, torques).
 
-A writer thread (I/O only) drains the buffers and flushes both files every
-``flush_interval`` (default 50 ms), so a killed process loses at most that much.
+Data safety.  A writer thread (I/O only) drains the buffers every
+``flush_interval`` (default 50 ms): the rows recorded since the last drain, and
+the candump lines of the frames received since then.  Each drain goes to the
+file as whole lines with one ``os.write`` per file (unbuffered file
+descriptors; the loop repeats a short write), so the files only ever hold whole
+lines: python-can's ``CanutilsLogReader`` raises ``ValueError`` on a truncated
+line such as ``(1700000000.000100) can0 18`` and silently shortens the data of
+one cut inside its data field, so a partial line must never reach the file.
+:meth:`CycleLog.close` (after SIGINT, SIGTERM, an exception or the end of the
+run) writes everything still buffered and fsyncs both files; a process killed
+outright (SIGKILL) loses at most the frames and rows of the last flush interval.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
+import sys
 import threading
 from pathlib import Path
 from typing import Sequence
@@ -23,8 +36,41 @@ import can
 import numpy as np
 
 
+class _LineBuffer:
+    """The text sink of python-can's log writer: keeps whole lines until the writer thread takes them."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.closed = False
+
+    def write(self, text: str) -> int:
+        self.lines.append(text)
+        return len(text)
+
+    def take(self) -> list[str]:
+        lines, self.lines = self.lines, []
+        return lines
+
+    def flush(self) -> None:
+        pass
+
+    def tell(self) -> int:
+        return 0
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    """``os.write`` until all of ``data`` is written (a regular file takes it in one call but on a full disk)."""
+    view = memoryview(data)
+    while view:
+        n = os.write(fd, view)
+        view = view[n:]
+
+
 class CycleLog:
-    """Preallocated per-cycle table with an incremental CSV writer."""
+    """Preallocated per-cycle table with incremental, line-atomic CSV and candump writers."""
 
     def __init__(self, directory: Path, columns: Sequence[str], capacity: int, flush_interval: float = 0.05):
         self.dir = Path(directory)
@@ -33,14 +79,19 @@ class CycleLog:
         self.data = np.full((capacity, len(self.columns)), np.nan)
         self.n = 0
         self._written = 0
-        self._csv = open(self.dir / "cycles.csv", "w", encoding="utf-8", newline="")
-        self._csv.write(",".join(self.columns) + "\n")
-        self._csv.flush()
+        flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
+        self._csv = os.open(self.dir / "cycles.csv", flags, 0o644)
+        _write_all(self._csv, (",".join(self.columns) + "\n").encode())
         self._lock = threading.Lock()
+        self._io_lock = threading.Lock()
         self._stop = threading.Event()
+        self._closed = False
         self.flush_interval = flush_interval
-        self._can_file = open(self.dir / "can.log", "w", encoding="utf-8")
-        self.can_writer = can.CanutilsLogWriter(self._can_file, channel="can0")
+        self._can = os.open(self.dir / "can.log", flags, 0o644)
+        self._lines = _LineBuffer()
+        self.can_writer = can.CanutilsLogWriter(self._lines, channel="can0")
+        #: frames written to can.log
+        self.frames = 0
         self._thread = threading.Thread(target=self._writer, name="runlog-writer", daemon=True)
         self._thread.start()
 
@@ -54,38 +105,59 @@ class CycleLog:
     def on_message(self, msg: can.Message) -> None:
         """CAN trace listener (called from the bus notifier thread)."""
         with self._lock:
-            if not self._can_file.closed:
+            if not self._lines.closed:
                 self.can_writer.on_message_received(msg)
 
     # ---------------------------------------------------------------- writer
     def _drain(self) -> None:
-        end = self.n
-        if end > self._written:
-            rows = self.data[self._written:end]
-            lines = "\n".join(",".join(_fmt(v) for v in r) for r in rows) + "\n"
-            self._csv.write(lines)
-            self._written = end
-        self._csv.flush()
-        with self._lock:
-            self._can_file.flush()
+        with self._io_lock:
+            if self._closed:
+                return
+            end = self.n
+            if end > self._written:
+                rows = self.data[self._written:end]
+                lines = "".join(",".join(_fmt(v) for v in r) + "\n" for r in rows)
+                _write_all(self._csv, lines.encode())
+                self._written = end
+            with self._lock:
+                frames = self._lines.take()
+            if frames:
+                _write_all(self._can, "".join(frames).encode())
+                self.frames += len(frames)
 
     def _writer(self) -> None:
         while not self._stop.wait(self.flush_interval):
             try:
                 self._drain()
-            except ValueError:  # file closed under us at shutdown
+            except OSError as e:  # a full disk: say so once, keep the records in memory
+                print(f"warning: run log not written: {e.strerror}", file=sys.stderr)
                 return
 
     def close(self) -> None:
-        """Write everything still buffered and close the files (idempotent)."""
+        """Write everything still buffered, fsync and close the files (idempotent)."""
         if self._stop.is_set():
             return
         self._stop.set()
         self._thread.join(timeout=2.0)
-        self._drain()
-        self._csv.close()
+        try:
+            self._drain()
+        except OSError as e:
+            print(f"warning: run log not written: {e.strerror}", file=sys.stderr)
         with self._lock:
             self.can_writer.stop()
+        with self._io_lock:
+            self._closed = True
+            for fd in (self._csv, self._can):
+                try:
+                    os.fsync(fd)
+                except OSError:
+                    pass
+                os.close(fd)
+
+    @property
+    def written(self) -> int:
+        """Rows already in cycles.csv."""
+        return self._written
 
     def column(self, name: str) -> np.ndarray:
         return self.data[: self.n, self.index[name]]

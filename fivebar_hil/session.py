@@ -6,13 +6,27 @@ the user's safety order: everything that can be checked without the bus
 limits, controller design, run directory) is checked before the bus is
 opened; torque is applied only after the drives' start-up; whatever happens,
 the drives get a safe stop and the log is closed with everything recorded.
+
+Stop signals (:class:`StopSignals`): SIGINT and SIGTERM are stop requests.
+Before the loop runs (checks, bus set-up, the devices' start-up, which blocks
+on the devices) the handler raises :class:`StopRequested`, so a start-up
+waiting for a device is cut short; during the loop it asks the loop to stop at
+the next cycle; during the safe stop and while the log is written it is only
+recorded (a second Ctrl-C never cuts the safe stop short).
+
+The embedded plant's bus is a python-can ``virtual`` channel named
+:attr:`Session.channel` (``$FIVEBAR_HIL_EMBEDDED_CHANNEL`` if set, else a fresh
+unique name): another bus handle in the same process on that channel sees all
+the traffic and can add frames to it.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import signal
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -27,6 +41,61 @@ from drivers.network import open_bus, open_network
 from .busload import check_rate, require_fits
 from .config import RobotConfig, load_config
 from .errors import UserError
+
+#: environment variable naming the embedded plant's virtual CAN channel (tests put a second handle on it)
+EMBEDDED_CHANNEL_ENV = "FIVEBAR_HIL_EMBEDDED_CHANNEL"
+
+
+class StopRequested(Exception):
+    """SIGINT or SIGTERM arrived before the loop could take it as a stop request (``signame``)."""
+
+    def __init__(self, signame: str):
+        self.signame = signame
+        super().__init__(signame)
+
+
+class StopSignals:
+    """SIGINT and SIGTERM as stop requests, for as long as the context lasts.
+
+    :attr:`mode`: ``"raise"`` (the handler raises :class:`StopRequested`, once),
+    ``"flag"`` (it calls :attr:`target` with the signal's name: the loop's
+    ``request_stop``), ``"hold"`` (it only records).  :attr:`received` is the first
+    signal's name.  Outside the main thread (signals cannot be handled there) the
+    context does nothing.
+    """
+
+    def __init__(self, mode: str = "raise"):
+        self.mode = mode
+        self.target = None
+        self.received: str | None = None
+        self._raised = False
+        self._old: dict = {}
+
+    def _handler(self, num: int, frame) -> None:
+        name = signal.Signals(num).name
+        if self.received is None:
+            self.received = name
+        if self.mode == "raise" and not self._raised:
+            self._raised = True
+            raise StopRequested(name)
+        if self.mode == "flag" and self.target is not None:
+            self.target(name)
+
+    def __enter__(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+
+def exit_status(signame: str | None) -> int:
+    """The shell's exit status for a stop by ``signame``: 128 + signal number (130 SIGINT, 143 SIGTERM)."""
+    return 128 + int(getattr(signal, signame)) if signame else 1
 
 
 @dataclass
@@ -48,6 +117,8 @@ class SessionOptions:
     force: bool = False
     tpdo_delay_us: float = 0.0
     faults: tuple = field(default_factory=tuple)
+    max_missing_cycles: int = 3
+    plant_late_rpdo_limit: int | None = None
 
     @property
     def embedded(self) -> bool:
@@ -55,12 +126,12 @@ class SessionOptions:
 
 
 def with_rate(cfg: RobotConfig, rate: float | None) -> RobotConfig:
-    """``cfg`` at another loop rate (the sync window shrinks to 90 % of the period if needed)."""
+    """``cfg`` at another loop rate; the sync window keeps its fraction of the period (at most 90 % of it)."""
     if rate is None:
         return cfg
     if not (math.isfinite(rate) and 0 < rate <= 10000):
         raise UserError(f"--rate {rate:g}: must be a number of Hz in (0, 10000]")
-    window = min(cfg.bus.sync_window_us, int(0.9 * 1e6 / rate))
+    window = int(min(cfg.bus.sync_window_us * cfg.bus.rate_hz / rate, 0.9 * 1e6 / rate))
     return dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, rate_hz=rate, sync_window_us=window))
 
 
@@ -92,9 +163,15 @@ class _TraceListener(can.Listener):
 
 
 class Session:
-    """Prepare with the constructor (no bus yet), then :meth:`execute` runs start-up, loop and safe stop."""
+    """Prepare with the constructor (no bus yet), then :meth:`execute` runs start-up, loop and safe stop.
 
-    def __init__(self, opts: SessionOptions, status=None):
+    ``status``: progress callback of the loop; ``on_startup`` / ``on_loop_start``: called
+    when the devices' start-up begins and right before the first cycle; ``signals``: the
+    caller's :class:`StopSignals` (else :meth:`execute` installs its own).
+    """
+
+    def __init__(self, opts: SessionOptions, status=None, *, on_startup=None, on_loop_start=None,
+                 signals: StopSignals | None = None):
         from controllers.trajectory import trajectory_from_spec
 
         from .control import ControllerManager
@@ -109,6 +186,20 @@ class Session:
             raise UserError(f"--plant-tpdo-delay-us {opts.tpdo_delay_us:g}: must be a number of us >= 0")
         if opts.tpdo_delay_us and not opts.embedded:
             raise UserError("--plant-tpdo-delay-us works on the embedded plant only (give it to `fivebar-hil plant`)")
+        if opts.faults and not opts.embedded:
+            raise UserError("--fault works on the embedded plant only; with -i/-c the faults are injected with "
+                            "`fivebar-hil plant --fault`")
+        if isinstance(opts.max_missing_cycles, bool) or not isinstance(opts.max_missing_cycles, int) \
+                or not 1 <= opts.max_missing_cycles <= 1000:
+            raise UserError(f"--max-missing-cycles {opts.max_missing_cycles}: must be a whole number of cycles "
+                            "in [1, 1000]")
+        late = opts.plant_late_rpdo_limit
+        if late is not None and (isinstance(late, bool) or not isinstance(late, int) or late < 0):
+            raise UserError(f"--plant-late-rpdo-limit {late}: must be a whole number >= 0 (0 = never)")
+        if late is not None and not opts.embedded:
+            raise UserError("--plant-late-rpdo-limit works on the embedded plant only (give --late-rpdo-limit to "
+                            "`fivebar-hil plant`)")
+        self.faults = self._parse_faults(opts.faults, cfg)
         self.busload = check_rate(cfg)
         self.warning = require_fits(self.busload, opts.force)
         torque_fn, limit = rigid_torque_check(cfg)
@@ -124,60 +215,170 @@ class Session:
         except OSError as e:
             raise UserError(f"--log-dir {self.log_dir}: cannot create the run directory: {e.strerror}") from None
         self.status = status
+        self.on_startup = on_startup
+        self.on_loop_start = on_loop_start
+        self.signals = signals
         self.plant = None
         self.result = None
         self.log = None
+        self.bus: can.BusABC | None = None
+        self.channel: str | None = None
+        self.hardware = None
         self.safe_stop_s: float | None = None
+        self.stop_report = None
         self.startup_error: str | None = None
 
+    @staticmethod
+    def _parse_faults(specs, cfg: RobotConfig) -> tuple:
+        """The plant's faults (``--fault`` strings or parsed specs, checked against the robot), before any bus."""
+        if not specs:
+            return ()
+        from .plant.faults import FaultSpec, check_targets, parse_fault
+
+        def one(f):
+            try:
+                return check_targets(f, cfg) if isinstance(f, FaultSpec) else parse_fault(f, cfg)
+            except UserError as e:
+                raise UserError(f"--{e}") from None            # "--fault 'SPEC': ..."
+
+        return tuple(one(f) for f in specs)
+
+    def _open_embedded(self, cfg: RobotConfig):
+        """The embedded plant on a virtual channel, and the master's bus handle on it."""
+        from .plant.simulator import PlantSimulator
+
+        channel = os.environ.get(EMBEDDED_CHANNEL_ENV) or f"fivebar-embedded-{uuid.uuid4().hex[:8]}"
+        self.channel = channel
+        self._plant_bus = can.Bus(interface="virtual", channel=channel)
+        late = self.opts.plant_late_rpdo_limit
+        if late is None and not self.opts.realtime:
+            # lockstep: the plant takes each cycle's RPDO at the SYNC the master sends after it, so
+            # "late" against the wall clock means a busy machine, not a command the drive missed
+            late = 0
+        kw = {} if late is None else {"late_rpdo_limit": late}
+        self.plant = PlantSimulator(self._plant_bus, cfg, seed=self.opts.seed, tpdo_delay_us=self.opts.tpdo_delay_us,
+                                    faults=self.faults, **kw)
+        self.plant.start()
+        # own frames come back so that the CAN trace holds both directions
+        return can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
+
     def execute(self):
-        """Open the bus, start the devices, run the loop, stop safely; returns the loop result."""
+        """Open the bus, start the devices, run the loop, stop safely; returns the loop result.
+
+        Whatever ends the run (completion, a fault, a signal, an exception, a start-up
+        failure), the drives get the safe stop, the log gets everything recorded, and
+        ``error.txt`` in the run directory gets the traceback of an exception.
+        """
+        from .loop import LoopResult
+
+        sig = self.signals if self.signals is not None else StopSignals()
+        own = self.signals is None
+        if own:
+            sig.__enter__()
+        sig.mode = "raise"
+        self._plant_bus = None
+        network = hw = None
+        try:
+            try:
+                self.result = self._run(sig)
+            except StopRequested as e:
+                self.result = LoopResult()
+                self.result.stop(self._fault("signal", e.signame, hw))
+            except DeviceError as e:
+                self.startup_error = f"start-up failed: {e}"
+                self.result = LoopResult()
+                self.result.stop(self._fault("start-up", self.startup_error, hw, getattr(e, "node_id", None)))
+            except Exception as e:  # noqa: BLE001 - stop safely, report in one line, keep the traceback
+                import traceback
+
+                self.result = LoopResult(exception=e, traceback=traceback.format_exc())
+                text = " ".join(str(e).split())
+                self.result.stop(self._fault("exception", f"error before the loop: {type(e).__name__}"
+                                             + (f": {text}" if text else ""), hw))
+        finally:
+            sig.mode = "hold"
+            self._finish()
+            if own:
+                sig.__exit__(None, None, None)
+        return self.result
+
+    def _fault(self, kind: str, detail: str, hw, node: int | None = None):
+        from .hardware import Fault
+
+        hw = hw or self.hardware
+        t = hw.syncs_sent / self.rate if hw is not None and hw.master.sync.count else None
+        return Fault(kind, detail, node, t=t)
+
+    def _run(self, sig: StopSignals):
         from drivers.master import Master
 
         from .hardware import CanopenHardware
-        from .loop import ControlLoop, LoopResult, log_columns
+        from .loop import ControlLoop, log_columns
         from .runlog import CycleLog
 
         cfg, opts = self.cfg, self.opts
-        plant_bus = None
         if opts.embedded:
-            from .plant.simulator import PlantSimulator
-
-            channel = f"fivebar-embedded-{uuid.uuid4().hex[:8]}"
-            plant_bus = can.Bus(interface="virtual", channel=channel)
-            bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
-            self.plant = PlantSimulator(plant_bus, cfg, seed=opts.seed, tpdo_delay_us=opts.tpdo_delay_us)
-            self.plant.start()
+            self.bus = bus = self._open_embedded(cfg)
         else:
-            # own frames come back so that the CAN trace holds both directions
-            bus = open_bus(opts.interface, opts.channel, opts.bitrate, receive_own_messages=True)
-        network = open_network(bus)
+            try:
+                self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate, receive_own_messages=True)
+            except UserError as e:
+                if "own messages" not in str(e):
+                    raise
+                # an interface without the option (udp_multicast loops its frames back by itself)
+                self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate)
+        self._network = network = open_network(bus)
         self.log = log = CycleLog(self.log_dir, log_columns(cfg.n_joints), capacity=self.n_cycles + 2)
         network.notifier.add_listener(_TraceListener(log))
-        hw = CanopenHardware(Master(network, cfg), self.plant)
+        self.hardware = hw = CanopenHardware(Master(network, cfg), self.plant,
+                                             max_missing_cycles=opts.max_missing_cycles)
         realtime = opts.realtime or not opts.embedded
-        loop = ControlLoop(hw, self.manager, log, 1.0 / self.rate, realtime=realtime, status=self.status)
-        old = {s: signal.signal(s, lambda num, frm: loop.request_stop(signal.Signals(num).name))
-               for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            try:
-                hw.start(lockstep=not realtime)
-            except DeviceError as e:
-                self.startup_error = f"start-up failed: {e}"
-                self.result = LoopResult(stopped_by=self.startup_error)
-            else:
-                self.result = loop.run(self.n_cycles)
-        finally:
+        self._loop = loop = ControlLoop(hw, self.manager, log, 1.0 / self.rate, realtime=realtime,
+                                        status=self.status, on_start=self.on_loop_start)
+        if self.on_startup is not None:
+            self.on_startup()
+        hw.start(lockstep=not realtime)
+        sig.target = loop.request_stop
+        sig.mode = "flag"
+        if sig.received:               # arrived between the start-up and now
+            loop.request_stop(sig.received)
+        return loop.run(self.n_cycles)
+
+    def _finish(self) -> None:
+        """Safe stop, bus and log closed, faults gathered, error.txt written (each step on its own)."""
+        hw = self.hardware
+        res = self.result
+        if hw is not None:
             try:
                 self.safe_stop_s = hw.safe_stop()
+                self.stop_report = hw.stop_report
             except Exception as e:  # noqa: BLE001 - the bus may be gone; the summary says so
                 print(f"warning: safe stop incomplete: {e}", file=sys.stderr)
-            for s, h in old.items():
-                signal.signal(s, h)
-            hw.close()
+                res.faults.append(self._fault("safe-stop", f"safe stop incomplete: {e}", hw).as_dict())
+            if self.stop_report is not None:
+                for line in self.stop_report.problems():
+                    node = int(line.split()[1].rstrip(":")) if line.startswith("node ") else None
+                    res.faults.append(self._fault("safe-stop", line, hw, node).as_dict())
+            try:
+                hw.close()
+            except Exception as e:  # noqa: BLE001
+                print(f"warning: closing the master: {e}", file=sys.stderr)
+        network = getattr(self, "_network", None)
+        if network is not None:
             network.disconnect()  # stops the notifier (and the trace) before the log closes
-            log.close()
-            if self.plant is not None:
-                self.plant.stop()
-                plant_bus.shutdown()
-        return self.result
+        elif self.bus is not None:
+            self.bus.shutdown()
+        if self.log is not None:
+            self.log.close()
+        if self.plant is not None:
+            injected = getattr(self.plant, "injected", None)
+            if injected is not None:
+                res.faults.extend({"source": "plant", **d} for d in injected())
+            self.plant.stop()
+        if self._plant_bus is not None:
+            self._plant_bus.shutdown()
+        if res.traceback:
+            try:
+                (self.log_dir / "error.txt").write_text(res.traceback)
+            except OSError as e:
+                print(f"warning: cannot write {self.log_dir / 'error.txt'}: {e.strerror}", file=sys.stderr)

@@ -5,6 +5,14 @@ With no ``-i/-c`` it starts the embedded plant simulator on a python-can
 as fast as the machine allows) unless ``--realtime``.  With ``-i/-c`` it talks to
 whatever is on that bus (the plant process on vcan0, or real drives on can0),
 runs the drivers' start-up first, and is paced by the wall clock.
+
+Any fault the master detects (heartbeat lost, EMCY, drive fault, feedback
+missing, bus errors, the estimate diverging, a joint out of its limits, torque
+saturated too long, an exception), SIGINT or SIGTERM stops the robot safely
+(quick stop, then disable voltage) and ends the command with the reason:
+exit status 1 for a fault, 130 for SIGINT, 143 for SIGTERM, 2 for bad input or
+a failed start-up, 0 when the run completed.  ``--fault SPEC`` (repeatable)
+injects faults into the embedded plant (see ``fivebar_hil.plant.faults``).
 """
 from __future__ import annotations
 
@@ -18,7 +26,7 @@ import numpy as np
 from drivers.network import add_bus_arguments
 
 from ..config import RobotConfig
-from ..session import Session, SessionOptions
+from ..session import Session, SessionOptions, StopRequested, StopSignals, exit_status
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -38,6 +46,16 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="run even if the bus load exceeds the budget")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots at the end")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--max-missing-cycles", type=int, default=3, metavar="N",
+                   help="stop when the feedback is unusable (a TPDO missing, the gauge saturated, an encoder "
+                        "glitch) for N cycles in a row; the cycles before hold the last command (default 3)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault into the embedded plant, e.g. heartbeat-stop:node=2:at=1.5 (repeatable; "
+                        "kinds: heartbeat-stop, node-crash, tpdo-drop, tpdo-delay, emcy, fault-state, "
+                        "encoder-glitch, strain-saturate, bus-error, babble)")
+    p.add_argument("--plant-late-rpdo-limit", type=int, default=None, metavar="N",
+                   help="embedded plant: a drive faults (EMCY 0x8250) after N RPDOs in a row outside the sync "
+                        "window (0 = never; default: the plant's in real time, never in lockstep)")
     return p
 
 
@@ -47,12 +65,16 @@ def _rms(x: np.ndarray) -> float | None:
 
 
 def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_dir: Path) -> dict:
-    """The run's summary (the --json object)."""
+    """The run's summary (the --json object); ``log`` None when the run stopped before the log was opened."""
     n = cfg.n_joints
-    t = log.column("t")
-    track = [_rms(log.column(f"q{j}") - log.column(f"q{j}_ref")) for j in range(1, n + 1)]
-    tip_true = log.column("tip_true")
-    tip_est = log.column("tip_est")
+
+    def column(name: str) -> np.ndarray:
+        return log.column(name) if log is not None else np.empty(0)
+
+    t = column("t")
+    track = [_rms(column(f"q{j}") - column(f"q{j}_ref")) for j in range(1, n + 1)]
+    tip_true = column("tip_true")
+    tip_est = column("tip_est")
     have_truth = np.any(np.isfinite(tip_true))
     out = {
         "cycles": int(res.cycles),
@@ -65,6 +87,8 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
         "stopped_by": res.stopped_by,
         "stop_time_s": res.stop_time_s,
         "wall_s": round(res.wall_s, 3),
+        "loop_start_s": res.loop_start_s,
+        "held_cycles": int(res.held_cycles),
         "faults": res.faults,
     }
     if have_truth:
@@ -88,12 +112,36 @@ def options_from_args(args: argparse.Namespace, **overrides) -> SessionOptions:
 
 
 def run(args: argparse.Namespace) -> int:
+    with StopSignals() as signals:
+        try:
+            return _run(args, signals)
+        except StopRequested as e:   # before the bus was opened: nothing moved, nothing to stop
+            print(f"fivebar-hil run: stopped by {e.signame} before the start-up", file=sys.stderr)
+            return exit_status(e.signame)
+
+
+def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     from ..runlog import plot_run, write_summary
 
+    if args.fault and (args.interface is not None or args.channel is not None):
+        print("fivebar-hil run: error: --fault works on the embedded plant only; with -i/-c the faults are "
+              "injected with `fivebar-hil plant --fault`", file=sys.stderr)
+        return 2
     opts = options_from_args(args, trajectory=args.trajectory, damping=not args.no_damping,
-                             realtime=args.realtime, estimator=args.estimator)
+                             realtime=args.realtime, estimator=args.estimator, faults=tuple(args.fault),
+                             max_missing_cycles=args.max_missing_cycles,
+                             plant_late_rpdo_limit=args.plant_late_rpdo_limit)
     status = _StatusLine(0, 0.0, quiet=args.json)
-    session = Session(opts, status=status)
+
+    def startup() -> None:
+        where = "embedded plant" if opts.embedded else f"{args.interface or 'default'}:{args.channel}"
+        print(f"start-up: {session.cfg.n_joints} drives and the strain gauge ({where})", file=sys.stderr,
+              flush=True)
+
+    def loop_started() -> None:
+        print(f"loop started: {session.n_cycles} cycles at {session.rate:g} Hz", file=sys.stderr, flush=True)
+
+    session = Session(opts, status=status, on_startup=startup, on_loop_start=loop_started, signals=signals)
     status.n, status.rate = session.n_cycles, session.rate
     if session.warning:
         print(f"warning: {session.warning}", file=sys.stderr)
@@ -104,9 +152,16 @@ def run(args: argparse.Namespace) -> int:
     log = session.log
     summary = summarize(log, res, session.cfg, session.trajectory, session.rate, opts.damping, session.log_dir)
     summary["safe_stop_s"] = session.safe_stop_s
+    rep = session.stop_report
+    if rep is not None:
+        summary["safe_stop"] = {"cycles": rep.cycles, "complete": rep.complete, "states": rep.states,
+                                "silent": rep.silent, "coasted": rep.coasted}
     write_summary(session.log_dir, summary)
-    if not args.no_plots and log.n:
-        plot_run(log, session.cfg.n_joints, session.log_dir)
+    if not args.no_plots and log is not None and log.n:
+        try:
+            plot_run(log, session.cfg.n_joints, session.log_dir)
+        except Exception as e:  # noqa: BLE001 - the records are safe; a plot is not worth a traceback
+            print(f"warning: plots not written: {e}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -114,7 +169,13 @@ def run(args: argparse.Namespace) -> int:
     if session.startup_error:
         print(f"fivebar-hil run: error: {session.startup_error}", file=sys.stderr)
         return 2
-    return 0 if res.stopped_by == "completed" else 1
+    fault = res.fault
+    if fault is None:
+        return 0
+    if fault.kind == "signal":
+        return exit_status(fault.detail)
+    print(f"fivebar-hil run: stopped: {fault.detail}", file=sys.stderr)
+    return 1
 
 
 class _StatusLine:
@@ -157,3 +218,10 @@ def _print_summary(s: dict) -> None:
         print(f"tip: peak {mm(s['peak_vibration_m'])}, residual RMS (1 s after the last move) "
               f"{mm(s['residual_vibration_rms_m'])}, estimation error RMS {mm(s['estimation_rms_m'])}")
     print(f"damping: {'on' if s['damping'] else 'off'}; log: {s['log_dir']}")
+    if s["stopped_by"] != "completed":
+        t = s["stop_time_s"]
+        print(f"stopped by: {s['stopped_by']}" + (f" at t = {t:.3f} s (run clock)" if t is not None else ""))
+        for f in s["faults"]:
+            where = f"node {f['node']}: " if f.get("node") is not None and f"node {f['node']}" not in f["detail"] else ""
+            when = f"t = {f['t']:.3f} s" if f.get("t") is not None else "t = ?"
+            print(f"  {f['source']} {f['kind']} ({when}): {where}{f['detail']}")
