@@ -48,9 +48,9 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
 RATE, SECONDS = (20, 4) if os.environ.get("FIVEBAR_VM") else (100, 2)
 
 
-def test_run_against_plant_process(can_interface, can_channel, cross_process):
+def test_run_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
     out = _external_run(can_interface, can_channel, cross_process, "--rate", str(RATE), "--duration", str(SECONDS),
-                        "--trajectory", "hold")
+                        "--trajectory", "hold", "--log-dir", str(tmp_path / "run"))
     s = out["summary"]
     assert s is not None, out
     assert out["run_rc"] == 0 and s["stopped_by"] == "completed", out
