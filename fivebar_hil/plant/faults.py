@@ -383,7 +383,7 @@ class FaultInjector:
 
     def _record(self, spec: FaultSpec, t: float, detail: str) -> None:
         with self._log_lock:
-            self._log.append({"kind": spec.kind, "node": spec.node, "t": t, "detail": detail})
+            self._log.append({"kind": spec.kind, "node": spec.node, "t": round(t, 9), "detail": detail})
         log.info("fault %s at t = %.4f s: %s", spec, t, detail)
 
     # ------------------------------------------------------------------ per SYNC
@@ -466,7 +466,10 @@ class FaultInjector:
             else:
                 node.emcy(spec.code)
                 what = "EMCY only (not a drive)"
-            tx = "sent" if node.counters.emcys > sent else f"not sent (NMT {node.nmt_state_name})"
+            if node.counters.emcys > sent:
+                tx = "sent"
+            else:
+                tx = "not sent (node crashed)" if node.crashed else f"not sent (NMT {node.nmt_state_name})"
             detail = f"EMCY 0x{spec.code:04X} ({emcy_meaning(spec.code)}) {tx}; {what}"
         elif kind == "encoder-glitch":
             self._glitch.append(lv)
