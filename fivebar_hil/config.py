@@ -114,6 +114,8 @@ class JointParams:
     position_max: float = _f(math.pi, "rad", "upper joint limit")
     velocity_max: float = _f(6.0, "rad/s", "joint speed limit", gt=0.0)
     initial_position: float = _f(0.0, "rad", "position at plant start")
+    brake: bool = _f(True, "-", "holding brake (simulated plant): the joint is held while its drive is not "
+                                "OPERATION ENABLED or QUICK STOP ACTIVE")
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ class ControllerManager:
     """Composes estimator, vibration damping on joint 1 and rigid control on the other joints."""
 
     def __init__(self, cfg: RobotConfig, design: LoopDesign, trajectory, *, damping: bool = True,
-                 estimator_mode: str = "fast", bandwidth_hz: float = 4.0, zeta: float = 0.9):
+                 estimator_mode: str = "fast", bandwidth_hz: float | None = None, zeta: float = 0.9):
         self.cfg = cfg
         self.design = design
         self.trajectory = trajectory
@@ -66,6 +66,12 @@ class ControllerManager:
         x0 = np.zeros(design.estimator.c.shape[1])
         x0[0] = q0[0]
         self.estimator = ModalEstimator(design.estimator, x0=x0, mode=estimator_mode)
+        rate = 1.0 / design.period
+        # rigid PD bandwidths: 4 Hz (joints 2-3) and 1 Hz (joint 1 without damping), slower at low loop rates
+        # so that omega_n * P stays small with the drives' one-cycle delay
+        if bandwidth_hz is None:
+            bandwidth_hz = min(4.0, rate / 25.0)
+        bw1 = min(1.0, rate / 25.0)
         j1 = float(design.joint1_inertia.at(q0[1] if self.n > 1 else 0.0, q0[2] if self.n > 1 else 0.0)[0])
         self.inertia = np.zeros(self.n)
         self.inertia[0] = j1
@@ -82,7 +88,7 @@ class ControllerManager:
             self.rigid = None
             self.ctrl23 = None
         # joint 1 without damping: the same kind of rigid PD, on the joint-1 inertia
-        self.ctrl1_pd = RigidJointController.from_bandwidth(2 * math.pi * 1.0, 0.9, self.inertia, joints=(0,))
+        self.ctrl1_pd = RigidJointController.from_bandwidth(2 * math.pi * bw1, 0.9, self.inertia, joints=(0,))
         self.viscous = np.array([j.viscous for j in cfg.joints])
         self.coulomb = np.array([j.coulomb for j in cfg.joints])
         self._zero_g = np.zeros(self.n)

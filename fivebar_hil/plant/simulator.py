@@ -41,6 +41,7 @@ import can
 import canopen
 import numpy as np
 
+from drivers.cia402_states import State
 from drivers.objects import SYNC_COB_ID
 
 from ..config import RobotConfig
@@ -55,6 +56,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["PlantSimulator", "PlantTruth", "PlantCounters", "EMCY_SIMULATION_DIVERGED"]
 
+#: drive states in which the holding brake is released (CiA 402: the drive controls the motor)
+_BRAKE_RELEASED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 #: EMCY / 0x603F code of the drives when the mechanics' state stops being finite
 EMCY_SIMULATION_DIVERGED = 0x6100
 #: longest wait of the receive thread in one call (s): bounds how long stop() takes
@@ -312,6 +315,15 @@ class PlantSimulator:
         m = self.mechanics
         before = m.state
         m.step(tau, self.drives[0].period)
+        # holding brakes: a joint whose drive does not hold it under control stays where it was
+        held = [i for i, (d, j) in enumerate(zip(self.drives, self.cfg.joints))
+                if j.brake and d.state not in _BRAKE_RELEASED]
+        if held:
+            x = m.state
+            for i in held:
+                x[i] = before[i]
+                x[m.n + i] = 0.0
+            m.set_state(x)
         if not np.all(np.isfinite(m.state)):
             self._diverged = True
             m.set_state(before)             # keep the last finite state, frozen

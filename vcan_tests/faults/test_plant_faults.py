@@ -623,12 +623,9 @@ def test_no_torque_unless_operation_enabled(rig):
         assert state(int(fb.statusword[0])) is not State.OPERATION_ENABLED
         assert np.all(fb.torque == 0.0)
     assert r.sim.peak_torque().tolist() == [0.0, 0.0, 0.0]
-    # the arm moved, by gravity alone: the same mechanics stepped with zero torque
+    # no torque and the holding brakes engaged: the arm has not moved at all
     r.cycle(torque_permille=800, cw=CW_SWITCH_ON)
-    for _ in range(r.sim.truth().syncs - start_syncs):
-        ref.step(np.zeros(3), P)
     np.testing.assert_allclose(r.sim.mechanics.state, ref.state, rtol=0, atol=1e-12)
-    assert np.max(np.abs(ref.q - np.array([j.initial_position for j in r.cfg.joints]))) > 1e-6
     # and enabled, the torque is there
     for _ in range(2):
         fb = r.cycle(torque_permille=800, cw=CW_ENABLE_OPERATION)

@@ -68,8 +68,13 @@ def test_fivebar_gravity_and_joint1_torque(plant_factory, master_factory):
     for n in (1, 2, 3):
         m.node(n).sdo[0x6060].raw = 10
     m.nmt(NMT_START)
-    # all drives disabled: no torque; gravity acts on joints 2 and 3
-    fb, counts = run(m, [1, 2, 3], 30, cw=0x00)
+    # disabled drives: the holding brakes keep the joints where they are
+    held, _ = run(m, [1, 2, 3], 10, cw=0x00)
+    for n in (1, 2, 3):
+        assert len({f[n][1] for f in held}) == 1 and all(f[n][3] == 0 for f in held)
+    # enabled with zero torque: the brakes are released and gravity acts on joints 2 and 3
+    m.enable([1, 2, 3])
+    fb, counts = run(m, [1, 2, 3], 30, torque={1: 0, 2: 0, 3: 0})
     q0 = [j.initial_position for j in FIVEBAR.joints]
     d2, d3 = gravity_gradient(FIVEBAR, q0[1], q0[2])
     p = {n: np.array([f[n][1] for f in fb]) for n in (1, 2, 3)}
