@@ -321,7 +321,7 @@ class Master:
 
     # ------------------------------------------------------------ safe stop
     def safe_stop(self, quick_stop_timeout: float = 0.1, silent_cycles: int = 3, confirm_cycles: int = 3,
-                  pace: bool = True) -> SafeStopReport:
+                  pace: bool = True, feedback_budget: float | None = None) -> SafeStopReport:
         """Stop every drive: quick stop with zero torque, then disable voltage; returns what happened.
 
         The first quick-stop RPDOs go out at once (before the next SYNC).  Then, once
@@ -339,8 +339,10 @@ class Master:
         Bound, in cycles after the call: ``R + 2`` SYNCs with every drive answering,
         ``R`` being the SYNCs a drive's quick-stop ramp takes to reach zero torque
         (its own parameter); at most ``ceil(quick_stop_timeout / period) +
-        confirm_cycles`` whatever happens.  ``pace``: one SYNC per period (as the
-        drives expect), else back to back.
+        confirm_cycles`` whatever happens.  A drive whose statusword misses a cycle's
+        feedback wait (``feedback_budget`` s after the SYNC, default one period) costs
+        one more cycle.  ``pace``: one SYNC per period (as the drives expect), else
+        back to back.
         """
         rep = SafeStopReport()
         io = self.io
@@ -373,6 +375,7 @@ class Master:
                     disabled_at[j] = i
             return True
 
+        budget = self.period if feedback_budget is None else feedback_budget
         send(0)
         max_qs = max(1, math.ceil(quick_stop_timeout / self.period - 1e-9))
         for i in range(1, max_qs + confirm_cycles + 1):
@@ -387,7 +390,7 @@ class Master:
                 fb = None
             else:
                 rep.cycles += 1
-                fb = io.wait_feedback(t_sync + self.period)
+                fb = io.wait_feedback(t_sync + budget)
             for j in range(n):
                 sw = fb.statusword_of(j) if fb is not None else None
                 if sw is None:

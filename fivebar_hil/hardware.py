@@ -98,13 +98,21 @@ class CanopenHardware:
 
     ``quick_stop_timeout`` (s): how long the safe stop lets a drive ramp its torque
     down before disabling it (see :meth:`drivers.master.Master.safe_stop`).
+    ``lockstep``: the embedded plant in lockstep: the safe stop waits for each
+    cycle's feedback up to ``LOCKSTEP_FEEDBACK_S`` (the plant answers when the
+    machine lets it, not within a period) -- a drive that does not answer at all
+    then costs ``silent_cycles`` of those waits.
     """
 
-    def __init__(self, master: Master, plant=None, max_missing_cycles: int = 3, quick_stop_timeout: float = 0.1):
+    LOCKSTEP_FEEDBACK_S = 0.25
+
+    def __init__(self, master: Master, plant=None, max_missing_cycles: int = 3, quick_stop_timeout: float = 0.1,
+                 lockstep: bool = False):
         self.master = master
         self.plant = plant
         self.max_missing_cycles = max_missing_cycles
         self.quick_stop_timeout = quick_stop_timeout
+        self.lockstep = lockstep
         self._fb = None
         self._missing_run = 0
         self.n = master.n_joints
@@ -184,7 +192,8 @@ class CanopenHardware:
         The report (cycles, states, drives that did not answer) is :attr:`stop_report`.
         """
         t0 = time.monotonic()
-        self.stop_report = self.master.safe_stop(self.quick_stop_timeout)
+        budget = max(self.master.period, self.LOCKSTEP_FEEDBACK_S) if self.lockstep else None
+        self.stop_report = self.master.safe_stop(self.quick_stop_timeout, feedback_budget=budget)
         return time.monotonic() - t0
 
     def close(self) -> None:

@@ -22,7 +22,8 @@ Reactions (each ends the loop; the session then runs the safe stop):
   (10 within 1 s) or bus-off, a statusword showing FAULT or any state other than
   OPERATION ENABLED;
 * feedback unusable for :attr:`SafetyLimits.max_missing_cycles` cycles in a
-  row (default 3): a TPDO missing or malformed, the strain gauge at its ADC's
+  row (default 3): a TPDO missing (a malformed frame on its COB-ID is ignored and
+  counted: the well-formed one decides), the strain gauge at its ADC's
   full scale (saturated), or a joint position that moved more since the last
   good cycle than the speed limit allows (``velocity_max * VELOCITY_FACTOR``
   per period plus ``STEP_TOLERANCE``: an encoder glitch).  The cycles before that
@@ -31,11 +32,13 @@ Reactions (each ends the loop; the session then runs the safe stop):
   predicts (:meth:`ControllerManager.hold`).  Holding rather than zero torque: a
   robot holding against gravity would drop on one lost frame, and the allowance
   bounds how long a held command can act (2 periods at the default);
-* a joint position outside ``[position_min - POSITION_MARGIN, position_max +
-  POSITION_MARGIN]`` (0.05 rad: the trajectory is checked within the limits
-  before the run, so the margin is tracking error plus vibration of joint 1)
-  or a joint speed over ``velocity_max * VELOCITY_FACTOR`` (1.2; the default
-  moves stay under 0.5 of the limit);
+* a joint speed over ``velocity_max * VELOCITY_FACTOR`` (1.2; the default
+  moves stay under 0.5 of the limit), or a joint position outside
+  ``[position_min - POSITION_MARGIN, position_max + POSITION_MARGIN]`` (0.05 rad:
+  the trajectory is checked within the limits before the run, so the margin is
+  tracking error plus vibration of joint 1) reached by a plausible motion (a
+  jump there is an encoder glitch, above).  Order of the checks on a cycle's
+  measurements: speed, plausibility of the position step, position;
 * a commanded torque at a drive's limit for ``SATURATION_S`` (0.2 s) in a row;
 * the control law's own checks (:class:`~fivebar_hil.control.UnsafeCommand`:
   a measurement or torque not finite, the estimate diverged);
@@ -121,19 +124,24 @@ class SafetyLimits:
     def node(self, j: int) -> int | None:
         return self.nodes[j] if j < len(self.nodes) else None
 
-    def measurement_fault(self, q: list[float], qd: list[float]) -> Fault | None:
-        """A position or speed out of bounds (a Fault naming joint and node), else None."""
+    def velocity_fault(self, qd: list[float]) -> Fault | None:
+        """A joint speed over its bound (a Fault naming joint and node), else None."""
+        for j in range(len(self.velocity_max)):
+            w = qd[j]
+            if abs(w) > self.velocity_max[j]:
+                return Fault("limit", f"joint {j + 1} (node {self.node(j)}): speed {w:.3f} rad/s over "
+                                      f"{self.velocity_max[j]:.3f} rad/s ({VELOCITY_FACTOR:g} x velocity_max)",
+                             self.node(j))
+        return None
+
+    def position_fault(self, q: list[float]) -> Fault | None:
+        """A joint position outside its bounds (a Fault naming joint and node), else None."""
         for j in range(len(self.position_min)):
             v = q[j]
             if v < self.position_min[j] or v > self.position_max[j]:
                 return Fault("limit", f"joint {j + 1} (node {self.node(j)}): position {v:.4f} rad outside "
                                       f"[{self.position_min[j]:.4f}, {self.position_max[j]:.4f}] (limits "
                                       f"+/- {POSITION_MARGIN:g} rad)", self.node(j))
-            w = qd[j]
-            if abs(w) > self.velocity_max[j]:
-                return Fault("limit", f"joint {j + 1} (node {self.node(j)}): speed {w:.3f} rad/s over "
-                                      f"{self.velocity_max[j]:.3f} rad/s ({VELOCITY_FACTOR:g} x velocity_max)",
-                             self.node(j))
         return None
 
     def step_problem(self, q: list[float], last: list[float], cycles: int) -> tuple[str, int | None] | None:
@@ -157,6 +165,8 @@ class LoopResult:
     ``stop_time_s``: run clock of the cycle the stop was decided in; ``faults``: what
     was detected (dicts, :meth:`Fault.as_dict`); ``loop_start_s``: the loop's first
     SYNC on the run clock; ``held_cycles``: cycles that repeated the last command;
+    ``malformed_frames``: frames on the feedback's COB-IDs with the wrong length, an RTR or a
+    29-bit identifier (ignored: the cycle's own frames decide);
     ``exception`` / ``traceback``: an error raised in a cycle.
     """
 
@@ -170,6 +180,7 @@ class LoopResult:
     fault: Fault | None = None
     loop_start_s: float = 0.0
     held_cycles: int = 0
+    malformed_frames: int = 0
     exception: BaseException | None = None
     traceback: str | None = None
 
@@ -206,6 +217,15 @@ class ControlLoop:
         self.on_start = on_start
         self.stop_request: str | None = None
 
+    def prepare(self, n_cycles: int) -> None:
+        """Everything the loop needs before its first SYNC that takes time (the references of every cycle).
+
+        Call it before the drives are enabled: between the power sequence and the first
+        cycle the drives get no SYNC and no command.
+        """
+        self.mgr.prepare(n_cycles)
+        self._prepared = n_cycles
+
     def request_stop(self, reason: str) -> None:
         """Ask the loop to stop safely at the next cycle (signal handlers call this)."""
         if self.stop_request is None:
@@ -228,7 +248,8 @@ class ControlLoop:
         i_held, i_strain = cols["held"], cols["strain"]
         tau_lim = [0.999999 * t for t in lim.torque_max]
         sat_run = [0] * n
-        self.mgr.prepare(n_cycles)
+        if getattr(self, "_prepared", None) != n_cycles:
+            self.prepare(n_cycles)
         s0 = int(getattr(self.hw, "syncs_sent", 0))   # SYNCs of the start-up: the run clock's offset
         res.loop_start_s = s0 * P
         res.conditions = enter_realtime() if self.realtime else None
@@ -262,15 +283,21 @@ class ControlLoop:
                     break
                 raw = fb.raw
                 bad = None
-                if not fb.complete:
+                if raw.bad:
+                    res.malformed_frames += raw.bad
+                if fb.missing:
                     miss = 1
                     res.deadline_misses += 1
-                    bad = (", ".join(fb.missing) + " missing") if fb.missing else f"{raw.bad} malformed frames"
+                    bad = ", ".join(fb.missing) + " missing"
                     bad_node = _node_of(fb.missing)
                 elif raw.strain_saturated:
                     bad, bad_node = f"strain gauge (node {lim.gauge_node}) at its ADC's full scale", lim.gauge_node
                 else:
                     ql, qdl = fb.q.tolist(), fb.qd.tolist()
+                    fault = lim.velocity_fault(qdl)
+                    if fault is not None:
+                        res.stop(_at(fault, t_run))
+                        break
                     step = lim.step_problem(ql, last_q, bad_run + 1) if last_q is not None else None
                     if step is not None:
                         bad, bad_node = step
@@ -285,7 +312,7 @@ class ControlLoop:
                 else:
                     bad_run = 0
                     last_q = ql
-                    fault = lim.measurement_fault(ql, qdl)
+                    fault = lim.position_fault(ql)
                     if fault is not None:
                         res.stop(_at(fault, t_run))
                         break

@@ -330,11 +330,12 @@ class Session:
         self._network = network = open_network(bus)
         self.log = log = CycleLog(self.log_dir, log_columns(cfg.n_joints), capacity=self.n_cycles + 2)
         network.notifier.add_listener(_TraceListener(log))
-        self.hardware = hw = CanopenHardware(Master(network, cfg), self.plant,
-                                             max_missing_cycles=opts.max_missing_cycles)
         realtime = opts.realtime or not opts.embedded
+        self.hardware = hw = CanopenHardware(Master(network, cfg), self.plant,
+                                             max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime)
         self._loop = loop = ControlLoop(hw, self.manager, log, 1.0 / self.rate, realtime=realtime,
                                         status=self.status, on_start=self.on_loop_start)
+        loop.prepare(self.n_cycles)      # before the drives are enabled: no pause between enable and cycle 0
         if self.on_startup is not None:
             self.on_startup()
         hw.start(lockstep=not realtime)

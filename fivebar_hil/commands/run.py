@@ -89,6 +89,7 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
         "wall_s": round(res.wall_s, 3),
         "loop_start_s": res.loop_start_s,
         "held_cycles": int(res.held_cycles),
+        "malformed_frames": int(res.malformed_frames),
         "faults": res.faults,
     }
     if have_truth:

@@ -217,3 +217,58 @@ def stop_trace(msgs: list[can.Message], step_permille: int, answering=DRIVES) ->
 
 def syncs_between(msgs: list[can.Message], i0: int, i1: int) -> int:
     return sum(1 for m in msgs[i0 + 1:i1] if is_sync(m))
+
+
+# ------------------------------------------------------------------ random traffic
+def storm_frames(rng, cfg):
+    """Random frames for a storm at the master: 11-bit and 29-bit identifiers, any length and data, RTR --
+    but not the frames a CANopen device or master is right to believe or to act on (CAN has no sender
+    authentication, so a forged valid frame would be obeyed; that is not what a storm tests):
+
+    * a TPDO of the right length on a drive's or the gauge's TPDO COB-ID (the master would take it for
+      the device's feedback);
+    * any data frame on a drive's RPDO COB-ID (the right length is a forged command; a wrong length is
+      answered with EMCY 0x8210 by the drive, and an EMCY stops the run, as it must), on the SYNC COB-ID
+      (a SYNC, or EMCY 0x8240 for a wrong length) or on the devices' EMCY COB-IDs (an EMCY of any length
+      stops the run);
+    * a 1-byte frame on a device's or the master's heartbeat COB-ID, a 2-byte NMT command, an 8-byte
+      SDO request to a device or response from one;
+    * error frames (10 within 1 s stop the run, by design).
+
+    Everything else is drawn: random IDs with wrong lengths on the TPDO COB-IDs, RTR frames on every ID
+    (the RPDO, TPDO and SYNC COB-IDs too), 29-bit frames whose number equals a COB-ID.
+    """
+    from drivers.objects import drive_rpdos, drive_tpdos, gauge_tpdos
+
+    drives = [d.node_id for d in cfg.drives[:cfg.n_joints]]
+    nodes = drives + [cfg.gauge.node_id]
+    tpdo_len = {}
+    for n in drives:
+        for spec in drive_tpdos(n):
+            tpdo_len[spec.cob_id] = spec.dlc
+    for spec in gauge_tpdos(cfg.gauge.node_id):
+        tpdo_len[spec.cob_id] = spec.dlc
+    rpdo_ids = {spec.cob_id for n in drives for spec in drive_rpdos(n, cfg.bus.shared_rpdo, n_drives=cfg.n_joints)}
+    never = rpdo_ids | {SYNC} | {EMCY + n for n in nodes}
+    heartbeat = {HEARTBEAT + n for n in nodes} | {HEARTBEAT + cfg.bus.master_node_id}
+    sdo = {0x600 + n for n in nodes} | {SDO_TX + n for n in nodes}
+    hot = sorted(tpdo_len) + sorted(rpdo_ids) + [SYNC]
+
+    def believed(cob: int, n: int) -> bool:
+        return (cob in never or tpdo_len.get(cob) == n or (cob in heartbeat and n == 1)
+                or (cob == 0 and n == 2) or (cob in sdo and n == 8))
+
+    while True:
+        u = rng.random()
+        n = rng.randrange(9)
+        data = bytes(rng.randrange(256) for _ in range(n))
+        if u < 0.15:
+            cob = rng.choice(hot) if rng.random() < 0.5 else rng.randrange(1 << 29)
+            yield can.Message(arbitration_id=cob, is_extended_id=True, data=data)
+        elif u < 0.30:
+            cob = rng.choice(hot) if rng.random() < 0.5 else rng.randrange(0x800)
+            yield can.Message(arbitration_id=cob, is_extended_id=False, is_remote_frame=True, dlc=n)
+        else:
+            cob = rng.choice(sorted(tpdo_len)) if u < 0.45 else rng.randrange(0x800)
+            if not believed(cob, n):
+                yield can.Message(arbitration_id=cob, is_extended_id=False, data=data)

@@ -1,0 +1,210 @@
+"""Data safety of the run directory, and the stop signals, with `fivebar-hil run` as its own process.
+
+Each signal test starts ``fivebar-hil run --realtime --duration 5`` (embedded plant, paced by
+the wall clock), waits for its "loop started" line on stderr, and ~2 s later sends SIGINT,
+SIGTERM or SIGKILL.  The run is made tolerant of a busy machine (``--max-missing-cycles``,
+``--plant-late-rpdo-limit 0``) so that the signal, not the machine's load, ends it.
+
+* SIGINT / SIGTERM: exit status 130 / 143, the reason in the summary, every recorded row in
+  cycles.csv (summary.json's cycles == rows), every SYNC of the run in can.log (start-up +
+  one per cycle + the safe stop's), the safe stop in the trace;
+* SIGKILL: status -9, both files hold whole lines only (python-can's ``LogReader`` reads
+  every line of can.log), the rows are consecutive cycles, and what is missing is at most
+  the last 100 ms: judged by the last row's ``t`` (plus its own lateness against the
+  schedule) against the wall time from the "loop started" line to the kill.
+* a signal during the start-up (a bus with no devices: the start-up waits for their
+  boot-up) ends the command at once, without waiting for the boot-up timeout.
+* an exception in the loop (a controller double raising): safe stop, exit status 1, one
+  line on stderr, the traceback in error.txt, nothing recorded lost.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from drivers.device import StartupOptions
+from fivebar_hil.config import load_config
+from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
+
+import master_fault_rig as rig
+from master_fault_rig import hook_session, read_trace, run_cli
+
+P = load_config("fivebar").bus.period
+STEP = math.ceil(QUICK_STOP_SLOPE * P)          # per-mille per SYNC of the plant's quick-stop ramp
+TOLERANT = ("--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0")
+
+
+class Child:
+    """`fivebar-hil run ...` as a process; stderr lines collected with the monotonic time they were read."""
+
+    def __init__(self, args, cwd: Path):
+        self.p = subprocess.Popen([sys.executable, "-m", "fivebar_hil.cli", "run", *args], cwd=cwd,
+                                  stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.lines: list[tuple[float, str]] = []
+        self.out = ""
+        self._events: dict[str, threading.Event] = {}
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+        self._o = threading.Thread(target=self._read_out, daemon=True)
+        self._o.start()
+
+    def _read(self) -> None:
+        for line in self.p.stderr:
+            now = time.monotonic()
+            self.lines.append((now, line.rstrip("\n")))
+            for key, ev in self._events.items():
+                if line.startswith(key):
+                    ev.set()
+
+    def _read_out(self) -> None:
+        self.out = self.p.stdout.read()
+
+    def wait_line(self, prefix: str, timeout: float = 120.0) -> float:
+        ev = self._events.setdefault(prefix, threading.Event())
+        for t, line in list(self.lines):
+            if line.startswith(prefix):
+                return t
+        if not ev.wait(timeout):
+            self.p.kill()
+            raise AssertionError(f"no '{prefix}' line; stderr: {self.stderr()[-2000:]}")
+        return next(t for t, line in self.lines if line.startswith(prefix))
+
+    def finish(self, timeout: float = 60.0) -> int:
+        rc = self.p.wait(timeout)
+        self._t.join(5)
+        self._o.join(5)
+        return rc
+
+    def stderr(self) -> str:
+        return "\n".join(line for _, line in self.lines)
+
+
+def _start(tmp_path: Path, name: str, *extra: str) -> tuple[Child, Path]:
+    d = tmp_path / name
+    child = Child(["--realtime", "--duration", "5", "--log-dir", str(d), "--json", "--no-plots", *TOLERANT, *extra],
+                  tmp_path)
+    return child, d
+
+
+def _rows(d: Path) -> list[dict]:
+    with open(d / "cycles.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _whole_lines(path: Path) -> list[str]:
+    text = path.read_text()
+    assert text == "" or text.endswith("\n"), f"{path.name} ends inside a line: {text[-80:]!r}"
+    return text.splitlines()
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_stops_safely_and_nothing_is_lost(tmp_path, sig, status):
+    child, d = _start(tmp_path, sig.name)
+    child.wait_line("loop started")
+    time.sleep(2.0)
+    child.p.send_signal(sig)
+    rc = child.finish()
+    assert rc == status, child.stderr()[-2000:]
+    s = json.loads(child.out.strip().splitlines()[-1])
+    assert s["stopped_by"] == sig.name and s["faults"][0]["kind"] == "signal"
+    assert "Traceback" not in child.stderr()
+    on_disk = json.loads((d / "summary.json").read_text())
+    assert on_disk["stopped_by"] == sig.name
+    rows = _rows(d)
+    assert s["cycles"] == len(rows) == on_disk["cycles"]
+    assert [int(float(r["cycle"])) for r in rows] == list(range(len(rows)))
+    assert len(rows) > 200                                    # it ran for a while before the signal
+    # the stop is taken at the top of the next cycle: on the run clock right after the last row
+    assert s["stop_time_s"] == pytest.approx(s["loop_start_s"] + len(rows) * P, abs=1e-9)
+    lines = _whole_lines(d / "can.log")
+    msgs = list(can.LogReader(str(d / "can.log")))
+    assert len(msgs) == len(lines)
+    syncs = sum(1 for m in msgs if rig.is_sync(m))
+    assert syncs == round(s["loop_start_s"] / P) + len(rows) + s["safe_stop"]["cycles"]
+    st = rig.stop_trace(msgs, STEP)
+    assert st.torques_after == {0} and all(v == "SWITCH ON DISABLED" for v in st.last_states.values())
+    assert s["safe_stop"]["complete"] is True
+
+
+def test_sigkill_loses_at_most_the_last_flush_interval(tmp_path):
+    child, d = _start(tmp_path, "kill")
+    t_start = child.wait_line("loop started")
+    time.sleep(2.0)
+    t_kill = time.monotonic()
+    child.p.send_signal(signal.SIGKILL)
+    rc = child.finish()
+    assert rc == -signal.SIGKILL
+    assert not (d / "summary.json").exists()
+    header, *body = _whole_lines(d / "cycles.csv")
+    cols = header.split(",")
+    assert all(len(line.split(",")) == len(cols) for line in body)
+    rows = _rows(d)
+    assert len(rows) == len(body) > 0
+    assert [int(float(r["cycle"])) for r in rows] == list(range(len(rows)))
+    lines = _whole_lines(d / "can.log")
+    msgs = list(can.LogReader(str(d / "can.log")))
+    assert len(msgs) == len(lines) > 0
+    last = rows[-1]
+    covered = float(last["t"]) + float(last["sync_lateness_us"]) * 1e-6
+    lost = (t_kill - t_start) - covered
+    print(f"SIGKILL after {t_kill - t_start:.3f} s of loop: {len(rows)} rows on disk, last t {float(last['t']):.3f} s, "
+          f"lateness {float(last['sync_lateness_us']) / 1e3:.1f} ms: {lost * 1e3:.1f} ms of the run not on disk")
+    assert lost <= 0.100
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_during_startup_ends_at_once(tmp_path, sig, status):
+    """No device answers on this bus: the start-up waits for boot-ups (up to its timeout); the signal ends it."""
+    child = Child(["-i", "virtual", "-c", rig.fresh_channel(), "--log-dir", str(tmp_path / "r"), "--json",
+                   "--no-plots"], tmp_path)
+    child.wait_line("start-up:")
+    time.sleep(0.3)
+    t0 = time.monotonic()
+    child.p.send_signal(sig)
+    rc = child.finish()
+    waited = time.monotonic() - t0
+    assert rc == status, child.stderr()
+    s = json.loads(child.out.strip().splitlines()[-1])
+    assert s["stopped_by"] == sig.name and s["cycles"] == 0
+    assert "Traceback" not in child.stderr()
+    assert waited < StartupOptions().bootup_timeout / 2, waited      # the boot-up wait was cut short
+
+
+def test_exception_in_the_loop_stops_safely_and_keeps_the_traceback(tmp_path, monkeypatch):
+    def setup(session):
+        update = session.manager.update
+
+        def failing(k, q, qd, strain):
+            if k == 600:
+                raise RuntimeError("controller double: division by zero in the test")
+            return update(k, q, qd, strain)
+
+        session.manager.update = failing
+
+    hook_session(monkeypatch, setup=setup)
+    d = tmp_path / "r"
+    rc, s, err = run_cli(d, "--duration", "2")
+    assert rc == 1
+    want = "error in cycle 600: RuntimeError: controller double: division by zero in the test"
+    assert s["stopped_by"] == want and s["faults"][0]["kind"] == "exception"
+    assert err.strip().splitlines()[-1] == f"fivebar-hil run: stopped: {want}"
+    assert "Traceback" not in err
+    text = (d / "error.txt").read_text()
+    assert text.startswith("Traceback") and "in failing" in text and text.rstrip().endswith(
+        "RuntimeError: controller double: division by zero in the test")
+    rows = _rows(d)
+    assert s["cycles"] == len(rows) == 600
+    msgs = read_trace(d)
+    st = rig.stop_trace(msgs, STEP)
+    assert st.torques_after == {0} and s["safe_stop"]["complete"] is True
+    assert json.loads((d / "summary.json").read_text())["faults"] == s["faults"]

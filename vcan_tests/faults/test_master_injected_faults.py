@@ -1,0 +1,250 @@
+"""The master against the plant's own fault injection (`fivebar-hil run --fault SPEC`), and the loop's limits.
+
+Faults start at ``at=`` on the run clock (SYNC n at (n - 1) * P, the start-up's SYNCs
+included); ``stop_time_s`` is on the same clock, so ``stop_time_s - at`` is the detection
+time and ``(stop_time_s - at) / P`` the detection bound in cycles.  The reactions' bounds:
+
+* EMCY, drive FAULT, node crash, error frames: stopped at the SYNC the fault happened at (0 cycles);
+* unusable feedback (TPDOs missing, gauge saturated): ``N - 1`` cycles holding the last
+  command, stopped at the N-th (``--max-missing-cycles N``);
+* heartbeat lost: after the consumer time (0.3 s, never earlier), at most 2 SYNCs later;
+* torque at the drive's limit: stopped after exactly 0.2 s in a row (100 cycles at 500 Hz).
+"""
+from __future__ import annotations
+
+import csv
+import math
+import re
+
+import numpy as np
+import pytest
+
+from drivers.objects import emcy_meaning
+from drivers.units import JointScaling
+from fivebar_hil.config import load_config
+from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
+
+import master_fault_rig as rig
+from master_fault_rig import hook_session, read_trace, run_cli, stop_trace
+
+CFG = load_config("fivebar")
+P = CFG.bus.period
+STEP = math.ceil(QUICK_STOP_SLOPE * P)
+AT = 0.3
+TAU_MAX = [JointScaling.from_params(d).max_torque for d in CFG.drives]
+
+
+def check_safe_stop(msgs, s, answering=rig.DRIVES) -> rig.StopTrace:
+    st = stop_trace(msgs, STEP, answering)
+    assert st.torques_after == {0}, st.torques_after
+    for n in answering:
+        cws = st.controlwords_after[n]
+        assert cws[0] == rig.CW_QUICK_STOP and cws[-1] == rig.CW_DISABLE_VOLTAGE, (n, cws)
+        assert st.last_states[n] == "SWITCH ON DISABLED", st.last_states
+    assert 0 < st.syncs_after <= st.ramp + 2, (st.syncs_after, st.ramp)
+    assert s["safe_stop"]["cycles"] == sum(1 for m in msgs[st.first_qs:] if rig.is_sync(m))
+    return st
+
+
+def plant_fault(s: dict, kind: str) -> dict:
+    return next(f for f in s["faults"] if f["source"] == "plant" and f["kind"] == kind)
+
+
+def cycle_of(s: dict, t_run: float) -> int:
+    """Loop cycle index of the SYNC at run time ``t_run``."""
+    return round((t_run - s["loop_start_s"]) / P)
+
+
+@pytest.mark.parametrize("spec, node, code", [("emcy:node=3:code=0x7121", 3, 0x7121),
+                                              ("fault-state:node=1", 1, 0x1000)])
+def test_drive_fault_with_emcy_stops_at_that_sync(tmp_path, spec, node, code):
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--fault", f"{spec}:at={AT}")
+    assert rc == 1
+    assert s["stopped_by"] == f"node {node}: EMCY 0x{code:04X} {emcy_meaning(code)}, error register 0x01"
+    m = s["faults"][0]
+    assert (m["kind"], m["node"], m["code"], m["meaning"]) == ("emcy", node, f"0x{code:04X}", emcy_meaning(code))
+    assert plant_fault(s, spec.split(":")[0])["t"] == AT
+    assert s["stop_time_s"] == pytest.approx(AT, abs=1e-9)            # detected at the SYNC it happened
+    msgs = read_trace(tmp_path / "r")
+    # the faulted drive is in FAULT (no torque); the others are quick-stopped
+    st = check_safe_stop(msgs, s, tuple(n for n in rig.DRIVES if n != node))
+    assert st.last_states[node] == "FAULT"
+
+
+def test_heartbeat_lost_after_the_consumer_time(tmp_path):
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "3", "--fault", f"heartbeat-stop:node=2:at={AT}")
+    assert rc == 1 and s["stopped_by"] == "node 2: heartbeat lost (last state OPERATIONAL)"
+    assert s["faults"][0]["kind"] == "heartbeat" and s["faults"][0]["node"] == 2
+    msgs = read_trace(tmp_path / "r")
+    st = check_safe_stop(msgs, s)
+    hb = [m for m in msgs[:st.first_qs] if rig.data_frame(m, rig.HEARTBEAT + 2)]
+    t_expiry = hb[-1].timestamp + CFG.bus.heartbeat_consumer_ms / 1000.0
+    assert msgs[st.first_qs].timestamp >= t_expiry                  # never before the consumer time
+    late = [m for m in msgs[:st.first_qs] if rig.is_sync(m) and m.timestamp > t_expiry]
+    assert len(late) <= 2, len(late)                                 # polled every cycle
+
+
+def test_node_crash_stops_and_the_safe_stop_does_not_wait_for_it(tmp_path):
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--fault", f"node-crash:node=2:at={AT}")
+    assert rc == 1
+    # lockstep waits up to 1 s for the TPDOs: the heartbeat expires within that wait
+    assert s["stopped_by"] == "node 2: heartbeat lost (last state OPERATIONAL)"
+    assert s["stop_time_s"] == pytest.approx(AT, abs=1e-9)
+    msgs = read_trace(tmp_path / "r")
+    st = check_safe_stop(msgs, s, answering=(1, 3))
+    ss = s["safe_stop"]
+    assert ss["silent"] == [2] and ss["complete"] is False and ss["states"]["2"] == "no answer"
+    assert ss["cycles"] <= max(st.ramp + 2, 3)
+    assert any(f["kind"] == "safe-stop" and f["node"] == 2 and "no answer" in f["detail"] for f in s["faults"])
+    assert st.controlwords_after[2] and set(st.controlwords_after[2]) == {rig.CW_QUICK_STOP}  # its last command
+
+
+@pytest.mark.parametrize("n_allowed", [1, 3])
+def test_missing_tpdos_hold_the_last_command_then_stop(tmp_path, n_allowed):
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--max-missing-cycles", str(n_allowed),
+                       "--fault", f"tpdo-drop:node=3:rate=1:at={AT}")
+    assert rc == 1
+    assert s["stopped_by"] == (f"feedback unusable for {n_allowed} cycle(s) in a row: node3.tpdo1, node3.tpdo2 "
+                               "missing")
+    assert s["faults"][0]["kind"] == "feedback" and s["faults"][0]["node"] == 3
+    assert s["held_cycles"] == n_allowed - 1
+    assert s["stop_time_s"] == pytest.approx(AT + (n_allowed - 1) * P, abs=1e-9)
+    msgs = read_trace(tmp_path / "r")
+    st = check_safe_stop(msgs, s, answering=(1, 2))
+    # the RPDOs of the held cycles repeat the last command computed from good feedback, byte for byte
+    k_fault = cycle_of(s, AT)
+    s0 = round(s["loop_start_s"] / P)
+    syncs = [i for i, m in enumerate(msgs) if rig.is_sync(m)]
+    per_cycle = []
+    for k in range(k_fault - 1, k_fault + n_allowed - 1):
+        i0, i1 = syncs[s0 + k], syncs[s0 + k + 1]
+        per_cycle.append(sorted(rig.rpdo(m) for m in msgs[i0:i1] if rig.rpdo(m) is not None))
+    assert all(len(c) == 3 for c in per_cycle)
+    assert all(c == per_cycle[0] for c in per_cycle[1:])
+    rows = list(map(str.split, open(tmp_path / "r" / "cycles.csv").read().splitlines()))
+    assert len(rows) - 1 == s["cycles"] == k_fault + n_allowed - 1
+
+
+def test_one_cycle_encoder_glitch_is_held_over_not_acted_on(tmp_path):
+    counts = 20000                                      # 0.77 rad at the joint: within the joint's limits
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--fault", f"encoder-glitch:node=1:at={AT}:counts={counts}")
+    assert rc == 0 and s["stopped_by"] == "completed" and s["held_cycles"] == 1
+    rows = list(csv.DictReader(open(tmp_path / "r" / "cycles.csv")))
+    k = cycle_of(s, AT)
+    assert [int(float(r["held"])) for r in rows[k - 1:k + 2]] == [0, 1, 0]
+    jump = counts * JointScaling.from_params(CFG.drives[0]).rad_per_increment
+    assert float(rows[k]["q1"]) - float(rows[k - 1]["q1"]) == pytest.approx(jump, abs=0.02)
+    assert [rows[k][f"tau{j}"] for j in (1, 2, 3)] == [rows[k - 1][f"tau{j}"] for j in (1, 2, 3)]   # held
+    # with no allowance the glitch stops the run at once
+    rc, s, _ = run_cli(tmp_path / "r1", "--duration", "1", "--max-missing-cycles", "1",
+                       "--fault", f"encoder-glitch:node=1:at={AT}:counts={counts}")
+    assert rc == 1 and s["stop_time_s"] == pytest.approx(AT, abs=1e-9)
+    assert re.fullmatch(r"feedback unusable for 1 cycle\(s\) in a row: joint 1 \(node 1\): position step \+0\.7\d+ "
+                        r"rad in 1 cycle\(s\), over the 0\.01\d+ rad its speed limit allows \(encoder glitch\)",
+                        s["stopped_by"]), s["stopped_by"]
+
+
+def test_saturated_strain_gauge_is_unusable_feedback(tmp_path):
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--fault", f"strain-saturate:at={AT}")
+    assert rc == 1
+    assert s["stopped_by"] == "feedback unusable for 3 cycle(s) in a row: strain gauge (node 4) at its ADC's full scale"
+    assert s["faults"][0]["node"] == 4 and s["held_cycles"] == 2
+    assert s["stop_time_s"] == pytest.approx(AT + 2 * P, abs=1e-9)
+    check_safe_stop(read_trace(tmp_path / "r"), s)
+
+
+def test_bus_error_burst_stops(tmp_path):
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--fault", f"bus-error:at={AT}")
+    assert rc == 1 and s["stopped_by"] == "bus: 10 error frames within 1 s"
+    assert AT - 1e-9 <= s["stop_time_s"] <= AT + P + 1e-9
+    check_safe_stop(read_trace(tmp_path / "r"), s)
+
+
+def _push(joint: int, speed: float):
+    """A knock on the robot: joint ``joint`` (1-based) gets ``speed`` rad/s more, at once."""
+    def action(session):
+        plant = session.plant
+        with plant.lock:
+            m = plant.mechanics
+            x = m.state
+            x[m.n + joint - 1] += speed
+            m.set_state(x)
+    return action
+
+
+def test_joint_speed_over_its_bound_stops(tmp_path, monkeypatch):
+    hook_session(monkeypatch, at_cycle=200, action=_push(2, 6.0))
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--trajectory", "hold")
+    assert rc == 1
+    assert re.fullmatch(r"joint 2 \(node 2\): speed 6\.\d+ rad/s over 4\.800 rad/s \(1\.2 x velocity_max\)",
+                        s["stopped_by"]), s["stopped_by"]
+    assert s["cycles"] == 201                          # seen at the next SYNC
+    check_safe_stop(read_trace(tmp_path / "r"), s)
+
+
+def test_joint_pushed_past_its_limit_stops(tmp_path, monkeypatch):
+    cfg = tmp_path / "narrow.toml"
+    cfg.write_text('base = "fivebar"\n[[joints]]\n[[joints]]\nposition_max = 0.79\n')   # joint 2 holds at 0.785
+    hook_session(monkeypatch, at_cycle=200, action=_push(2, 4.5))     # under its speed bound (4.8 rad/s)
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--trajectory", "hold", "--config", str(cfg))
+    assert rc == 1
+    assert re.fullmatch(r"joint 2 \(node 2\): position 0\.84\d+ rad outside \[0\.1500, 0\.8400\] \(limits \+/- 0\.05 "
+                        r"rad\)", s["stopped_by"]), s["stopped_by"]
+    check_safe_stop(read_trace(tmp_path / "r"), s)
+
+
+def test_torque_at_the_limit_for_02_s_stops(tmp_path, monkeypatch):
+    """Joint 2 against a hard stop (the plant keeps it where it is) and a controller double commanding its
+    limit from cycle 201 on: the saturation is stopped after 0.2 s."""
+    def block(session):
+        m = session.plant.mechanics
+        step = m.step
+
+        def blocked(tau, dt):
+            x0 = m.state
+            step(tau, dt)
+            x = m.state
+            x[1], x[m.n + 1] = x0[1], 0.0
+            m.set_state(x)
+
+        m.step = blocked
+        update = session.manager.update
+
+        def pushing(k, q, qd, strain):
+            out = update(k, q, qd, strain)
+            out.tau[1] = TAU_MAX[1]
+            return out
+
+        session.manager.update = pushing
+
+    hook_session(monkeypatch, at_cycle=200, action=block)
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--trajectory", "hold")
+    assert rc == 1
+    n_sat = round(0.2 / P)
+    assert s["stopped_by"] == (f"joint 2 (node 2): torque at the drive's limit {TAU_MAX[1]:g} N*m for {n_sat} cycles "
+                               f"(0.2 s) in a row")
+    assert s["cycles"] == 201 + n_sat - 1             # the 100th saturated command is not sent
+    msgs = read_trace(tmp_path / "r")
+    st = check_safe_stop(msgs, s)
+    sent = [r[2] for m in msgs[:st.first_qs] if (r := rig.rpdo(m)) is not None and r[0] == 2]
+    assert sent[-(n_sat - 1):] == [2000] * (n_sat - 1) and sent[-n_sat] != 2000
+
+
+def test_diverging_estimate_stops(tmp_path, monkeypatch):
+    def setup(session):
+        est = session.manager.estimator
+        correct = est.correct_with
+        calls = []
+
+        def diverging(y, gain):
+            calls.append(1)
+            x = correct(y, gain)
+            return x * np.nan if len(calls) > 300 else x
+
+        est.correct_with = diverging
+
+    hook_session(monkeypatch, setup=setup)
+    rc, s, _ = run_cli(tmp_path / "r", "--duration", "1")
+    assert rc == 1 and s["stopped_by"].startswith("estimate diverged") and s["faults"][0]["kind"] == "estimate"
+    assert s["cycles"] == 300
+    check_safe_stop(read_trace(tmp_path / "r"), s)
