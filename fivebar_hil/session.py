@@ -331,7 +331,9 @@ class Session:
         self.log = log = CycleLog(self.log_dir, log_columns(cfg.n_joints), capacity=self.n_cycles + 2)
         network.notifier.add_listener(_TraceListener(log))
         realtime = opts.realtime or not opts.embedded
-        self.hardware = hw = CanopenHardware(Master(network, cfg), self.plant,
+        # a CiA 402 transition may take a few cycles: at low rates, more than the 0.5 s default
+        transition_timeout = max(0.5, 10.0 / self.rate)
+        self.hardware = hw = CanopenHardware(Master(network, cfg, transition_timeout=transition_timeout), self.plant,
                                              max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime)
         self._loop = loop = ControlLoop(hw, self.manager, log, 1.0 / self.rate, realtime=realtime,
                                         status=self.status, on_start=self.on_loop_start)

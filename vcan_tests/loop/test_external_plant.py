@@ -45,12 +45,13 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
 
 
 #: the emulated VM (vcan_tests/vm/run) runs Python ~20x slower: a slower loop there
-RATE, SECONDS = (20, 4) if os.environ.get("FIVEBAR_VM") else (100, 2)
+RATE, SECONDS, MISSING = (10, 4, 10) if os.environ.get("FIVEBAR_VM") else (100, 2, 3)
 
 
 def test_run_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
     out = _external_run(can_interface, can_channel, cross_process, "--rate", str(RATE), "--duration", str(SECONDS),
-                        "--trajectory", "hold", "--log-dir", str(tmp_path / "run"))
+                        "--trajectory", "hold", "--log-dir", str(tmp_path / "run"),
+                        "--max-missing-cycles", str(MISSING))
     s = out["summary"]
     assert s is not None, out
     assert out["run_rc"] == 0 and s["stopped_by"] == "completed", out
