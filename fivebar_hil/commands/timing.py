@@ -36,6 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--report", default=None, help="report directory (default: runs/timing-<date-time>)")
     p.add_argument("--seed", type=int, default=0, help="seed of the embedded plant's sensor noise")
     p.add_argument("--force", action="store_true", help="run even if the bus load exceeds the budget")
+    p.add_argument("--max-missing-cycles", type=int, default=25, metavar="N",
+                   help="stop when the feedback is unusable for N cycles in a row (default 25: timing counts "
+                        "misses rather than stopping at the first burst; faults still stop the robot)")
     p.add_argument("--json", action="store_true", help="print the report as one JSON object")
     return p
 
@@ -45,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     opts = SessionOptions(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
                           bitrate=args.bitrate, trajectory="hold", duration=args.duration, damping=True,
                           realtime=True, seed=args.seed, log_dir=str(report_dir), force=args.force,
-                          tpdo_delay_us=args.tpdo_delay_us)
+                          tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles)
     session = Session(opts)
     order = session.busload.order
     budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s)
