@@ -265,10 +265,13 @@ class Master:
         return fb
 
     def run_power_sequence(self, target: State = State.OPERATION_ENABLED, timeout: float = 2.0,
-                           feedback_budget: float | None = None) -> Feedback:
-        """Cycle at the configured rate with zero torque until every drive shows ``target``; returns the last feedback.
+                           feedback_budget: float | None = None, torque_fn=None) -> Feedback:
+        """Cycle at the configured rate until every drive shows ``target``; returns the last feedback.
 
-        ``feedback_budget``: as in :meth:`cycle`.
+        ``feedback_budget``: as in :meth:`cycle`.  The torque sent is zero, or
+        ``torque_fn(feedback)`` (N*m, joint order) from the previous cycle's feedback: a
+        holding torque (gravity) that a drive applies from the SYNC it becomes enabled, so
+        an arm whose brake releases at enable does not drop before the loop takes over.
 
         Raises :class:`~drivers.errors.StateTimeout` (from a drive's transition
         timeout, or after ``timeout`` s overall).
@@ -277,8 +280,10 @@ class Master:
         zero = np.zeros(self.n_joints)
         t_next = time.monotonic()
         end = t_next + timeout
+        fb = None
         while True:
-            fb = self.cycle(zero, feedback_budget)
+            tau = zero if torque_fn is None or fb is None else torque_fn(fb)
+            fb = self.cycle(tau, feedback_budget)
             if all(p.reached for p in self.power):
                 return fb
             if time.monotonic() > end:

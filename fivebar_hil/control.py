@@ -98,6 +98,14 @@ class ControllerManager:
         self._inertia = [float(v) for v in self.inertia]
         self._tau_max = [float(v) for v in self.tau_max]
 
+    def holding_torque(self, q: np.ndarray) -> np.ndarray:
+        """Torques (N*m) that hold the arm still at ``q`` (rad): gravity compensation of joints 2-3."""
+        tau = np.zeros(self.n)
+        if self.rigid is not None:
+            g = self.rigid.gravity(float(q[1]), float(q[2]))
+            tau[1:3] = np.clip(g[1:3], -self.tau_max[1:3], self.tau_max[1:3])
+        return tau
+
     def prepare(self, n_cycles: int) -> None:
         """Sample the trajectory at every SYNC time k*P (k = 0..n_cycles) before the loop starts."""
         ts = np.arange(n_cycles + 2) * self.period

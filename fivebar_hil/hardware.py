@@ -38,7 +38,8 @@ class Fault:
     left), ``feedback`` (TPDOs missing), ``bus`` (error frames, bus-off, send
     failure), ``estimate`` (NaN or divergence), ``limit`` (joint position or
     velocity), ``saturation`` (torque at the limit too long), ``signal`` (SIGINT,
-    SIGTERM), ``exception`` (an error in the loop), ``start-up``, ``safe-stop``.
+    SIGTERM), ``device`` (a drive's CiA 402 transition timed out), ``exception`` (an
+    error in the loop), ``start-up``, ``safe-stop``.
     ``detail``: one line naming the node (and for an EMCY the code and its CiA
     301/402 meaning).  ``t``: the run clock (s) of the cycle it was acted on.
     """
@@ -120,8 +121,11 @@ class CanopenHardware:
         self._nodes = [d.node_id for d in master.drives]
         self.stop_report: SafeStopReport | None = None
 
-    def start(self, enable_timeout: float = 3.0, lockstep: bool = False) -> None:
-        """Start-up of every device and the power sequence to OPERATION ENABLED (zero torque).
+    def start(self, enable_timeout: float = 3.0, lockstep: bool = False, holding_torque=None) -> None:
+        """Start-up of every device and the power sequence to OPERATION ENABLED.
+
+        ``holding_torque(q) -> tau`` (N*m): sent during the sequence (zero without it), so
+        that the arm is held against gravity from the moment each brake releases.
 
         ``lockstep``: each SYNC of the power sequence waits for all its TPDOs (up to
         ``enable_timeout``), so against the embedded plant the sequence always takes
@@ -129,7 +133,13 @@ class CanopenHardware:
         """
         self.master.startup()
         budget = enable_timeout / 4 if lockstep else None
-        self.master.run_power_sequence(State.OPERATION_ENABLED, timeout=enable_timeout, feedback_budget=budget)
+        fn = None
+        if holding_torque is not None:
+            def fn(fb):
+                q = np.asarray(fb.q, dtype=float)
+                return holding_torque(q) if np.all(np.isfinite(q)) else np.zeros(self.n)
+        self.master.run_power_sequence(State.OPERATION_ENABLED, timeout=enable_timeout, feedback_budget=budget,
+                                       torque_fn=fn)
 
     @property
     def syncs_sent(self) -> int:

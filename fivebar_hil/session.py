@@ -340,7 +340,7 @@ class Session:
         loop.prepare(self.n_cycles)      # before the drives are enabled: no pause between enable and cycle 0
         if self.on_startup is not None:
             self.on_startup()
-        hw.start(lockstep=not realtime)
+        hw.start(lockstep=not realtime, holding_torque=self.manager.holding_torque)
         sig.target = loop.request_stop
         sig.mode = "flag"
         if sig.received:               # arrived between the start-up and now
