@@ -15,6 +15,8 @@ taken for that service.
 from __future__ import annotations
 
 import argparse
+import gc
+import logging
 from typing import Any
 
 import can
@@ -46,15 +48,30 @@ def open_bus(interface: str | None = None, channel: str | int | None = None,
     one-line message when the interface is unknown or the channel cannot be opened.
     """
     kw = bus_kwargs(interface, channel, bitrate, **extra)
-    shown = ", ".join(f"{k}={v!r}" for k, v in kw.items()) or "no arguments"
+    shown = ", ".join(f"{k}={v}" for k, v in kw.items()) or "python-can's configuration"
     try:
         return can.Bus(**kw)
     except can.CanInterfaceNotImplementedError as e:
-        hint = ("; give -i/--interface and -c/--channel, or set CAN_INTERFACE/CAN_CHANNEL "
-                "or a python-can config file") if "interface" not in kw else ""
-        raise UserError(f"cannot open CAN bus ({shown}): {e}{hint}") from None
+        if "interface" not in kw and "None" in str(e):
+            why = ("no CAN interface given: use -i/--interface and -c/--channel, CAN_INTERFACE/CAN_CHANNEL "
+                   "or a python-can configuration file")
+        else:
+            why = f"cannot open the CAN bus ({shown}): {e}"
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as e:
-        raise UserError(f"cannot open CAN bus ({shown}): {e}") from None
+        why = f"cannot open the CAN bus ({shown}): {type(e).__name__}: {e}"
+    _collect_quietly()
+    raise UserError(why)
+
+
+def _collect_quietly() -> None:
+    """Collect a half-built bus now, without python-can's "not properly shut down" warning."""
+    logger = logging.getLogger("can")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        gc.collect()
+    finally:
+        logger.setLevel(level)
 
 
 class StandardFrameListener(MessageListener):

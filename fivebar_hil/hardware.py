@@ -133,13 +133,12 @@ class CanopenHardware:
         """
         self.master.startup()
         budget = enable_timeout / 4 if lockstep else None
-        fn = None
-        if holding_torque is not None:
-            def fn(fb):
-                q = np.asarray(fb.q, dtype=float)
-                return holding_torque(q) if np.all(np.isfinite(q)) else np.zeros(self.n)
+        def hold(fb):
+            q = np.asarray(fb.q, dtype=float)
+            return holding_torque(q) if np.all(np.isfinite(q)) else np.zeros(self.n)
+
         self.master.run_power_sequence(State.OPERATION_ENABLED, timeout=enable_timeout, feedback_budget=budget,
-                                       torque_fn=fn)
+                                       torque_fn=hold if holding_torque is not None else None)
 
     @property
     def syncs_sent(self) -> int:

@@ -16,13 +16,13 @@ each injection is printed on stderr when the plant stops (``fault:`` lines).
 from __future__ import annotations
 
 import argparse
-import gc
-import logging
 import math
 import signal
 import sys
 import threading
 from typing import Any
+
+from drivers.network import bus_kwargs, open_bus
 
 from ..config import load_config
 from ..errors import UserError
@@ -53,45 +53,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-def _bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    kw: dict[str, Any] = {}
-    if args.interface is not None:
-        kw["interface"] = args.interface
-    if args.channel is not None:
-        kw["channel"] = args.channel
-    if args.bitrate is not None:
-        kw["bitrate"] = args.bitrate
-    return kw
-
-
-def _open_bus(kw: dict[str, Any]):
-    import can
-
-    where = ", ".join(f"{k}={v}" for k, v in kw.items()) or "python-can's configuration"
-    try:
-        return can.Bus(**kw)
-    except can.CanInterfaceNotImplementedError as e:
-        if "interface" not in kw and "None" in str(e):
-            why = "no CAN interface given: use -i, CAN_INTERFACE or a python-can configuration file"
-        else:
-            why = f"cannot open the CAN bus ({where}): {e}"
-    except (can.CanError, OSError, ValueError, TypeError, ImportError) as e:
-        why = f"cannot open the CAN bus ({where}): {type(e).__name__}: {e}"
-    _collect_quietly()
-    raise UserError(why)
-
-
-def _collect_quietly() -> None:
-    """Collect a half-built bus now, without python-can's "not properly shut down" warning."""
-    logger = logging.getLogger("can")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
-    try:
-        gc.collect()
-    finally:
-        logger.setLevel(level)
-
-
 def _resolved(kw: dict[str, Any]) -> str:
     """``interface channel`` as python-can resolved them (given options, then its configuration)."""
     import can
@@ -120,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
 
     from ..plant.simulator import PlantSimulator
 
-    kw = _bus_kwargs(args)
-    bus = _open_bus(kw)
+    kw = bus_kwargs(args.interface, args.channel, args.bitrate)
+    bus = open_bus(args.interface, args.channel, args.bitrate)
     resolved = _resolved(kw)
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -50,10 +50,10 @@ def test_config_file_fills_in(clean_env):
 
 
 def test_bad_bus_is_one_line_user_error(clean_env):
-    with pytest.raises(UserError, match=r"^cannot open CAN bus \(interface='nonesuch', channel='x'\): ") as e:
+    with pytest.raises(UserError, match=r"^cannot open the CAN bus \(interface=nonesuch, channel=x\): ") as e:
         open_bus("nonesuch", "x")
     assert "\n" not in str(e.value)
-    with pytest.raises(UserError, match=r"no arguments.*give -i/--interface and -c/--channel"):
+    with pytest.raises(UserError, match=r"no CAN interface given: use -i/--interface and -c/--channel"):
         open_bus()
 
 
