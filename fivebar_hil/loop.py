@@ -42,7 +42,8 @@ Reactions (each ends the loop; the session then runs the safe stop):
 * a commanded torque at a drive's limit for ``SATURATION_S`` (0.2 s) in a row;
 * the control law's own checks (:class:`~fivebar_hil.control.UnsafeCommand`:
   a measurement or torque not finite, the estimate diverged);
-* the bus refusing a frame (:class:`~fivebar_hil.hardware.HardwareFault`);
+* the bus refusing a frame (:class:`~fivebar_hil.hardware.HardwareFault`), a
+  drive's power state machine timing out (:class:`~drivers.errors.DeviceError`);
 * a stop request (SIGINT, SIGTERM through :meth:`ControlLoop.request_stop`);
 * any other exception in a cycle: kept with its traceback in the result.
 
@@ -60,6 +61,8 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+
+from drivers.errors import DeviceError
 
 from .control import ControllerManager, UnsafeCommand
 from .hardware import Fault, HardwareFault
@@ -263,9 +266,9 @@ class ControlLoop:
         wall0 = time.monotonic()
         timeout = P if self.realtime else max(1.0, 50 * P)
         k = 0
-        if self.on_start is not None:
-            self.on_start()
         try:
+            if self.on_start is not None:
+                self.on_start()
             for k in range(n_cycles):
                 t_run = round((s0 + k) * P, 9)
                 if self.stop_request:
@@ -379,6 +382,8 @@ class ControlLoop:
                     self.status(k, t, res.deadline_misses, out.tip_estimate)
         except HardwareFault as e:
             res.stop(_at(e.fault, round((s0 + k) * P, 9)))
+        except DeviceError as e:          # a drive's power state machine timed out (no statusword, no transition)
+            res.stop(Fault("device", str(e), e.node_id, t=round((s0 + k) * P, 9)))
         except KeyboardInterrupt:
             res.stop(Fault("signal", "SIGINT", t=round((s0 + k) * P, 9)))
         except Exception as e:  # noqa: BLE001 - any error: stop safely, report it in one line

@@ -136,6 +136,7 @@ def test_signal_stops_safely_and_nothing_is_lost(tmp_path, sig, status):
     assert s["safe_stop"]["complete"] is True
 
 
+@pytest.mark.timing                 # a wall-clock bound: not in the emulated VM
 def test_sigkill_loses_at_most_the_last_flush_interval(tmp_path):
     child, d = _start(tmp_path, "kill")
     t_start = child.wait_line("loop started")
@@ -162,6 +163,7 @@ def test_sigkill_loses_at_most_the_last_flush_interval(tmp_path):
     assert lost <= 0.100
 
 
+@pytest.mark.timing                 # compared with the boot-up timeout on the wall clock: not in the emulated VM
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_during_startup_ends_at_once(tmp_path, sig, status):
     """No device answers on this bus: the start-up waits for boot-ups (up to its timeout); the signal ends it."""

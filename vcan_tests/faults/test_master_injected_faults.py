@@ -248,3 +248,19 @@ def test_diverging_estimate_stops(tmp_path, monkeypatch):
     assert rc == 1 and s["stopped_by"].startswith("estimate diverged") and s["faults"][0]["kind"] == "estimate"
     assert s["cycles"] == 300
     check_safe_stop(read_trace(tmp_path / "r"), s)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--fault", "heartbeat-stop:node=9"], "--fault 'heartbeat-stop:node=9': node=9: not in the robot"),
+    (["--fault", "bogus"], "--fault 'bogus': unknown kind 'bogus'"),
+    (["-i", "virtual", "-c", "nobody-here", "--fault", "heartbeat-stop:node=2"],
+     "--fault works on the embedded plant only; with -i/-c the faults are injected with `fivebar-hil plant --fault`"),
+    (["--max-missing-cycles", "0"], "--max-missing-cycles 0: must be a whole number of cycles in [1, 1000]"),
+    (["-i", "virtual", "-c", "nobody-here", "--plant-late-rpdo-limit", "0"], "--plant-late-rpdo-limit works on the "
+                                                                            "embedded plant only"),
+])
+def test_fault_options_refused_before_the_bus(tmp_path, args, needle):
+    rc, s, err = run_cli(tmp_path / "r", *args)
+    lines = err.strip().splitlines()
+    assert rc == 2 and s == {} and len(lines) == 1 and needle in lines[0], lines
+    assert not (tmp_path / "r" / "can.log").exists()

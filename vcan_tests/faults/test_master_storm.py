@@ -100,8 +100,9 @@ def test_storm_at_the_master(tmp_path, monkeypatch):
     assert len(rows) == s["cycles"] > 1000
     for j, drive in enumerate(CFG.drives, start=1):
         q = JointScaling.from_params(drive).nm_per_permille
-        cmd = np.array([0.0] + [float(r[f"tau{j}"]) for r in rows[:-1]])
-        applied = np.array([float(r[f"tau{j}_plant"]) if r[f"tau{j}_plant"] else np.nan for r in rows])
+        # row k's applied torque is the command of row k - 1 (row 0's is the start-up's holding torque)
+        cmd = np.array([float(r[f"tau{j}"]) for r in rows[:-1]])
+        applied = np.array([float(r[f"tau{j}_plant"]) if r[f"tau{j}_plant"] else np.nan for r in rows[1:]])
         ok = np.isfinite(applied)
         assert ok.mean() > 0.95
         err = np.abs(applied[ok] - cmd[ok])
