@@ -48,7 +48,9 @@ def run(args: argparse.Namespace) -> int:
     opts = SessionOptions(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
                           bitrate=args.bitrate, trajectory="hold", duration=args.duration, damping=True,
                           realtime=True, seed=args.seed, log_dir=str(report_dir), force=args.force,
-                          tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles)
+                          tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles,
+                          # the embedded drives count late RPDOs (reported) instead of faulting on them
+                          plant_late_rpdo_limit=0)
     session = Session(opts)
     order = session.busload.order
     budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s)

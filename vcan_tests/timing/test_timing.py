@@ -23,6 +23,7 @@ def test_injected_tpdo_delay_shifts_feedback_latency(capsys, tmp_path):
         rc, rep = _timing(capsys, tmp_path, f"d{n_us}", "--rate", "50", "--duration", "1.5",
                           "--plant-tpdo-delay-us", str(n_us))
         assert rc in (0, 1)  # the verdict may be either on a loaded machine; the measurement is what counts
+        assert rep["conditions"]["stopped_by"] == "completed", rep
         med[n_us] = rep["metrics"]["feedback_latency_us"]["p50"]
         assert rep["conditions"]["plant_tpdo_delay_us"] == n_us
     assert med[1000] > 1000
