@@ -306,7 +306,7 @@ class Session:
         from .hardware import Fault
 
         hw = hw or self.hardware
-        t = hw.syncs_sent / self.rate if hw is not None and hw.master.sync.count else None
+        t = round(hw.syncs_sent / self.rate, 9) if hw is not None and hw.master.sync.count else None
         return Fault(kind, detail, node, t=t)
 
     def _run(self, sig: StopSignals):
@@ -349,7 +349,12 @@ class Session:
 
     def _finish(self) -> None:
         """Safe stop, bus and log closed, faults gathered, error.txt written (each step on its own)."""
+        from .loop import LoopResult
+
         hw = self.hardware
+        if self.result is None:          # not an Exception (SystemExit, an interrupt outside the main thread)
+            self.result = LoopResult()
+            self.result.stop(self._fault("exception", "interrupted", hw))
         res = self.result
         if hw is not None:
             try:

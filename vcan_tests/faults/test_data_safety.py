@@ -210,3 +210,14 @@ def test_exception_in_the_loop_stops_safely_and_keeps_the_traceback(tmp_path, mo
     st = rig.stop_trace(msgs, STEP)
     assert st.torques_after == {0} and s["safe_stop"]["complete"] is True
     assert json.loads((d / "summary.json").read_text())["faults"] == s["faults"]
+
+
+def test_logreader_needs_whole_lines(tmp_path):
+    """Why the writer writes whole lines only: python-can's reader fails on a line cut short, or silently reads
+    a frame with fewer data bytes when the cut falls inside the data field."""
+    f = tmp_path / "cut.log"
+    f.write_text("(1.000000) can0 181#0102030405060708 R\n(1.000100) can0 18")
+    with pytest.raises(ValueError):
+        list(can.LogReader(str(f)))
+    f.write_text("(1.000000) can0 181#0102030405060708 R\n(1.000100) can0 181#0102")
+    assert [len(m.data) for m in can.LogReader(str(f))] == [8, 2]

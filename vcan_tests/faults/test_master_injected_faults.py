@@ -190,6 +190,9 @@ def test_joint_pushed_past_its_limit_stops(tmp_path, monkeypatch):
     assert rc == 1
     assert re.fullmatch(r"joint 2 \(node 2\): position 0\.84\d+ rad outside \[0\.1500, 0\.8400\] \(limits \+/- 0\.05 "
                         r"rad\)", s["stopped_by"]), s["stopped_by"]
+    rows = list(csv.DictReader(open(tmp_path / "r" / "cycles.csv")))
+    q2 = [float(r["q2"]) for r in rows]
+    assert max(q2) <= 0.84 and q2[-1] > q2[200]             # stopped at the first cycle beyond, on its way out
     check_safe_stop(read_trace(tmp_path / "r"), s)
 
 
