@@ -7,6 +7,8 @@
   ``predict`` + ``update`` on the same joint-1 + modal model; ratio = ours / filterpy;
 * ``model``: simulating 10 s of the full flexible 5-bar model (3 modes) with the
   plant's fixed-step integrator, as CPU seconds and the real-time factor;
+* ``pacer``: the pacer alone (absolute schedule, sleep then spin, SCHED_FIFO/affinity/GC
+  freeze when permitted) against a plain ``time.sleep(P)`` loop, p99 period error;
 * ``sync``: the real-time loop's p99 SYNC-period error (|t_sync[k] - t_sync[k-1] - P|,
   the loop with the embedded plant, as ``fivebar-hil timing`` runs it) against a plain
   ``time.sleep(P)`` loop at the same rate in the same run; ratio = loop / plain.
@@ -108,11 +110,37 @@ def sync_period_ratio(rate: float = 500.0, seconds: float = 5.0) -> dict:
     return {"rate_hz": rate, "loop_p99_us": p_loop, "plain_sleep_p99_us": p_plain, "ratio": p_loop / p_plain}
 
 
+def pacer_ratio(rate: float = 500.0, seconds: float = 4.0) -> dict:
+    """The pacer alone (absolute schedule, sleep then spin, the loop's real-time settings) against plain sleep."""
+    from .realtime import Pacer, enter_realtime, leave_realtime
+
+    period = 1.0 / rate
+    n = int(seconds * rate)
+    stamps = np.empty(n)
+    for k in range(n):
+        time.sleep(period)
+        stamps[k] = time.monotonic()
+    plain = np.abs(np.diff(stamps) - period) * 1e6
+    rc = enter_realtime()
+    try:
+        pacer = Pacer(period)
+        for k in range(n):
+            pacer.wait(k)
+            stamps[k] = time.monotonic()
+    finally:
+        leave_realtime(rc)
+    paced = np.abs(np.diff(stamps) - period) * 1e6
+    p_paced, p_plain = float(np.percentile(paced, 99)), float(np.percentile(plain, 99))
+    return {"rate_hz": rate, "pacer_p99_us": p_paced, "plain_sleep_p99_us": p_plain, "ratio": p_paced / p_plain,
+            "policy": rc.policy}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fivebar_hil.bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    res = {"compute": compute_ratio(), "model": model_speed(), "sync": sync_period_ratio()}
+    res = {"compute": compute_ratio(), "model": model_speed(), "pacer": pacer_ratio(),
+           "sync": sync_period_ratio(), "sync_200hz": sync_period_ratio(rate=200.0)}
     if a.json:
         print(json.dumps(res))
     else:
@@ -121,9 +149,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{c['filterpy_predict_update_us']:.1f} us: ratio {c['ratio']:.2f}")
         print(f"full model, {m['modes']} modes: {m['simulated_s']:.0f} s simulated in {m['cpu_s']:.3f} s CPU "
               f"({m['realtime_factor']:.0f}x real time)")
-        y = res["sync"]
-        print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop {y['loop_p99_us']:.1f} us vs plain time.sleep "
-              f"{y['plain_sleep_p99_us']:.1f} us: ratio {y['ratio']:.2f}")
+        p = res["pacer"]
+        print(f"period error p99 at {p['rate_hz']:g} Hz: pacer alone ({p['policy']}) {p['pacer_p99_us']:.1f} us vs "
+              f"plain time.sleep {p['plain_sleep_p99_us']:.1f} us: ratio {p['ratio']:.2f}")
+        for key in ("sync", "sync_200hz"):
+            y = res[key]
+            print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop with the embedded plant {y['loop_p99_us']:.1f} us "
+                  f"vs plain time.sleep {y['plain_sleep_p99_us']:.1f} us: ratio {y['ratio']:.2f}")
     return 0
 
 

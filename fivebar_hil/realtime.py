@@ -13,6 +13,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -27,13 +28,17 @@ class RealtimeConditions:
     mlockall: bool = False
     gc_frozen: bool = False
     notes: list[str] = field(default_factory=list)
+    switch_interval: float = 0.0
 
     def as_dict(self) -> dict:
         return {"policy": self.policy, "priority": self.priority, "affinity": self.affinity,
-                "mlockall": self.mlockall, "gc_frozen": self.gc_frozen, "notes": self.notes}
+                "mlockall": self.mlockall, "gc_frozen": self.gc_frozen, "notes": self.notes,
+                "switch_interval_s": SWITCH_INTERVAL_S if self.gc_frozen else None}
 
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+#: interpreter thread switch interval inside the real-time loop (s)
+SWITCH_INTERVAL_S = 5e-5
 
 
 def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool = True) -> RealtimeConditions:
@@ -69,6 +74,10 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
     gc.freeze()
     gc.disable()
     rc.gc_frozen = True
+    # the loop shares the interpreter with the bus threads (and the embedded plant): a thread that
+    # wakes up waits for the GIL up to the switch interval (5 ms by default) -- make that 50 us
+    rc.switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     return rc
 
 
@@ -77,6 +86,8 @@ def leave_realtime(rc: RealtimeConditions) -> None:
     if rc.gc_frozen:
         gc.enable()
         gc.unfreeze()
+    if rc.switch_interval:
+        sys.setswitchinterval(rc.switch_interval)
     if rc.policy != "SCHED_OTHER" and hasattr(os, "sched_setscheduler"):
         try:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -88,9 +99,10 @@ class Pacer:
     """Absolute schedule t0 + k*P; ``wait(k)`` sleeps until shortly before slot k, then spins.
 
     ``spin_s`` is the final stretch spent spinning (sleep wake-up jitter is
-    typically 50-100 us on a general-purpose kernel).  The spin yields with
-    ``time.sleep(0)``, which releases the GIL: the bus threads of the same
-    process (the notifiers receiving the TPDOs) must not wait for the loop.
+    typically 50-100 us on a general-purpose kernel).  The spin keeps the GIL:
+    just before a SYNC the bus threads of the process have nothing to do (the
+    plant, if embedded, finished its step of the previous cycle long before),
+    and giving the GIL away would cost up to a switch interval to get it back.
     """
 
     def __init__(self, period: float, spin_s: float = 150e-6, t0: float | None = None):
@@ -112,4 +124,3 @@ class Pacer:
             now = time.monotonic()
             if now >= due:
                 return now - due
-            time.sleep(0)
