@@ -75,13 +75,15 @@ def test_emcy_from_a_drive_stops_with_code_and_meaning(tmp_path, agent):
     f = s["faults"][0]
     assert (f["source"], f["kind"], f["node"], f["code"], f["meaning"]) == ("master", "emcy", 2, "0x2310",
                                                                               emcy_meaning(0x2310))
-    # the run clock: SYNC n at (n - 1) * P; the stop is decided at the SYNC of the EMCY or the next one
     assert s["stop_time_s"] == f["t"]
-    assert (n_sync - 1) * P - 1e-9 <= s["stop_time_s"] <= n_sync * P + 1e-9
     msgs = read_trace(tmp_path / "r")
     i_emcy = next(i for i, m in enumerate(msgs) if rig.data_frame(m, rig.EMCY + 2))
     st = assert_safe_stop(msgs, s)
     assert syncs_between(msgs, i_emcy, st.first_qs) <= 1
+    # the run clock: SYNC n at (n - 1) * P; the EMCY came after SYNC m: the stop is decided at SYNC m or m + 1
+    m = sum(1 for x in msgs[:i_emcy] if rig.is_sync(x))
+    assert m >= n_sync
+    assert s["stop_time_s"] in (pytest.approx((m - 1) * P, abs=1e-9), pytest.approx(m * P, abs=1e-9))
     # SYNCs before the stop: the start-up's, one per recorded cycle, and the stop cycle's own
     assert len(st.syncs_before) == round(s["loop_start_s"] / P) + s["cycles"] + 1
     assert s["cycles"] == sum(1 for _ in open(tmp_path / "r" / "cycles.csv")) - 1
