@@ -152,8 +152,9 @@ class SafeStopReport:
     statusword for ``silent_cycles`` in a row (not waited for; their last command
     is the quick stop); ``coasted``: drives still in QUICK STOP ACTIVE (or OPERATION
     ENABLED) at the quick-stop limit, disabled (torque off) without the end of the
-    ramp; ``send_errors``: frames the bus refused; ``complete``: every drive that
-    answers confirmed a state without torque after disable voltage.
+    ramp; ``send_errors``: frames the bus refused; ``complete``: every drive
+    confirmed a state without torque after disable voltage; ``controlwords``: node ID
+    -> the last controlword sent.
     """
 
     cycles: int = 0
@@ -163,10 +164,13 @@ class SafeStopReport:
     coasted: list = field(default_factory=list)
     send_errors: int = 0
     complete: bool = False
+    controlwords: dict = field(default_factory=dict)
 
     def problems(self) -> list[str]:
         """One line per drive the stop could not confirm (empty when all is well)."""
-        out = [f"node {n}: no answer during the safe stop (its last command: quick stop)" for n in self.silent]
+        names = {CW_QUICK_STOP: "quick stop", CW_DISABLE_VOLTAGE: "disable voltage"}
+        out = [f"node {n}: no answer during the safe stop (its last command: "
+               f"{names.get(self.controlwords.get(n, CW_QUICK_STOP), 'quick stop')})" for n in self.silent]
         out += [f"node {n}: quick stop not finished within the limit; disabled (torque off)" for n in self.coasted]
         if self.send_errors:
             out.append(f"bus: {self.send_errors} frames of the safe stop not sent")
@@ -337,8 +341,9 @@ class Master:
         was sent, it shows SWITCH ON DISABLED, NOT READY TO SWITCH ON or FAULT (no
         fault reset here: a fault stays for the operator to see).  Torque is zero in
         every RPDO.  A drive without statusword for ``silent_cycles`` SYNCs in a row is
-        given up on (it keeps the quick stop as its last command; when the master's
-        heartbeat stops, its abort connection option 0x6007 applies too).  A drive
+        given up on (it keeps the last command it was sent, the quick stop unless it had
+        already reported a state without torque; when the master's heartbeat stops,
+        its abort connection option 0x6007 applies too).  A drive
         still ramping after ``quick_stop_timeout`` s is disabled.
 
         Bound, in cycles after the call: ``R + 2`` SYNCs with every drive answering,
@@ -420,6 +425,7 @@ class Master:
                     time.sleep(delay)
         rep.silent = [nodes[j] for j in range(n) if not done[j] and quiet[j] >= silent_cycles]
         rep.coasted = sorted(coasted)
+        rep.controlwords = dict(zip(nodes, cw))
         rep.complete = all(done)
         rep.duration_s = time.monotonic() - t0
         return rep
