@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import re
 import struct
+import time
 
 import can
 import canopen
@@ -176,3 +177,28 @@ def test_drive_leaving_operation_enabled_stops(tmp_path, agent):
                 and m.data[0] == 0x60)
     assert i_ack > st.syncs_before[round(s["loop_start_s"] / P)]          # ... made during the loop
     assert syncs_between(msgs, i_ack, st.first_qs) <= 1
+
+
+def test_bus_error_monitor_counts_within_its_window():
+    from drivers.master import BusErrorMonitor
+
+    class Bus:
+        state = can.BusState.ACTIVE
+
+    bus = Bus()
+    mon = BusErrorMonitor(bus, limit=10, window=1.0)
+    err = can.Message(is_error_frame=True, arbitration_id=0x88, dlc=8, data=bytes(8))
+    for _ in range(9):
+        mon.on_message_received(err)
+    mon.on_message_received(can.Message(arbitration_id=0x181, data=bytes(8)))   # data frames do not count
+    assert mon.check() is None
+    mon.on_message_received(err)
+    now = time.monotonic()
+    assert mon.check(now + 1.5) is None                  # ten, but spread over more than the window
+    alert = mon.check(now)
+    assert alert is not None and str(alert) == "bus: 10 error frames within 1 s"
+    assert mon.check(now) is None and mon.count == 10    # reported once, then counted afresh
+    mon.on_message_received(can.Message(is_error_frame=True, arbitration_id=0x40, dlc=8, data=bytes(8)))
+    assert mon.check().kind == "bus-off"
+    bus.state = can.BusState.ERROR                       # an interface that reports its controller's state
+    assert mon.check(now + 10).kind == "bus-off"
