@@ -117,6 +117,9 @@ class SessionOptions:
     force: bool = False
     tpdo_delay_us: float = 0.0
     faults: tuple = field(default_factory=tuple)
+    #: read the embedded plant's true state every cycle (for the run's report); the read waits for the
+    #: plant's step of the cycle, so the timing suite leaves it out
+    truth: bool = True
     max_missing_cycles: int = 3
     plant_late_rpdo_limit: int | None = None
 
@@ -333,7 +336,8 @@ class Session:
         realtime = opts.realtime or not opts.embedded
         # a CiA 402 transition may take a few cycles: at low rates, more than the 0.5 s default
         transition_timeout = max(0.5, 10.0 / self.rate)
-        self.hardware = hw = CanopenHardware(Master(network, cfg, transition_timeout=transition_timeout), self.plant,
+        self.hardware = hw = CanopenHardware(Master(network, cfg, transition_timeout=transition_timeout),
+                                             self.plant if self.opts.truth else None,
                                              max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime)
         self._loop = loop = ControlLoop(hw, self.manager, log, 1.0 / self.rate, realtime=realtime,
                                         status=self.status, on_start=self.on_loop_start)

@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
                           realtime=True, seed=args.seed, log_dir=str(report_dir), force=args.force,
                           tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles,
                           # the embedded drives count late RPDOs (reported) instead of faulting on them
-                          plant_late_rpdo_limit=0)
+                          plant_late_rpdo_limit=0, truth=False)
     session = Session(opts)
     order = session.busload.order
     budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s)
