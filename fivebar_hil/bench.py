@@ -88,19 +88,22 @@ def model_speed(seconds: float = 10.0) -> dict:
     return {"simulated_s": seconds, "cpu_s": cpu, "realtime_factor": seconds / cpu, "modes": cfg.beam.n_modes}
 
 
+def _plain_sleep_errors(period: float, n: int) -> np.ndarray:
+    """|period error| (us) of a plain ``time.sleep(period)`` loop: what one writes without an absolute schedule."""
+    stamps = np.empty(n)
+    for k in range(n):
+        time.sleep(period)
+        stamps[k] = time.monotonic()
+    return np.abs(np.diff(stamps) - period) * 1e6
+
+
 def sync_period_ratio(rate: float = 500.0, seconds: float = 5.0) -> dict:
     import tempfile
 
     from .session import Session, SessionOptions
 
     period = 1.0 / rate
-    n = int(seconds * rate)
-    # the plain loop: what one writes without an absolute schedule
-    stamps = np.empty(n)
-    for k in range(n):
-        time.sleep(period)
-        stamps[k] = time.monotonic()
-    plain = np.abs(np.diff(stamps) - period) * 1e6
+    plain = _plain_sleep_errors(period, int(seconds * rate))
     with tempfile.TemporaryDirectory() as d:
         s = Session(SessionOptions(trajectory="hold", duration=seconds, realtime=True, rate=rate, log_dir=d))
         s.execute()
@@ -116,11 +119,8 @@ def pacer_ratio(rate: float = 500.0, seconds: float = 4.0) -> dict:
 
     period = 1.0 / rate
     n = int(seconds * rate)
+    plain = _plain_sleep_errors(period, n)
     stamps = np.empty(n)
-    for k in range(n):
-        time.sleep(period)
-        stamps[k] = time.monotonic()
-    plain = np.abs(np.diff(stamps) - period) * 1e6
     rc = enter_realtime()
     try:
         pacer = Pacer(period)
