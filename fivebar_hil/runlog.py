@@ -204,26 +204,22 @@ def plot_run(log: CycleLog, n_joints: int, directory: Path) -> list[Path]:
     if "tip_true" in log.index and not np.all(np.isnan(log.column("tip_true"))):
         ax.plot(t, 1e3 * log.column("tip_true"), label="true (plant)")
     ax.plot(t, 1e3 * log.column("tip_est"), "--", label="estimated (Kalman filter)")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("tip deflection (mm)")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    p = Path(directory) / "tip.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    out.append(p)
+    out.append(_save_time_plot(plt, fig, ax, "tip deflection (mm)", Path(directory) / "tip.png"))
 
     fig, ax = plt.subplots(figsize=(8, 3))
     for j in range(n_joints):
         ax.plot(t, log.column(f"tau{j + 1}"), label=f"tau{j + 1}")
+    out.append(_save_time_plot(plt, fig, ax, "commanded torque (N*m)", Path(directory) / "torques.png"))
+    return out
+
+
+def _save_time_plot(plt, fig, ax, ylabel: str, path: Path) -> Path:
+    """Label, grid, legend and write one figure with time on the x axis."""
     ax.set_xlabel("t (s)")
-    ax.set_ylabel("commanded torque (N*m)")
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    p = Path(directory) / "torques.png"
-    fig.savefig(p, dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
-    out.append(p)
-    return out
+    return path
