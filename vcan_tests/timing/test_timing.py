@@ -35,7 +35,7 @@ def test_report_shape_and_files(capsys, tmp_path):
     rc, rep = _timing(capsys, tmp_path, "r", "--rate", "100", "--duration", "0.5")
     assert rc in (0, 1)
     assert set(rep) >= {"samples", "rate_hz", "deadline_misses", "verdict", "metrics", "conditions"}
-    assert rep["samples"] == 50 and rep["rate_hz"] == 100
+    assert rep["samples"] == 50 and rep["rate_hz"] == 100, rep["conditions"]
     for m in ("sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "rpdo_arrival_us"):
         s = rep["metrics"][m]
         assert s["p50"] <= s["p90"] <= s["p99"] <= s["p999"] <= s["max"]
