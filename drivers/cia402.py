@@ -178,15 +178,6 @@ class Cia402Drive(CanopenDevice):
                                 f"after writing 0x6060 = {mode}; the drive did not enter the mode", StateTimeout)
             time.sleep(0.005)
 
-    def startup(self, start: bool = True) -> DeviceReport:
-        """Reset, wait for boot-up, configure; with ``start``, NMT start and wait for OPERATIONAL."""
-        self.reset_and_wait()
-        self.configure()
-        if start:
-            self.nmt_start(self.setup.heartbeat_ms / 1000.0)
-        return self.report
-
-
 class PowerControl:
     """The master's side of one drive's CiA 402 power state machine, advanced once per cycle.
 

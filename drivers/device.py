@@ -342,6 +342,21 @@ class CanopenDevice:
         before = self.request_reset()
         self.wait_bootup(before, time.monotonic() + self.options.bootup_timeout)
 
+    def configure(self) -> DeviceReport:
+        """SDO configuration with read-back (each device kind defines it)."""
+        raise NotImplementedError
+
+    def startup(self, start: bool = True) -> DeviceReport:
+        """Reset, wait for boot-up, configure; with ``start``, NMT start and wait for OPERATIONAL.
+
+        Subclasses provide ``configure()`` and a ``setup`` with ``heartbeat_ms``.
+        """
+        self.reset_and_wait()
+        self.configure()
+        if start:
+            self.nmt_start(self.setup.heartbeat_ms / 1000.0)
+        return self.report
+
     def nmt_start(self, heartbeat_period: float | None = None) -> None:
         """NMT start; with ``heartbeat_period`` (s), wait for a heartbeat showing OPERATIONAL."""
         with self._hb:

@@ -77,10 +77,3 @@ class StrainGauge(CanopenDevice):
         self.report.tpdos = self.tpdos
         return self.report
 
-    def startup(self, start: bool = True) -> DeviceReport:
-        """Reset, wait for boot-up, configure; with ``start``, NMT start and wait for OPERATIONAL."""
-        self.reset_and_wait()
-        self.configure()
-        if start:
-            self.nmt_start(self.setup.heartbeat_ms / 1000.0)
-        return self.report
