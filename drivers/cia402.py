@@ -178,6 +178,7 @@ class Cia402Drive(CanopenDevice):
                                 f"after writing 0x6060 = {mode}; the drive did not enter the mode", StateTimeout)
             time.sleep(0.005)
 
+
 class PowerControl:
     """The master's side of one drive's CiA 402 power state machine, advanced once per cycle.
 
