@@ -28,7 +28,7 @@ the others, so that controllers of disjoint joints add up.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -137,6 +137,10 @@ class RigidJointController(_JointSubsetController):
     ``e'' + kd e' + kp e = 0``: poles ``-zeta wn +- j wn sqrt(1 - zeta^2)``
     with ``kp = wn^2``, ``kd = 2 zeta wn``.
     """
+
+    #: gains as plain floats for the per-joint fast path (set in __post_init__)
+    _kp: list[float] = field(init=False, repr=False, compare=False, default_factory=list)
+    _kd: list[float] = field(init=False, repr=False, compare=False, default_factory=list)
 
     @classmethod
     def from_bandwidth(cls, wn_rad_s: ArrayLike, zeta: ArrayLike = 1.0, inertia_diag: ArrayLike | None = None,

@@ -174,8 +174,8 @@ class PPolyTrajectory:
 
 def minimum_jerk(s: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The rest-to-rest profile ``p(s) = 10 s^3 - 15 s^4 + 6 s^5`` and ``p'(s)``, ``p''(s)`` on s in [0, 1]."""
-    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
-    return (s ** 3 * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2, 60 * s * (1 - s) * (1 - 2 * s))
+    x = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
+    return (x ** 3 * (10 - 15 * x + 6 * x * x), 30 * x * x * (1 - x) ** 2, 60 * x * (1 - x) * (1 - 2 * x))
 
 
 def _as_points(times: ArrayLike, positions: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
@@ -343,9 +343,9 @@ def pick_and_place(cfg: RobotConfig, *, swing: float | None = None, lower: Seque
     place = h.copy()
     place[0] = _signed_move(cfg, 0, h[0], float(swing), "pick-and-place swing")
     if cfg.kind == "fivebar":
-        lower = np.asarray(lower, dtype=float).reshape(2)
+        drop = np.asarray(lower, dtype=float).reshape(2)
         margin = np.minimum(0.02, 0.25 * (hi[1:] - lo[1:]))
-        place[1:] = np.clip(h[1:] + lower, lo[1:] + margin, hi[1:] - margin)
+        place[1:] = np.clip(h[1:] + drop, lo[1:] + margin, hi[1:] - margin)
     seq = MoveSequence(h)
     if start_hold > 0:
         seq.dwell(start_hold)
@@ -537,10 +537,10 @@ def load_csv(path: str | Path, cfg: RobotConfig, torque_fn: TorqueFn | None = No
             for k in np.flatnonzero(np.abs(qd[:, j]) > jp.velocity_max):
                 raise UserError(f"{path}:{lines[k]}: column qd{j + 1} = {qd[k, j]:g}: exceeds velocity_max "
                                 f"= {jp.velocity_max:g} rad/s")
-            for k in (0, len(lines) - 1):
-                if qd[k, j] != 0.0:
-                    raise UserError(f"{path}:{lines[k]}: column qd{j + 1} = {qd[k, j]:g}: the "
-                                    f"{'first' if k == 0 else 'last'} point must be at rest (0 rad/s)")
+            for end in (0, len(lines) - 1):
+                if qd[end, j] != 0.0:
+                    raise UserError(f"{path}:{lines[end]}: column qd{j + 1} = {qd[end, j]:g}: the "
+                                    f"{'first' if end == 0 else 'last'} point must be at rest (0 rad/s)")
     pp = CubicHermiteSpline(t, q, qd) if qd is not None else _spline_with_stops(t, q)
     traj = CsvTrajectory(pp, str(path), lines, qd is not None)
     traj.limits = check_limits(traj, cfg, torque_fn, torque_limit, dt, q_start=q_start,

@@ -162,8 +162,8 @@ class Cia402Drive(CanopenDevice):
         self.report.tpdos, self.report.rpdos = self.tpdos, self.rpdos
         if o.verify_only:
             want_t, want_r = s.layout()
-            for used, want in ((self.tpdos, want_t), (self.rpdos, want_r)):
-                if [describe_layout(x) for x in used] != [describe_layout(x) for x in want]:
+            for used, wanted in ((self.tpdos, want_t), (self.rpdos, want_r)):
+                if [describe_layout(x) for x in used] != [describe_layout(x) for x in wanted]:
                     self.report.notes.append("using the device's own mapping: "
                                              + "; ".join(f"{x.name} {describe_layout(x)}" for x in used))
         return self.report

@@ -179,7 +179,7 @@ class CyclicIO:
         self._build_rx()
         self._build_tx()
         # held values (last received), python lists: cheap element access
-        self._vals = [[-1] * n, [math.nan] * n, [math.nan] * n, [math.nan] * n]  # sw, q, qd, torque
+        self._vals: list[list[float]] = [[-1] * n, [math.nan] * n, [math.nan] * n, [math.nan] * n]  # sw, q, qd, torque
         self._strain_counts = 0
         self._strain = math.nan
         self._lock = threading.Lock()

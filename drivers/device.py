@@ -20,7 +20,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import canopen
 from canopen.objectdictionary import ODVariable, ObjectDictionary, datatypes
@@ -165,7 +165,8 @@ def describe_layout(spec: PdoSpec) -> str:
 
 def _same_layout(a: PdoSpec, b: PdoSpec) -> bool:
     return (a.cob_id == b.cob_id and a.transmission_type == b.transmission_type
-            and [(e.index, e.subindex, e.bits) for e in a.entries] == [(e.index, e.subindex, e.bits) for e in b.entries])
+            and [(e.index, e.subindex, e.bits) for e in a.entries]
+            == [(e.index, e.subindex, e.bits) for e in b.entries])
 
 
 def _pdo_number(spec: PdoSpec, default: int) -> int:
@@ -193,6 +194,8 @@ class CanopenDevice:
     #: CiA profile number expected in the low 16 bits of 0x1000
     profile: int = 0
     kind_name: str = "device"
+    #: the set-up the subclass configures (it has ``heartbeat_ms``); set by the subclass's constructor
+    setup: Any
 
     def __init__(self, network: canopen.Network, node_id: int, eds: str | Path | ObjectDictionary,
                  options: StartupOptions = StartupOptions(),

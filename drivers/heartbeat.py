@@ -274,7 +274,8 @@ class HeartbeatConsumer:
 
     # ------------------------------------------------------------ watchdog thread
     def start_watchdog(self, period: float | None = None) -> None:
-        """Poll for expiries in a daemon thread every ``period`` s (default: a quarter of the shortest consumer time)."""
+        """Poll for expiries in a daemon thread every ``period`` s (default: a quarter of the shortest consumer
+        time)."""
         if self._watchdog is not None:
             return
         if period is None:

@@ -62,8 +62,9 @@ class PdoCodec:
         for i, e in enumerate(spec.entries):
             code = _CODES.get((e.bits, e.signed))
             if code is None:
-                raise PdoLayoutError(f"{spec.name} (COB-ID 0x{spec.cob_id:03X}): entry 0x{e.index:04X}:{e.subindex:02X} "
-                                     f"has {e.bits} bits; only 8, 16 and 32 are supported")
+                raise PdoLayoutError(f"{spec.name} (COB-ID 0x{spec.cob_id:03X}): entry "
+                                     f"0x{e.index:04X}:{e.subindex:02X} has {e.bits} bits; only 8, 16 and 32 are "
+                                     "supported")
             fmt += code
             if not is_dummy(e):
                 keys.append((e.index, e.subindex))

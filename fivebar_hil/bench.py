@@ -149,12 +149,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{c['filterpy_predict_update_us']:.1f} us: ratio {c['ratio']:.2f}")
         print(f"full model, {m['modes']} modes: {m['simulated_s']:.0f} s simulated in {m['cpu_s']:.3f} s CPU "
               f"({m['realtime_factor']:.0f}x real time)")
-        p = res["pacer"]
-        print(f"period error p99 at {p['rate_hz']:g} Hz: pacer alone ({p['policy']}) {p['pacer_p99_us']:.1f} us vs "
-              f"plain time.sleep {p['plain_sleep_p99_us']:.1f} us: ratio {p['ratio']:.2f}")
+        pc = res["pacer"]
+        print(f"period error p99 at {pc['rate_hz']:g} Hz: pacer alone ({pc['policy']}) {pc['pacer_p99_us']:.1f} us vs "
+              f"plain time.sleep {pc['plain_sleep_p99_us']:.1f} us: ratio {pc['ratio']:.2f}")
         for key in ("sync", "sync_200hz"):
             y = res[key]
-            print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop with the embedded plant {y['loop_p99_us']:.1f} us "
+            print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop with the embedded plant "
+                  f"{y['loop_p99_us']:.1f} us "
                   f"vs plain time.sleep {y['plain_sleep_p99_us']:.1f} us: ratio {y['ratio']:.2f}")
     return 0
 

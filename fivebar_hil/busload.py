@@ -226,7 +226,7 @@ def check_rate(cfg: RobotConfig, rate_hz: float | None = None, bitrate: int | No
     """
     bus = cfg.bus
     rate = bus.rate_hz if rate_hz is None else rate_hz
-    rate_bps = bus.bitrate if bitrate is None else bitrate
+    rate_bps: Any = bus.bitrate if bitrate is None else bitrate
     shared = bus.shared_rpdo if shared_rpdo is None else bool(shared_rpdo)
     frac = bus.bus_load_budget if budget is None else budget
     if not _positive_finite(rate):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import NoReturn
 
 from .errors import ConfigError, UserError
 
@@ -27,7 +28,7 @@ COMMANDS = {
 class _Parser(argparse.ArgumentParser):
     """argparse that reports errors as one line naming the program and sub-command."""
 
-    def error(self, message: str) -> None:  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 

@@ -44,7 +44,8 @@ def _f(default: Any, unit: str, doc: str, *, gt: float | None = None, ge: float 
     """A dataclass field carrying its unit, documentation and allowed range."""
     meta = {"unit": unit, "doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices}
     if isinstance(default, (list, tuple)):
-        return field(default_factory=lambda d=default: tuple(d), metadata=meta)
+        items = tuple(default)
+        return field(default_factory=lambda: items, metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -126,7 +127,8 @@ class DriveParams:
     gear_ratio: float = _f(10.0, "-", "motor turns per joint turn", gt=0.0)
     encoder_increments: int = _f(16384, "increments/rev", "motor encoder increments per motor revolution", ge=1)
     rated_torque: float = _f(0.5, "N*m", "motor rated torque (object 0x6076, stored in mN*m)", gt=0.0)
-    max_torque_permille: int = _f(2000, "per-mille", "torque limit (object 0x6072) in per-mille of rated", ge=1, le=65535)
+    max_torque_permille: int = _f(2000, "per-mille", "torque limit (object 0x6072) in per-mille of rated",
+                                   ge=1, le=65535)
     velocity_increments_per_s: int = _f(1, "-", "velocity actual 0x606C unit: increments/s divided by this", ge=1)
 
 

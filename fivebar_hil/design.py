@@ -114,7 +114,10 @@ def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: Damping
             bc = np.linalg.inv(m.mass)[:, 0]
             q = noise.process_cov(d, bc)
             g, _ = steady_state_gain(d, q, r)
-            ad.append(d.ad), bd.append(d.bd), gain.append(g), qd.append(q)
+            ad.append(d.ad)
+            bd.append(d.bd)
+            gain.append(g)
+            qd.append(q)
             k.append(lqr_gain(d, weights))
             j1.append(np.array([m.mass[0, 0]]))
             mg.append(-m.mass[1:, 0] / modes.omega ** 2)

@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 from dataclasses import dataclass
 
 import can
 import numpy as np
 
 from drivers.cia402_states import State, decode_statusword
+from drivers.cyclic_io import Feedback
 from drivers.emcy import EmcyRecord
 from drivers.heartbeat import HeartbeatEvent
 from drivers.master import BusAlert, Master, SafeStopReport
@@ -91,7 +93,7 @@ class CycleFeedback:
     t_last: float            # monotonic time of the last frame received (s), NaN if none
     missing: tuple
     missing_cycles: int      # consecutive incomplete cycles
-    raw: object
+    raw: Feedback
 
 
 class CanopenHardware:
@@ -114,7 +116,7 @@ class CanopenHardware:
         self.max_missing_cycles = max_missing_cycles
         self.quick_stop_timeout = quick_stop_timeout
         self.lockstep = lockstep
-        self._fb = None
+        self._fb: Any = None
         self._missing_run = 0
         self.n = master.n_joints
         self._zero = np.zeros(self.n)

@@ -30,7 +30,7 @@ import os
 import sys
 import threading
 from pathlib import Path
-from typing import Sequence
+from typing import Sequence, TextIO, cast
 
 import can
 import numpy as np
@@ -89,7 +89,7 @@ class CycleLog:
         self.flush_interval = flush_interval
         self._can = os.open(self.dir / "can.log", flags, 0o644)
         self._lines = _LineBuffer()
-        self.can_writer = can.CanutilsLogWriter(self._lines, channel="can0")
+        self.can_writer = can.CanutilsLogWriter(cast(TextIO, self._lines), channel="can0")
         #: frames written to can.log
         self.frames = 0
         self._thread = threading.Thread(target=self._writer, name="runlog-writer", daemon=True)

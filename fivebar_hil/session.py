@@ -31,6 +31,7 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 import can
 import numpy as np
@@ -66,7 +67,7 @@ class StopSignals:
 
     def __init__(self, mode: str = "raise"):
         self.mode = mode
-        self.target = None
+        self.target: Callable[[str], None] | None = None
         self.received: str | None = None
         self._raised = False
         self._old: dict = {}
@@ -221,12 +222,12 @@ class Session:
         self.on_startup = on_startup
         self.on_loop_start = on_loop_start
         self.signals = signals
-        self.plant = None
-        self.result = None
-        self.log = None
+        self.plant: Any = None
+        self.result: Any = None
+        self.log: Any = None
         self.bus: can.BusABC | None = None
         self.channel: str | None = None
-        self.hardware = None
+        self.hardware: Any = None
         self.safe_stop_s: float | None = None
         self.stop_report = None
         self.startup_error: str | None = None
@@ -280,7 +281,7 @@ class Session:
             sig.__enter__()
         sig.mode = "raise"
         self._plant_bus = None
-        network = hw = None
+        hw = None
         try:
             try:
                 self.result = self._run(sig)

@@ -139,7 +139,8 @@ def evaluate(columns: dict[str, np.ndarray], misses: int, rate_hz: float, budget
 
 
 def format_table(rep: TimingReport) -> str:
-    lines = [f"{'metric':22s} " + " ".join(f"{n:>9s}" for n, _ in PERCENTILES) + f" {'samples':>8s} {'budget p99':>10s}"]
+    lines = [f"{'metric':22s} " + " ".join(f"{n:>9s}" for n, _ in PERCENTILES)
+             + f" {'samples':>8s} {'budget p99':>10s}"]
     for m in METRICS:
         s = rep.metrics.get(m)
         if s is None:

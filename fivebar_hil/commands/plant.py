@@ -58,7 +58,7 @@ def _resolved(kw: dict[str, Any]) -> str:
     import can
 
     try:
-        c = can.util.load_config(config=dict(kw))
+        c: dict[str, Any] = dict(can.util.load_config(config=dict(kw)))
     except Exception:  # noqa: BLE001 - only for the ready line
         c = dict(kw)
     return f"{c.get('interface')} {c.get('channel')}"
@@ -104,8 +104,8 @@ def run(args: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
     t = sim.truth()
-    for e in sim.injected():
-        node = "" if e["node"] is None else f" node {e['node']}"
-        print(f"{PROG}: fault: t={e['t']:.4f}s {e['kind']}{node}: {e['detail']}", file=sys.stderr, flush=True)
+    for inj in sim.injected():
+        node = "" if inj["node"] is None else f" node {inj['node']}"
+        print(f"{PROG}: fault: t={inj['t']:.4f}s {inj['kind']}{node}: {inj['detail']}", file=sys.stderr, flush=True)
     print(f"{PROG}: stopped: t={t.t:.3f}s {sim.counters().summary()}", file=sys.stderr, flush=True)
     return 0

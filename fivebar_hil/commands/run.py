@@ -223,6 +223,7 @@ def _print_summary(s: dict) -> None:
         t = s["stop_time_s"]
         print(f"stopped by: {s['stopped_by']}" + (f" at t = {t:.3f} s (run clock)" if t is not None else ""))
         for f in s["faults"]:
-            where = f"node {f['node']}: " if f.get("node") is not None and f"node {f['node']}" not in f["detail"] else ""
+            named = f.get("node") is not None and f"node {f['node']}" not in f["detail"]
+            where = f"node {f['node']}: " if named else ""
             when = f"t = {f['t']:.3f} s" if f.get("t") is not None else "t = ?"
             print(f"  {f['source']} {f['kind']} ({when}): {where}{f['detail']}")

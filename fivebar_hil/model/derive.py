@@ -63,6 +63,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Callable
 
 import sympy as sp
 from sympy.printing.pycode import PythonCodePrinter
@@ -137,7 +138,7 @@ def _vec(*xs: sp.Expr) -> sp.Matrix:
     return sp.Matrix(xs)
 
 
-def _frames() -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, callable]:
+def _frames() -> tuple[sp.Matrix, sp.Matrix, sp.Matrix, Callable[[sp.Expr, sp.Expr], sp.Matrix]]:
     """Base-frame unit vectors e_r, e_t, e_z and u(t) as a function of (cos t, sin t)."""
     er = _vec(C1, S1, 0)
     et = _vec(-S1, C1, 0)

@@ -18,7 +18,7 @@ acting now, s_k = [z_k, z'_k, u_{k-1}], and
 from __future__ import annotations
 
 import bisect
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -110,9 +110,13 @@ class ScheduleGrid:
 
     q2: np.ndarray
     q3: np.ndarray
+    #: the grid as plain floats for the interpolation's fast path (set in __post_init__)
+    _g2: list[float] = field(init=False, repr=False, compare=False, default_factory=list)
+    _g3: list[float] = field(init=False, repr=False, compare=False, default_factory=list)
 
     @classmethod
-    def over(cls, q2_range: tuple[float, float], q3_range: tuple[float, float], n2: int = 5, n3: int = 5) -> "ScheduleGrid":
+    def over(cls, q2_range: tuple[float, float], q3_range: tuple[float, float], n2: int = 5,
+             n3: int = 5) -> "ScheduleGrid":
         return cls(np.linspace(*q2_range, n2), np.linspace(*q3_range, n3))
 
     def locate(self, q2: float, q3: float) -> tuple[int, int, float, float]:

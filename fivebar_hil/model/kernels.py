@@ -18,7 +18,7 @@ from __future__ import annotations
 import re
 from functools import lru_cache
 from math import cos, sin, tanh
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from . import _generated_fivebar as _gen
 
@@ -138,7 +138,7 @@ def _compiled(variant: str, n: int):
 
 
 def build_kernels(variant: str, p: Sequence[float], P: Sequence[float],
-                  modal: Sequence[Sequence[float]], fric: Sequence[float]) -> tuple[Callable, Callable, Callable]:
+                  modal: Sequence[Any], fric: Sequence[float]) -> tuple[Callable, Callable, Callable]:
     """``(accel, rhs, step)`` for the parameters ``p`` (``_generated_fivebar.PARAMS`` order).
 
     ``P``: Gram entries (P00, P01, P0s, P11, P1s, Pss) of the mode vectors (c0, d1, s);

@@ -434,7 +434,7 @@ class FaultInjector:
 
     # ------------------------------------------------------------------ the faults
     def _drive(self, spec: FaultSpec) -> "SimulatedDrive":
-        node = self._nodes[spec.node]  # type: ignore[index]
+        node = self._nodes[spec.node]
         assert isinstance(node, self._drive_type)
         return node
 

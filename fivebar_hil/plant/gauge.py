@@ -37,7 +37,8 @@ class SimulatedGauge(SimulatedNode):
                               f"0x{Obj.ANALOG_INPUT_16:04X} holds {_INPUT_BITS} bits")
         self.params = params
         self.sensor = StrainGauge(GaugeScaling.from_params(params), params.noise_std, rng)
-        commissioning = {(Obj.PRODUCER_HEARTBEAT, 0): int(heartbeat_ms), (Obj.IDENTITY, 4): int(serial)}
+        commissioning: dict[tuple[int, int], int] = {(Obj.PRODUCER_HEARTBEAT, 0): int(heartbeat_ms),
+                                                     (Obj.IDENTITY, 4): int(serial)}
         super().__init__(params.node_id, network, lock, commissioning)
 
     @property

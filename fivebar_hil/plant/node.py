@@ -293,7 +293,7 @@ class SimulatedNode:
         return obj if isinstance(obj, odict.ODVariable) else obj[subindex]
 
     def _od_read(self, index: int, subindex: int = 0) -> int:
-        return self.entry(index, subindex).decode_raw(self.node.get_data(index, subindex))
+        return int(self.entry(index, subindex).decode_raw(self.node.get_data(index, subindex)))
 
     def _store(self, index: int, subindex: int, value: int) -> None:
         """Write a communication object directly into the dictionary (no SDO rules, no hooks)."""
@@ -568,9 +568,9 @@ class SimulatedNode:
         """canopen write callback, before the value is stored: refuse with an SDO abort."""
         kind = self._pdo_kind(index)
         if kind is not None:
-            self._check_pdo_write(*kind, subindex, od.decode_raw(data))
+            self._check_pdo_write(*kind, subindex, int(od.decode_raw(data)))
         elif index >= APPLICATION_AREA and od.data_type in datatypes.INTEGER_TYPES:
-            self.check_value((index, subindex), od.decode_raw(data))
+            self.check_value((index, subindex), int(od.decode_raw(data)))
 
     def _after_write(self, index: int, subindex: int, data: bytes) -> None:
         """A value was stored by an SDO download: make it take effect."""
@@ -581,7 +581,7 @@ class SimulatedNode:
         elif index >= APPLICATION_AREA:
             var = self.entry(index, subindex)
             if var.data_type in datatypes.INTEGER_TYPES:
-                self._apply(((index, subindex),), (var.decode_raw(data),))
+                self._apply(((index, subindex),), (int(var.decode_raw(data)),))
 
     def _apply(self, keys: Iterable[Key], vals: Iterable[int]) -> None:
         for key, v in zip(keys, vals):
@@ -659,4 +659,5 @@ def counters_sum(nodes: Iterable[SimulatedNode]) -> NodeCounters:
 
 
 __all__ = ["SimulatedNode", "DeviceNode", "MutableNmtSlave", "NodeCounters", "counters_sum", "eds_path",
-           "EMCY_HEARTBEAT", "EMCY_PDO_LENGTH", "EMCY_SYNC_LENGTH", "EMCY_ERROR_RESET", "ERR_GENERIC", "ERR_COMMUNICATION"]
+           "EMCY_HEARTBEAT", "EMCY_PDO_LENGTH", "EMCY_SYNC_LENGTH", "EMCY_ERROR_RESET", "ERR_GENERIC",
+           "ERR_COMMUNICATION"]

@@ -39,7 +39,7 @@ Joint limits are not modelled as end stops: the joints move freely beyond
 from __future__ import annotations
 
 import math
-from typing import Callable, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -180,10 +180,10 @@ class _Rk4Mechanics:
         return np.array(self._x)
 
     def set_state(self, x: np.ndarray) -> None:
-        x = [float(v) for v in x]
-        if len(x) != 2 * self.n:
-            raise ValueError(f"expected a state of {2 * self.n} numbers, got {len(x)}")
-        self._x = x
+        values = [float(v) for v in x]
+        if len(values) != 2 * self.n:
+            raise ValueError(f"expected a state of {2 * self.n} numbers, got {len(values)}")
+        self._x = values
 
     @property
     def q(self) -> np.ndarray:
@@ -201,7 +201,7 @@ class _Rk4Mechanics:
 class FiveBarMechanics(_Rk4Mechanics):
     """The 5-bar linkage with the flexible link 4 (:class:`~fivebar_hil.model.flexible.FlexibleFiveBar`)."""
 
-    def __init__(self, cfg: RobotConfig, q0: Sequence[float] | None = None, **model_options: object) -> None:
+    def __init__(self, cfg: RobotConfig, q0: Sequence[float] | None = None, **model_options: Any) -> None:
         from ..model.flexible import FlexibleFiveBar
 
         self.cfg = cfg

@@ -36,6 +36,7 @@ import queue
 import threading
 import time
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import can
 import canopen
@@ -147,7 +148,8 @@ class PlantSimulator:
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE
         self.listener = GuardedListener(self.network, self.lock)
-        self.network.listeners = [self.listener]
+        listeners: list[Any] = [self.listener]
+        self.network.listeners = listeners
         self.rng = np.random.default_rng(seed)
         self.mechanics = make_mechanics(cfg)
         bus_cfg = cfg.bus

@@ -11,7 +11,7 @@ from drivers.device import StartupOptions
 from drivers.errors import (BootupTimeout, ConfigurationError, DeviceError, IdentityError, ReadbackError, SdoError,
                             StateTimeout)
 from drivers.gauge import GaugeSetup, StrainGauge
-from drivers.objects import DUMMY_INT16, SHARED_RPDO_COB_ID, Obj, drive_rpdos, drive_tpdos, gauge_tpdos
+from drivers.objects import DUMMY_INT16, SHARED_RPDO_COB_ID, Obj, drive_tpdos, gauge_tpdos
 from fivebar_hil.config import load_config
 
 CFG = load_config()
@@ -73,7 +73,7 @@ def test_drive_startup_frames_and_resulting_od(rig):
     assert fake.get(Obj.PRODUCER_HEARTBEAT) == b.heartbeat_ms
     assert fake.get(Obj.CONSUMER_HEARTBEAT, 1) == (b.master_node_id << 16) | b.heartbeat_consumer_ms
     assert fake.get(Obj.ABORT_CONNECTION) == 3
-    tp, rp = drive_tpdos(2), drive_rpdos(2)
+    tp = drive_tpdos(2)
     assert fake.get(0x1800, 1) & 0x7FF == 0x182 and not fake.get(0x1800, 1) >> 31
     assert fake.get(0x1801, 1) & 0x7FF == 0x282 and fake.get(0x1801, 2) == 1
     assert mapping_words(fake, 0x1A00) == [e.word for e in tp[0].entries]
@@ -138,7 +138,8 @@ def test_mapping_readback_mismatch(rig):
     # the device silently keeps only two of the three TPDO1 entries
     rig.drive(1, read_overrides={(0x1A00, 0): lambda v: min(v, 2)})
     with pytest.raises(ReadbackError, match=r"tpdo1 \(0x1800/0x1A00\): wrote COB-ID 0x181, type 1, "
-                                            r"\[6041:00/16 6064:00/32 6077:00/16\], reads back .*\[6041:00/16 6064:00/32\]"):
+                                            r"\[6041:00/16 6064:00/32 6077:00/16\], "
+                                            r"reads back .*\[6041:00/16 6064:00/32\]"):
         drive_for(rig, 0).startup()
 
 

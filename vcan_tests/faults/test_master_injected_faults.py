@@ -114,7 +114,7 @@ def test_missing_tpdos_hold_the_last_command_then_stop(tmp_path, n_allowed):
     assert s["held_cycles"] == n_allowed - 1
     assert s["stop_time_s"] == pytest.approx(AT + (n_allowed - 1) * P, abs=1e-9)
     msgs = read_trace(tmp_path / "r")
-    st = check_safe_stop(msgs, s, answering=(1, 2))
+    check_safe_stop(msgs, s, answering=(1, 2))
     # the RPDOs of the held cycles repeat the last command computed from good feedback, byte for byte
     k_fault = cycle_of(s, AT)
     s0 = round(s["loop_start_s"] / P)

@@ -22,7 +22,6 @@ import time
 
 import can
 import canopen
-import numpy as np
 import pytest
 
 from drivers.objects import emcy_meaning

@@ -615,7 +615,6 @@ def test_no_torque_unless_operation_enabled(rig):
     r = rig(enable=False)
     ref = make_mechanics(r.cfg)
     ref.set_state(r.sim.mechanics.state)
-    start_syncs = r.sim.truth().syncs
     sequence = ([CW_SHUTDOWN] * 5 + [CW_SWITCH_ON] * 5 + [0x0000] * 5 + [CW_SHUTDOWN, CW_SWITCH_ON]
                 + [CW_SWITCH_ON] * 5)
     for cw in sequence:

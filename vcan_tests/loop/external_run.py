@@ -4,7 +4,6 @@ Usage: python external_run.py --interface IFACE --channel CH [run options...]
 The plant process is stopped with SIGTERM at the end; its exit status is reported too.
 """
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -1,11 +1,9 @@
 """The closed loop end to end: `fivebar-hil run` on the embedded plant (CANopen over a virtual bus)."""
 import csv
 import json
-import math
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 
 from fivebar_hil.cli import main

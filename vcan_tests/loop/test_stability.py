@@ -5,7 +5,6 @@ vertical (q3 >= pi/2 + 15 deg), the paper's condition for dropping M12, M13.
 """
 import math
 
-import numpy as np
 import pytest
 
 from controllers.trajectory import named_trajectory

@@ -56,7 +56,8 @@ def test_interface_and_channel_from_the_environment(tmp_path):
     (["-i", "virtual", "--tpdo-delay-us", "-5"], {}, "--tpdo-delay-us"),
     (["-i", "virtual", "--config", "missing.toml"], {}, "missing.toml"),
     (["-i", "virtual", "-b", "0"], {}, "--bitrate"),
-    (["-i", "socketcan", "-c", "no-such-if0"], {}, "cannot open the CAN bus (interface=socketcan, channel=no-such-if0)"),
+    (["-i", "socketcan", "-c", "no-such-if0"], {},
+     "cannot open the CAN bus (interface=socketcan, channel=no-such-if0)"),
 ])
 def test_bad_input_is_one_line_and_status_2(tmp_path, monkeypatch, capsys, args, env, words):
     for k in list(os.environ):
