@@ -2,8 +2,8 @@
 
 The paper's conclusion: joints 2-3 run a rigid-body controller while joint 1
 damps the flexible link's vibration.  The law here is a discrete LQR
-(python-control ``dlqr``) on the augmented model of
-:mod:`fivebar_hil.model.joint1` (state s = [q1, eta, qd1, etad, u_prev]),
+(python-control ``dlqr``) on the augmented discrete joint-1 + modal model
+(any :class:`DiscreteModel`: state s = [q1, eta, qd1, etad, u_prev]),
 tracking a joint-1 reference:
 
     u = u_ff - K(q2, q3) (s_hat - s_ref),   s_ref = [q1_ref, eta_ref, qd1_ref, etad_ref, u_ff]
@@ -22,7 +22,20 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
-from fivebar_hil.model.joint1 import DiscreteJoint1, Scheduled
+from typing import Any, Protocol
+
+
+class DiscreteModel(Protocol):
+    """The augmented discrete joint-1 + modal model: ``s[k+1] = ad s[k] + bd u[k]``, tip = ``tip_row @ s``."""
+
+    ad: np.ndarray       # (dim, dim)
+    bd: np.ndarray       # (dim, 1)
+    tip_row: np.ndarray  # (dim,), m per unit state
+    n: int               # 1 + number of modes
+    period: float        # s
+
+    @property
+    def dim(self) -> int: ...
 
 
 @dataclass(frozen=True)
@@ -36,7 +49,7 @@ class DampingWeights:
     torque: float = 1.0            # N*m
 
 
-def lqr_gain(d: DiscreteJoint1, w: DampingWeights) -> np.ndarray:
+def lqr_gain(d: DiscreteModel, w: DampingWeights) -> np.ndarray:
     """The LQR gain K (1, dim) on the augmented discrete model (Bryson-style weights)."""
     n, dim = d.n, d.dim
     q = np.zeros((dim, dim))
@@ -55,7 +68,7 @@ def lqr_gain(d: DiscreteJoint1, w: DampingWeights) -> np.ndarray:
 class DampingController:
     """Scheduled LQR for joint 1.  Pure: ``torque(s_hat, q1_ref, qd1_ref, u_ff, q2, q3) -> N*m``."""
 
-    def __init__(self, gains: Scheduled, n: int):
+    def __init__(self, gains: Any, n: int):
         self.gains = gains
         self.n = n
 

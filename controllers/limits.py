@@ -13,7 +13,7 @@ positions and velocities are added (see :meth:`critical_times` of
    ``|torque_fn(q, qd, qdd)|`` at most ``torque_limit`` (N*m, per joint).
 
 The first violation in time, of the first failing check, is raised as one
-:class:`~fivebar_hil.errors.UserError` line naming where it is (file, line and
+:class:`~controllers.errors.InputError` line naming where it is (file, line and
 column for a trajectory read from CSV) and the offending value: the worst
 value of that first excursion over the limit, and when it occurs.  This module
 knows nothing of the dynamics: the torque model is the callable passed in.
@@ -21,17 +21,49 @@ knows nothing of the dynamics: the torque model is the callable passed in.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fivebar_hil.config import RobotConfig
-from fivebar_hil.errors import UserError
+from .errors import InputError
+from .interface import JointLimits
 
 #: ``torque_fn(q, qd, qdd) -> tau``: joint torques (N*m, shape (n_joints,)) needed to
 #: follow positions q (rad), velocities qd (rad/s) and accelerations qdd (rad/s^2).
 TorqueFn = Callable[[np.ndarray, np.ndarray, np.ndarray], ArrayLike]
+
+class RobotLimits(Protocol):
+    """What the checks need of a robot: its name, kind and joint limits (:class:`JointLimits`-like entries).
+
+    The harness's robot description satisfies it; :class:`RobotSpec` is the plain dataclass.
+    """
+
+    name: str
+    kind: str
+    source: str
+
+    @property
+    def joints(self) -> Sequence[Any]: ...
+
+    @property
+    def n_joints(self) -> int: ...
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """A robot as the trajectory checks see it: ``kind`` ("fivebar" or "single_link"), joint limits (SI)."""
+
+    name: str
+    kind: str
+    joints: tuple[JointLimits, ...]
+    source: str = "<robot>"
+
+    @property
+    def n_joints(self) -> int:
+        """Number of motor joints."""
+        return len(self.joints)
+
 
 #: positions and speeds may exceed a limit by this much (numerical round-off).
 LIMIT_SLACK = 1e-9
@@ -92,10 +124,10 @@ def _first_bad(bad: np.ndarray, excess: np.ndarray) -> tuple[int, int] | None:
     return k + int(np.argmax(seg)), j
 
 
-def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
+def check_limits(traj: Any, cfg: RobotLimits, torque_fn: TorqueFn | None = None,
                  torque_limit: ArrayLike | None = None, dt: float = 1e-3, *,
                  q_start: ArrayLike | None = None, start_tolerance: float = 1e-2) -> LimitSummary:
-    """Check ``traj`` against ``cfg``'s joint limits; raise :class:`UserError` on the first violation.
+    """Check ``traj`` against ``cfg``'s joint limits; raise :class:`InputError` on the first violation.
 
     ``traj`` is any trajectory with ``duration``, ``n_joints`` and
     ``sample_many(ts)`` (optionally ``critical_times()`` and ``where(t, j)``).
@@ -104,7 +136,7 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
     """
     n = cfg.n_joints
     if int(traj.n_joints) != n:
-        raise UserError(f"trajectory {getattr(traj, 'name', '?')!r} has {traj.n_joints} joints; "
+        raise InputError(f"trajectory {getattr(traj, 'name', '?')!r} has {traj.n_joints} joints; "
                         f"robot {cfg.name!r} ({cfg.kind}) has {n}")
     joints = cfg.joints[:n]
     qs = (np.array([j.initial_position for j in joints]) if q_start is None
@@ -117,7 +149,7 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
     bad = np.flatnonzero(jump > start_tolerance)
     if bad.size:
         j = int(bad[0])
-        raise UserError(f"{_where(traj, 0.0, j)}: starts at {q[0, j]:.6g} rad, {jump[j]:.4g} rad from the "
+        raise InputError(f"{_where(traj, 0.0, j)}: starts at {q[0, j]:.6g} rad, {jump[j]:.4g} rad from the "
                         f"robot's position {qs[j]:.6g} rad (allowed: {start_tolerance:g} rad)")
 
     # 2. positions
@@ -128,7 +160,7 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
     if first is not None:
         k, j = first
         side = f"below position_min = {lo[j]:g}" if q[k, j] < lo[j] else f"above position_max = {hi[j]:g}"
-        raise UserError(f"{_where(traj, ts[k], j)}: position {q[k, j]:.6g} rad is {side} rad")
+        raise InputError(f"{_where(traj, ts[k], j)}: position {q[k, j]:.6g} rad is {side} rad")
 
     # 3. speeds
     vmax = np.array([j.velocity_max for j in joints])
@@ -136,7 +168,7 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
     first = _first_bad(over > LIMIT_SLACK, over)
     if first is not None:
         k, j = first
-        raise UserError(f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds "
+        raise InputError(f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds "
                         f"velocity_max = {vmax[j]:g} rad/s")
 
     # 4. torques
@@ -151,7 +183,7 @@ def check_limits(traj: Any, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
         first = _first_bad(~np.isfinite(tau) | (over > 0), over)
         if first is not None:
             k, j = first
-            raise UserError(f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
+            raise InputError(f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
                             f"limit {lim[j]:g} N*m (q = {np.array2string(q[k], precision=4)} rad, "
                             f"qd = {np.array2string(qd[k], precision=3)} rad/s, "
                             f"qdd = {np.array2string(qdd[k], precision=3)} rad/s^2)")

@@ -29,15 +29,15 @@ the others, so that controllers of disjoint joints add up.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fivebar_hil.config import RobotConfig
-from fivebar_hil.errors import UserError
+from .errors import InputError
 
 
-def rigid_joints(cfg: RobotConfig) -> tuple[int, ...]:
+def rigid_joints(cfg: Any) -> tuple[int, ...]:
     """The joints (0-based) a rigid-body controller drives: q2, q3 on the 5-bar, the hub on the single link."""
     return (1, 2) if cfg.kind == "fivebar" else (0,)
 
@@ -68,10 +68,10 @@ class FrictionFeedforward:
         object.__setattr__(self, "viscous", np.atleast_1d(np.asarray(self.viscous, dtype=float)))
         object.__setattr__(self, "coulomb", np.atleast_1d(np.asarray(self.coulomb, dtype=float)))
         if not self.velocity_scale > 0:
-            raise UserError(f"friction velocity_scale = {self.velocity_scale!r} rad/s: must be > 0")
+            raise InputError(f"friction velocity_scale = {self.velocity_scale!r} rad/s: must be > 0")
 
     @classmethod
-    def from_config(cls, cfg: RobotConfig, joints: tuple[int, ...] | None = None,
+    def from_config(cls, cfg: Any, joints: tuple[int, ...] | None = None,
                     velocity_scale: float = 0.05) -> "FrictionFeedforward":
         """The viscous and Coulomb coefficients of ``cfg.joints`` for ``joints`` (default :func:`rigid_joints`)."""
         joints = rigid_joints(cfg) if joints is None else tuple(joints)
@@ -99,7 +99,7 @@ class _JointSubsetController:
         for name in ("kp", "kd"):
             a = _per_joint(getattr(self, name), joints, name)
             if not np.all(np.isfinite(a)) or np.any(a < 0):
-                raise UserError(f"gain {name} = {a.tolist()}: must be finite and >= 0")
+                raise InputError(f"gain {name} = {a.tolist()}: must be finite and >= 0")
             object.__setattr__(self, name, a)
         if self.friction is not None and self.friction.viscous.size not in (1, len(joints)):
             raise ValueError("friction coefficients must have one entry per controlled joint")
@@ -120,9 +120,9 @@ class _JointSubsetController:
 
 def _check_design(wn_rad_s: ArrayLike, zeta: ArrayLike) -> None:
     if not (np.all(np.isfinite(wn_rad_s)) and np.all(np.asarray(wn_rad_s) > 0)):
-        raise UserError(f"bandwidth wn = {wn_rad_s!r} rad/s: must be > 0")
+        raise InputError(f"bandwidth wn = {wn_rad_s!r} rad/s: must be > 0")
     if not (np.all(np.isfinite(zeta)) and np.all(np.asarray(zeta) > 0)):
-        raise UserError(f"damping ratio zeta = {zeta!r}: must be > 0")
+        raise InputError(f"damping ratio zeta = {zeta!r}: must be > 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -154,7 +154,7 @@ class RigidJointController(_JointSubsetController):
         """
         _check_design(wn_rad_s, zeta)
         if inertia_diag is not None and not np.all(np.asarray(inertia_diag, dtype=float)[list(joints)] > 0):
-            raise UserError(f"inertia_diag = {inertia_diag!r} kg*m^2: must be > 0 for the controlled joints")
+            raise InputError(f"inertia_diag = {inertia_diag!r} kg*m^2: must be > 0 for the controlled joints")
         wn = _per_joint(wn_rad_s, tuple(joints), "wn_rad_s")
         z = _per_joint(zeta, tuple(joints), "zeta")
         return cls(tuple(joints), wn ** 2, 2.0 * z * wn, friction)
@@ -205,7 +205,7 @@ class PDGravityController(_JointSubsetController):
         _check_design(wn_rad_s, zeta)
         m = np.asarray(inertia_diag, dtype=float)[list(joints)]
         if not np.all(m > 0):
-            raise UserError(f"inertia_diag = {inertia_diag!r} kg*m^2: must be > 0 for the controlled joints")
+            raise InputError(f"inertia_diag = {inertia_diag!r} kg*m^2: must be > 0 for the controlled joints")
         wn = _per_joint(wn_rad_s, tuple(joints), "wn_rad_s")
         z = _per_joint(zeta, tuple(joints), "zeta")
         return cls(tuple(joints), m * wn ** 2, 2.0 * z * wn * m, friction)

@@ -49,10 +49,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.interpolate import BPoly, CubicHermiteSpline, CubicSpline, PPoly
 
-from fivebar_hil.config import RobotConfig
-from fivebar_hil.errors import UserError
-
-from .limits import LimitSummary, TorqueFn, check_limits
+from .errors import InputError
+from .limits import LimitSummary, RobotLimits, TorqueFn, check_limits
 
 #: interpolation kinds accepted by :func:`point_to_point` and :func:`through_waypoints`
 KINDS = ("quintic", "minimum-jerk", "via-quintic", "spline")
@@ -184,18 +182,18 @@ def _as_points(times: ArrayLike, positions: ArrayLike) -> tuple[np.ndarray, np.n
     if q.ndim == 1:
         q = q[:, None]
     if q.ndim != 2 or q.shape[0] != t.size:
-        raise UserError(f"waypoints: {t.size} times but positions of shape {np.shape(positions)}; "
+        raise InputError(f"waypoints: {t.size} times but positions of shape {np.shape(positions)}; "
                         "need one row of joint positions (rad) per time")
     if t.size < 2:
-        raise UserError("waypoints: need at least two points")
+        raise InputError("waypoints: need at least two points")
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
-        raise UserError("waypoints: times and positions must be finite")
+        raise InputError("waypoints: times and positions must be finite")
     if t[0] != 0.0:
-        raise UserError(f"waypoints: the first time is {t[0]:g} s; it must be 0")
+        raise InputError(f"waypoints: the first time is {t[0]:g} s; it must be 0")
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         k = int(bad[0]) + 1
-        raise UserError(f"waypoints: time {t[k]:g} s (point {k + 1}) does not increase (previous: {t[k - 1]:g} s)")
+        raise InputError(f"waypoints: time {t[k]:g} s (point {k + 1}) does not increase (previous: {t[k - 1]:g} s)")
     return t, q
 
 
@@ -242,7 +240,7 @@ def through_waypoints(times: ArrayLike, positions: ArrayLike, kind: str = "quint
     elif kind == "spline":
         pp = _spline_with_stops(t, q)
     else:
-        raise UserError(f"trajectory kind {kind!r}: must be one of {', '.join(KINDS)}")
+        raise InputError(f"trajectory kind {kind!r}: must be one of {', '.join(KINDS)}")
     return PPolyTrajectory(pp, name)
 
 
@@ -255,7 +253,7 @@ def point_to_point(q0: ArrayLike, q1: ArrayLike, duration: float, kind: str = "q
     clamped cubic ``3 s^2 - 2 s^3``, whose acceleration jumps at both ends.
     """
     if not (math.isfinite(duration) and duration > 0):
-        raise UserError(f"move duration {duration!r} s: must be > 0")
+        raise InputError(f"move duration {duration!r} s: must be > 0")
     a, b = np.broadcast_arrays(np.atleast_1d(np.asarray(q0, float)), np.atleast_1d(np.asarray(q1, float)))
     return through_waypoints([0.0, duration], np.stack([a, b]), kind, name)
 
@@ -282,7 +280,7 @@ class MoveSequence:
 
     def _append(self, q: ArrayLike, duration: float, what: str) -> "MoveSequence":
         if not (math.isfinite(duration) and duration > 0):
-            raise UserError(f"{what} duration {duration!r} s: must be > 0")
+            raise InputError(f"{what} duration {duration!r} s: must be > 0")
         q = np.broadcast_to(np.asarray(q, dtype=float), self._q[0].shape).copy()
         self._t.append(self._t[-1] + float(duration))
         self._q.append(q)
@@ -307,23 +305,23 @@ class MoveSequence:
 
 # ---------------------------------------------------------------------- named trajectories
 
-def _joint_arrays(cfg: RobotConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _joint_arrays(cfg: RobotLimits) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     js = cfg.joints[:cfg.n_joints]
     return (np.array([j.initial_position for j in js]), np.array([j.position_min for j in js]),
             np.array([j.position_max for j in js]))
 
 
-def _signed_move(cfg: RobotConfig, j: int, start: float, amount: float, what: str) -> float:
-    """``start + amount`` if within joint ``j``'s limits, else ``start - amount``; else a UserError."""
+def _signed_move(cfg: RobotLimits, j: int, start: float, amount: float, what: str) -> float:
+    """``start + amount`` if within joint ``j``'s limits, else ``start - amount``; else a InputError."""
     jp = cfg.joints[j]
     for target in (start + amount, start - amount):
         if jp.position_min <= target <= jp.position_max:
             return target
-    raise UserError(f"{cfg.source}: {what}: joint q{j + 1} cannot move {amount:g} rad either way from "
+    raise InputError(f"{cfg.source}: {what}: joint q{j + 1} cannot move {amount:g} rad either way from "
                     f"{start:g} rad within its limits [{jp.position_min:g}, {jp.position_max:g}] rad")
 
 
-def pick_and_place(cfg: RobotConfig, *, swing: float | None = None, lower: Sequence[float] = (-0.24, -0.14),
+def pick_and_place(cfg: RobotLimits, *, swing: float | None = None, lower: Sequence[float] = (-0.24, -0.14),
                    move_time: float = 1.0, dwell: float = 0.5, rest: float = 2.0, start_hold: float = 0.0,
                    kind: str = "quintic") -> PPolyTrajectory:
     """The default pick-and-place cycle, from the joints' initial positions ``H``.
@@ -353,7 +351,7 @@ def pick_and_place(cfg: RobotConfig, *, swing: float | None = None, lower: Seque
     return seq.build(kind, "pick-and-place")
 
 
-def step_q1(cfg: RobotConfig, *, amplitude: float = 0.2, move_time: float = 0.2, start_hold: float = 0.5,
+def step_q1(cfg: RobotLimits, *, amplitude: float = 0.2, move_time: float = 0.2, start_hold: float = 0.5,
             rest: float = 2.0) -> PPolyTrajectory:
     """A quick quintic step of q1 by ``amplitude`` rad (the other way if out of limits) in ``move_time`` s.
 
@@ -369,13 +367,13 @@ def step_q1(cfg: RobotConfig, *, amplitude: float = 0.2, move_time: float = 0.2,
     return seq.move_to(target, move_time).dwell(rest).build("quintic", "step-q1")
 
 
-def hold(cfg: RobotConfig, *, duration: float = 3.0) -> PPolyTrajectory:
+def hold(cfg: RobotLimits, *, duration: float = 3.0) -> PPolyTrajectory:
     """Stand still at the joints' initial positions for ``duration`` s."""
     h, _, _ = _joint_arrays(cfg)
     return MoveSequence(h).dwell(duration).build("quintic", "hold")
 
 
-def sweep(cfg: RobotConfig, *, fraction: float = 0.8, speed_fraction: float = 0.5,
+def sweep(cfg: RobotLimits, *, fraction: float = 0.8, speed_fraction: float = 0.5,
           rest: float = 1.5) -> PPolyTrajectory:
     """Every joint at once from its initial position to the low and high ends of ``fraction`` of its range and back.
 
@@ -383,7 +381,7 @@ def sweep(cfg: RobotConfig, *, fraction: float = 0.8, speed_fraction: float = 0.
     exceeds ``speed_fraction * velocity_max``; then ``rest`` s.
     """
     if not (0 < fraction <= 1 and 0 < speed_fraction <= 1):
-        raise UserError(f"sweep: fraction = {fraction!r} and speed_fraction = {speed_fraction!r} must be in (0, 1]")
+        raise InputError(f"sweep: fraction = {fraction!r} and speed_fraction = {speed_fraction!r} must be in (0, 1]")
     h, lo, hi = _joint_arrays(cfg)
     vmax = np.array([j.velocity_max for j in cfg.joints[:cfg.n_joints]])
     margin = 0.5 * (1 - fraction) * (hi - lo)
@@ -412,11 +410,11 @@ def list_trajectories() -> dict[str, str]:
     return {name: desc for name, (_, desc) in _REGISTRY.items()}
 
 
-def named_trajectory(name: str, cfg: RobotConfig, **params: Any) -> PPolyTrajectory:
+def named_trajectory(name: str, cfg: RobotLimits, **params: Any) -> PPolyTrajectory:
     """The named trajectory for robot ``cfg``; ``params`` are the builder's keyword arguments."""
     key = name.strip().lower().replace("_", "-")
     if key not in _REGISTRY:
-        raise UserError(f"unknown trajectory {name!r}; named trajectories: {', '.join(_REGISTRY)}")
+        raise InputError(f"unknown trajectory {name!r}; named trajectories: {', '.join(_REGISTRY)}")
     return _REGISTRY[key][0](cfg, **params)
 
 
@@ -443,14 +441,14 @@ class CsvTrajectory(PPolyTrajectory):
                 f"{self.lines[i]} and {self.lines[i + 1]})")
 
 
-def _read_rows(path: Path, cfg: RobotConfig) -> tuple[list[str], np.ndarray, list[int]]:
+def _read_rows(path: Path, cfg: RobotLimits) -> tuple[list[str], np.ndarray, list[int]]:
     """Parse and validate the rows of a trajectory file: (column names, values (rows, cols), line numbers)."""
     try:
         text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
-        raise UserError(f"{path}: trajectory file not found") from None
+        raise InputError(f"{path}: trajectory file not found") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: cannot read trajectory file: {e}") from None
+        raise InputError(f"{path}: cannot read trajectory file: {e}") from None
     n = cfg.n_joints
     pos_cols = ["t"] + [f"q{i + 1}" for i in range(n)]
     vel_cols = [f"qd{i + 1}" for i in range(n)]
@@ -468,33 +466,33 @@ def _read_rows(path: Path, cfg: RobotConfig) -> tuple[list[str], np.ndarray, lis
             if names not in (pos_cols, pos_cols + vel_cols):
                 looks_numeric = all(_is_number(c) for c in cells)
                 what = "no header line" if looks_numeric else f"header {', '.join(cells)!r}"
-                raise UserError(f"{path}:{ln}: {what}; expected {expected} for a {cfg.kind} robot "
+                raise InputError(f"{path}:{ln}: {what}; expected {expected} for a {cfg.kind} robot "
                                 f"with {n} joint{'s' if n > 1 else ''}")
             header = names
             continue
         if len(cells) != len(header):
-            raise UserError(f"{path}:{ln}: {len(cells)} columns; the header has {len(header)} "
+            raise InputError(f"{path}:{ln}: {len(cells)} columns; the header has {len(header)} "
                             f"({', '.join(header)})")
         row = []
         for name, cell in zip(header, cells):
             try:
                 v = float(cell)
             except ValueError:
-                raise UserError(f"{path}:{ln}: column {name} = {cell!r}: not a number") from None
+                raise InputError(f"{path}:{ln}: column {name} = {cell!r}: not a number") from None
             if not math.isfinite(v):
-                raise UserError(f"{path}:{ln}: column {name} = {cell!r}: must be finite")
+                raise InputError(f"{path}:{ln}: column {name} = {cell!r}: must be finite")
             row.append(v)
         if not rows and row[0] != 0.0:
-            raise UserError(f"{path}:{ln}: column t = {cells[0]}: the first point must be at t = 0")
+            raise InputError(f"{path}:{ln}: column t = {cells[0]}: the first point must be at t = 0")
         if rows and not row[0] > rows[-1][0]:
-            raise UserError(f"{path}:{ln}: column t = {cells[0]}: time must increase (line {lines[-1]} "
+            raise InputError(f"{path}:{ln}: column t = {cells[0]}: time must increase (line {lines[-1]} "
                             f"has t = {rows[-1][0]:g})")
         rows.append(row)
         lines.append(ln)
     if header is None:
-        raise UserError(f"{path}: empty trajectory file; expected a header line {expected} and rows")
+        raise InputError(f"{path}: empty trajectory file; expected a header line {expected} and rows")
     if len(rows) < 2:
-        raise UserError(f"{path}: {len(rows)} data row(s); a trajectory needs at least two (t = 0 and an end)")
+        raise InputError(f"{path}: {len(rows)} data row(s); a trajectory needs at least two (t = 0 and an end)")
     return header, np.array(rows), lines
 
 
@@ -506,10 +504,10 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def load_csv(path: str | Path, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
+def load_csv(path: str | Path, cfg: RobotLimits, torque_fn: TorqueFn | None = None,
              torque_limit: ArrayLike | None = None, *, q_start: ArrayLike | None = None,
              start_tolerance: float = 1e-2, dt: float = 1e-3) -> CsvTrajectory:
-    """Read and check a trajectory file; raise :class:`UserError` (file:line: column ...) on any problem.
+    """Read and check a trajectory file; raise :class:`InputError` (file:line: column ...) on any problem.
 
     Format: comma-separated, a header line ``t, q1, q2, q3`` (single link:
     ``t, q1``), optionally followed by velocity columns ``qd1, qd2, qd3``;
@@ -531,15 +529,15 @@ def load_csv(path: str | Path, cfg: RobotConfig, torque_fn: TorqueFn | None = No
     qd = data[:, 1 + n:] if len(header) > 1 + n else None
     for j, jp in enumerate(cfg.joints[:n]):
         for k in np.flatnonzero((q[:, j] < jp.position_min) | (q[:, j] > jp.position_max)):
-            raise UserError(f"{path}:{lines[k]}: column q{j + 1} = {q[k, j]:g}: outside the joint limits "
+            raise InputError(f"{path}:{lines[k]}: column q{j + 1} = {q[k, j]:g}: outside the joint limits "
                             f"[{jp.position_min:g}, {jp.position_max:g}] rad")
         if qd is not None:
             for k in np.flatnonzero(np.abs(qd[:, j]) > jp.velocity_max):
-                raise UserError(f"{path}:{lines[k]}: column qd{j + 1} = {qd[k, j]:g}: exceeds velocity_max "
+                raise InputError(f"{path}:{lines[k]}: column qd{j + 1} = {qd[k, j]:g}: exceeds velocity_max "
                                 f"= {jp.velocity_max:g} rad/s")
             for end in (0, len(lines) - 1):
                 if qd[end, j] != 0.0:
-                    raise UserError(f"{path}:{lines[end]}: column qd{j + 1} = {qd[end, j]:g}: the "
+                    raise InputError(f"{path}:{lines[end]}: column qd{j + 1} = {qd[end, j]:g}: the "
                                     f"{'first' if end == 0 else 'last'} point must be at rest (0 rad/s)")
     pp = CubicHermiteSpline(t, q, qd) if qd is not None else _spline_with_stops(t, q)
     traj = CsvTrajectory(pp, str(path), lines, qd is not None)
@@ -557,11 +555,11 @@ def list_examples() -> list[str]:
 def example_path(name: str) -> Path:
     """Path of the shipped example trajectory ``name`` (see :func:`list_examples`)."""
     if name not in list_examples():
-        raise UserError(f"unknown example trajectory {name!r}; examples: {', '.join(list_examples())}")
+        raise InputError(f"unknown example trajectory {name!r}; examples: {', '.join(list_examples())}")
     return Path(str(resources.files("controllers").joinpath("examples", f"{name}.csv")))
 
 
-def trajectory_from_spec(spec: str, cfg: RobotConfig, torque_fn: TorqueFn | None = None,
+def trajectory_from_spec(spec: str, cfg: RobotLimits, torque_fn: TorqueFn | None = None,
                          torque_limit: ArrayLike | None = None, *, q_start: ArrayLike | None = None,
                          dt: float = 1e-3) -> tuple[PPolyTrajectory, LimitSummary]:
     """A checked trajectory from a name (:func:`list_trajectories`) or a CSV file path, and its peaks."""
@@ -573,5 +571,5 @@ def trajectory_from_spec(spec: str, cfg: RobotConfig, torque_fn: TorqueFn | None
         csv = load_csv(spec, cfg, torque_fn, torque_limit, q_start=q_start, dt=dt)
         assert csv.limits is not None
         return csv, csv.limits
-    raise UserError(f"trajectory {spec!r}: neither a named trajectory ({', '.join(_REGISTRY)}) "
+    raise InputError(f"trajectory {spec!r}: neither a named trajectory ({', '.join(_REGISTRY)}) "
                     "nor an existing CSV file")

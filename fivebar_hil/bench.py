@@ -3,7 +3,7 @@
 ``python -m fivebar_hil.bench`` prints (and ``--json`` emits) each figure:
 
 * ``compute``: the loop's per-cycle compute (estimator + damping + rigid
-  controller + checks, :meth:`ControllerManager.update`) against filterpy's bare
+  controller + checks, :meth:`ControllerHost.update`) against filterpy's bare
   ``predict`` + ``update`` on the same joint-1 + modal model; ratio = ours / filterpy;
 * ``model``: simulating 10 s of the full flexible 5-bar model (3 modes) with the
   plant's fixed-step integrator, as CPU seconds and the real-time factor;
@@ -38,13 +38,13 @@ def compute_ratio(n: int = 3000) -> dict:
     from controllers.trajectory import named_trajectory
 
     from .config import load_config
-    from .control import ControllerManager
+    from .control import build_host
     from .design import design_loop
 
     cfg = load_config()
     design = design_loop(cfg)
     traj = named_trajectory("pick-and-place", cfg)
-    mgr = ControllerManager(cfg, design, traj)
+    mgr = build_host(cfg, design, traj)
     mgr.prepare(n + 2)
     q0 = np.array([j.initial_position for j in cfg.joints])
     qd = np.zeros(3)

@@ -3,7 +3,8 @@
 Each sub-command lives in ``fivebar_hil/commands/<name>.py`` and provides
 ``add_parser(subparsers)`` (which registers its arguments) and
 ``run(args) -> int`` (the exit status).  User mistakes raise
-:class:`~fivebar_hil.errors.UserError` or :class:`~fivebar_hil.config.ConfigError`
+:class:`~fivebar_hil.errors.UserError` (an
+:class:`~controllers.errors.InputError`) or :class:`~fivebar_hil.config.ConfigError`
 and are printed here as one line, with exit status 2.
 """
 from __future__ import annotations
@@ -13,7 +14,7 @@ import importlib
 import sys
 from typing import NoReturn
 
-from .errors import ConfigError, UserError
+from .errors import ConfigError, InputError
 
 #: sub-command name -> module implementing it
 COMMANDS = {
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
-    except (UserError, ConfigError) as e:
+    except (InputError, ConfigError) as e:
         print(f"fivebar-hil {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

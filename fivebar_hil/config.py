@@ -174,6 +174,20 @@ class BusParams:
 
 
 @dataclass(frozen=True)
+class ControllerChoice:
+    """The ``[controller]`` table: which controller runs and its parameters.
+
+    ``name``: a controller registered in the entry-point group ``fivebar_hil.controllers``
+    (``"default"``, ``"pd-gravity"``, ...) or ``"module:Class"``; ``None`` = the default.
+    ``params``: every other key of the table, passed to the controller's constructor as
+    keyword arguments (plain TOML values; the controller checks them).
+    """
+
+    name: str | None = None
+    params: Mapping[str, Any] = field(default_factory=dict, hash=False)
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     """A whole robot description: kind, mechanics, drives, sensors and bus.
 
@@ -192,6 +206,7 @@ class RobotConfig:
     drives: tuple = field(default_factory=tuple)
     gauge: GaugeParams = field(default_factory=GaugeParams)
     bus: BusParams = field(default_factory=BusParams)
+    controller: ControllerChoice = field(default_factory=ControllerChoice)
     source: str = "<defaults>"
 
     @property
@@ -273,6 +288,21 @@ def _build(cls: type, table: Any, path: str, where: str, base: Any = None) -> An
     return obj
 
 
+def _controller_table(table: Any, path: str, base: ControllerChoice | None) -> ControllerChoice:
+    """``[controller]``: ``name`` (string) and the controller's own parameters (any other keys)."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{path}: [controller] must be a table of key = value pairs")
+    params = dict(table)
+    name = params.pop("name", None)
+    if name is not None and (not isinstance(name, str) or not name.strip()):
+        raise ConfigError(f"{path}: [controller] name = {name!r}: must be a registered controller name or "
+                          "'module:Class'")
+    if base is not None and (name is None or name == base.name):
+        name = base.name if name is None else name
+        params = {**base.params, **params}
+    return ControllerChoice(name, params)
+
+
 def _validate_robot(cfg: RobotConfig, path: str) -> None:
     n = cfg.n_joints
     if len(cfg.joints) != n:
@@ -312,10 +342,12 @@ def config_from_dict(data: Mapping[str, Any], path: str = "<dict>",
     (array tables ``[[links]]``, ``[[joints]]``, ``[[drives]]`` override entry by entry).
     """
     top = {f.name: f for f in dataclasses.fields(RobotConfig) if f.metadata}
-    allowed = list(top) + list(_SECTIONS) + list(_LISTS)
+    allowed = list(top) + list(_SECTIONS) + list(_LISTS) + ["controller"]
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
-        if key in _SECTIONS:
+        if key == "controller":
+            kwargs[key] = _controller_table(value, path, getattr(base, "controller", None))
+        elif key in _SECTIONS:
             kwargs[key] = _build(_SECTIONS[key], value, path, key, getattr(base, key, None))
         elif key in _LISTS:
             if not isinstance(value, list):

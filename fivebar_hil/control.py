@@ -1,41 +1,62 @@
-"""The controller manager: one cycle's estimate -> control -> checks, as a pure step.
+"""The controller host: one cycle's estimate -> controller -> checks, for any controller.
 
-Per cycle (the loop calls :meth:`ControllerManager.update` once per SYNC):
+The control law itself is a controller of :mod:`controllers.interface` (the
+built-in ones in :mod:`controllers.standard`, or the user's own), named by
+``--controller NAME`` / ``--controller module:Class`` or the ``[controller]``
+table of the robot description; :func:`load_controller` resolves the name
+through the entry-point group ``fivebar_hil.controllers``.
+
+Per cycle (the loop calls :meth:`ControllerHost.update` once per SYNC):
 
 1. the Kalman filter corrects the joint-1 + modal state with the SYNC-time
-   joint-1 angle and root strain;
-2. joint 1: scheduled LQR vibration damping around the joint-1 reference
-   (or, with damping off, the same rigid PD as the other joints);
-3. joints 2-3: the rigid-body controller (computed torque on the invariant
-   M22, M33 + gravity compensation + PD);
-4. checks: every torque finite and within the drives' limits, measurements
-   finite, estimate finite;
-5. the filter predicts with the joint-1 torque just commanded (it acts from the
+   joint-1 angle and root strain; an estimate that is not finite or 0.5 rad
+   off the encoder stops the run;
+2. the controller gets a :class:`~controllers.interface.Cycle` (with the
+   estimate if it wants it) and returns the joint torques;
+3. checks: the right number of torques, all finite, within the drives' limits;
+   a controller that raises stops the run too (:class:`UnsafeCommand`, one line);
+4. the filter predicts with the joint-1 torque just commanded (it acts from the
    next SYNC, the drives' one-cycle delay).
 
-No I/O and no clock: the time is an argument (the run's clock, s).
+No I/O and no clock: the time is the cycle number times the period.
 """
 from __future__ import annotations
 
+import importlib
 import math
+import os
+import sys
+import traceback
 from dataclasses import dataclass
+from importlib import metadata
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from controllers.damping import reference_state
-from controllers.rigid import RigidJointController
+from controllers.errors import InputError
+from controllers.interface import (ControllerSetup, Cycle, Joint1Schedule, JointLimits, ModalEstimate, Reference,
+                                   StaleCycle)
 from drivers.units import JointScaling
 
 from .config import RobotConfig
 from .design import LoopDesign
+from .errors import UserError
 from .estimator import ModalEstimator
+
+#: the entry-point group in which controllers are registered (``name = "module:Class"``)
+ENTRY_POINT_GROUP = "fivebar_hil.controllers"
+#: the controller a run uses when none is named
+DEFAULT_CONTROLLER = "default"
+#: torque beyond the drive's limit by this fraction (round-off) is still accepted
+TORQUE_SLACK = 1e-9
 
 
 class UnsafeCommand(Exception):
-    """A check failed: the loop must stop the robot. ``reason`` is one line."""
+    """A check failed: the loop must stop the robot. ``reason`` is one line; ``traceback`` of an exception."""
 
-    def __init__(self, reason: str):
+    def __init__(self, reason: str, tb: str | None = None):
         self.reason = reason
+        self.traceback = tb
         super().__init__(reason)
 
 
@@ -49,80 +70,284 @@ class StepResult:
     estimate: np.ndarray     # joint-1 + modal posterior state
 
 
-class ControllerManager:
-    """Composes estimator, vibration damping on joint 1 and rigid control on the other joints."""
+# ---------------------------------------------------------------------- registry
 
-    def __init__(self, cfg: RobotConfig, design: LoopDesign, trajectory, *, damping: bool = True,
-                 estimator_mode: str = "fast", bandwidth_hz: float | None = None, zeta: float = 0.9):
-        self.cfg = cfg
-        self.design = design
-        self.trajectory = trajectory
-        self.damping = damping
+def registered_controllers() -> dict[str, metadata.EntryPoint]:
+    """The controllers registered in :data:`ENTRY_POINT_GROUP` by the installed distributions."""
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def _import_module(modname: str, spec: str) -> Any:
+    """Import ``modname``; a module in the current directory is found too (as ``python -m`` would)."""
+    cwd = os.getcwd()
+    added = cwd not in sys.path
+    if added:
+        sys.path.append(cwd)
+    try:
+        return importlib.import_module(modname)
+    except ModuleNotFoundError as e:
+        if e.name is not None and modname.startswith(e.name) and modname[len(e.name):][:1] in ("", "."):
+            raise InputError(f"--controller {spec!r}: no module named {e.name!r} (looked on sys.path and in "
+                             f"{cwd})") from None
+        raise InputError(f"--controller {spec!r}: importing {modname!r} failed: {_one_line(e)}") from None
+    finally:
+        if added and cwd in sys.path:
+            sys.path.remove(cwd)
+
+
+def resolve_controller(spec: str) -> Callable[..., Any]:
+    """The controller factory (a class) named by ``spec``: a registered name or ``module:Class``.
+
+    Raises :class:`InputError` (one line) for a name not registered, a module that
+    does not import or an attribute that is missing.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise InputError(f"--controller {spec!r}: give a registered name or module:Class")
+    spec = spec.strip()
+    if ":" in spec:
+        modname, _, attr = spec.partition(":")
+        if not modname or not attr:
+            raise InputError(f"--controller {spec!r}: expected module:Class")
+        try:
+            mod = _import_module(modname, spec)
+        except InputError:
+            raise
+        except Exception as e:  # noqa: BLE001 - the user's module failed while importing: one line
+            raise InputError(f"--controller {spec!r}: importing {modname!r} failed: {type(e).__name__}: "
+                             f"{' '.join(str(e).split())}") from None
+        obj: Any = mod
+        for part in attr.split("."):
+            if not hasattr(obj, part):
+                raise InputError(f"--controller {spec!r}: module {modname!r} has no attribute {attr!r}")
+            obj = getattr(obj, part)
+        if not callable(obj):
+            raise InputError(f"--controller {spec!r}: {attr!r} is not a class or factory")
+        return obj
+    eps = registered_controllers()
+    if spec not in eps:
+        if not eps:
+            raise InputError(f"--controller {spec!r}: no controllers are registered (entry-point group "
+                             f"{ENTRY_POINT_GROUP!r} is empty: reinstall the package, pip install -e .)")
+        raise InputError(f"--controller {spec!r}: not a registered controller ({', '.join(sorted(eps))}) "
+                         "nor module:Class")
+    try:
+        return eps[spec].load()
+    except Exception as e:  # noqa: BLE001 - a broken registration: one line
+        raise InputError(f"--controller {spec!r}: loading {eps[spec].value!r} failed: {type(e).__name__}: "
+                         f"{' '.join(str(e).split())}") from None
+
+
+def load_controller(spec: str, params: Mapping[str, Any] | None = None) -> Any:
+    """An instance of the controller ``spec`` built with ``params`` (keyword arguments); one-line errors."""
+    factory = resolve_controller(spec)
+    try:
+        ctl = factory(**dict(params or {}))
+    except (InputError, UserError) as e:
+        raise InputError(f"controller {spec!r}: {e}") from None
+    except (TypeError, ValueError) as e:
+        raise InputError(f"controller {spec!r}: bad parameters {dict(params or {})!r}: "
+                         f"{' '.join(str(e).split())}") from None
+    if not callable(getattr(ctl, "step", None)):
+        raise InputError(f"controller {spec!r}: {type(ctl).__name__} has no step(cycle) method")
+    return ctl
+
+
+# ---------------------------------------------------------------------- what controllers see of the robot
+
+class RigidModel:
+    """The rigid-body model of :mod:`controllers.interface` (``RobotModel``) for a robot description.
+
+    5-bar: :class:`~fivebar_hil.model.rigid.RigidFiveBar` (gravity, Coriolis) plus the
+    hub inertias; single link: the hub + beam inertia at rest, no gravity (the hub axis is vertical).
+    """
+
+    def __init__(self, cfg: RobotConfig, design: LoopDesign):
         self.n = cfg.n_joints
-        self.period = design.period
-        self.scaling = [JointScaling.from_params(d) for d in cfg.drives]
-        self.tau_max = np.array([s.max_torque for s in self.scaling])
-        q0 = np.array([j.initial_position for j in cfg.joints])
-        x0 = np.zeros(design.estimator.c.shape[1])
-        x0[0] = q0[0]
-        self.estimator = ModalEstimator(design.estimator, x0=x0, mode=estimator_mode)
-        rate = 1.0 / design.period
-        # rigid PD bandwidths: 4 Hz (joints 2-3) and 1 Hz (joint 1 without damping), slower at low loop rates
-        # so that omega_n * P stays small with the drives' one-cycle delay
-        if bandwidth_hz is None:
-            bandwidth_hz = min(4.0, rate / 25.0)
-        bw1 = min(1.0, rate / 25.0)
-        j1 = float(design.joint1_inertia.at(q0[1] if self.n > 1 else 0.0, q0[2] if self.n > 1 else 0.0)[0])
-        self.inertia = np.zeros(self.n)
-        self.inertia[0] = j1
+        self.viscous = np.array([j.viscous for j in cfg.joints[:self.n]])
+        self.coulomb = np.array([j.coulomb for j in cfg.joints[:self.n]])
+        self.hubs = np.array([j.hub_inertia for j in cfg.joints[:self.n]])
         if cfg.kind == "fivebar":
             from .model.rigid import RigidFiveBar
 
-            self.rigid = RigidFiveBar(cfg)
-            m = self.rigid.mass_matrix(q0[1], q0[2])
-            self.inertia[1] = m[1, 1] + cfg.joints[1].hub_inertia
-            self.inertia[2] = m[2, 2] + cfg.joints[2].hub_inertia
-            self.ctrl23 = RigidJointController.from_bandwidth(2 * math.pi * bandwidth_hz, zeta, self.inertia,
-                                                              joints=(1, 2))
+            self.rigid: Any = RigidFiveBar(cfg)
         else:
             self.rigid = None
-            self.ctrl23 = None
-        # joint 1 without damping: the same kind of rigid PD, on the joint-1 inertia
-        self.ctrl1_pd = RigidJointController.from_bandwidth(2 * math.pi * bw1, 0.9, self.inertia, joints=(0,))
-        self.viscous = np.array([j.viscous for j in cfg.joints])
-        self.coulomb = np.array([j.coulomb for j in cfg.joints])
-        self._zero_g = np.zeros(self.n)
-        # plain-float copies for the per-cycle path
-        self._visc = [float(v) for v in self.viscous]
-        self._coul = [float(v) for v in self.coulomb]
-        self._inertia = [float(v) for v in self.inertia]
-        self._tau_max = [float(v) for v in self.tau_max]
+            self._j1 = float(design.joint1_inertia.at(0.0, 0.0)[0])
 
-    def holding_torque(self, q: np.ndarray) -> np.ndarray:
-        """Torques (N*m) that hold the arm still at ``q`` (rad): gravity compensation of joints 2-3."""
-        tau = np.zeros(self.n)
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        if self.rigid is None:
+            return np.zeros(self.n)
+        return self.rigid.gravity(float(q[1]), float(q[2]))
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        if self.rigid is None:
+            return np.array([[self._j1]])
+        return self.rigid.mass_matrix(float(q[1]), float(q[2])) + np.diag(self.hubs)
+
+    def friction(self, qd: np.ndarray) -> np.ndarray:
+        from .model.rigid import COULOMB_EPS
+
+        v = np.asarray(qd, dtype=float)
+        return self.viscous * v + self.coulomb * np.tanh(v / COULOMB_EPS)
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        q, qd, qdd = (np.asarray(a, dtype=float) for a in (q, qd, qdd))
+        tau = self.mass_matrix(q) @ qdd + self.friction(qd)
         if self.rigid is not None:
-            g = self.rigid.gravity(float(q[1]), float(q[2]))
-            tau[1:3] = np.clip(g[1:3], -self.tau_max[1:3], self.tau_max[1:3])
+            tau = tau + self.rigid.coriolis(q, qd) + self.gravity(q)
         return tau
 
+
+class Joint1Tables:
+    """The design's joint-1 tables (``Joint1Design`` of :mod:`controllers.interface`), blended once per (q2, q3).
+
+    :meth:`bank_at` is what the estimator uses; :meth:`at` reuses the same blend
+    when the controller asks for the same configuration in the same cycle.
+    """
+
+    def __init__(self, design: LoopDesign):
+        self.design = design
+        self.bank = design.bank
+        self.n_modes = design.modes.n_modes
+        self._key: tuple[float, float] | None = None
+        self._sched: dict[str, np.ndarray] = {}
+        self._j1s: Joint1Schedule | None = None
+
+    def bank_at(self, q2: float, q3: float) -> dict[str, np.ndarray]:
+        key = (q2, q3)
+        if key != self._key:
+            self._sched = self.bank.at(q2, q3)   # type: ignore[union-attr]
+            self._key = key
+            self._j1s = None
+        return self._sched
+
+    def at(self, q2: float, q3: float) -> Joint1Schedule:
+        s = self.bank_at(q2, q3)
+        if self._j1s is None:
+            ki = s.get("ki")
+            self._j1s = Joint1Schedule(np.array(s["k"][0]), float(ki[0]) if ki is not None else 0.0,
+                                       float(s["j1"][0]), np.array(s["modal_gain"]))
+        return self._j1s
+
+
+def controller_setup(cfg: RobotConfig, design: LoopDesign) -> ControllerSetup:
+    """The :class:`ControllerSetup` of a robot description and its loop design."""
+    n = cfg.n_joints
+    js = cfg.joints[:n]
+    return ControllerSetup(
+        kind=cfg.kind, n_joints=n, period=design.period,
+        torque_max=np.array([JointScaling.from_params(d).max_torque for d in cfg.drives[:n]]),
+        joints=tuple(JointLimits(j.position_min, j.position_max, j.velocity_max, j.initial_position) for j in js),
+        viscous=np.array([j.viscous for j in js]), coulomb=np.array([j.coulomb for j in js]),
+        model=RigidModel(cfg, design), joint1=Joint1Tables(design))
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}" + (f": {text}" if text else "")
+
+
+class ControllerHost:
+    """Runs one controller against the loop: estimator, the controller's calls, the checks.
+
+    ``controller`` is an object of :mod:`controllers.interface` (already built,
+    not yet prepared); ``name`` is how messages call it.  The constructor calls
+    its ``prepare`` (before any bus is opened); errors there are one-line
+    :class:`InputError`.
+    """
+
+    def __init__(self, cfg: RobotConfig, design: LoopDesign, trajectory: Any, controller: Any, *,
+                 name: str = DEFAULT_CONTROLLER, estimator_mode: str = "fast"):
+        self.cfg = cfg
+        self.design = design
+        self.trajectory = trajectory
+        self.controller = controller
+        self.name = name
+        self.n = cfg.n_joints
+        self.period = design.period
+        self.setup = controller_setup(cfg, design)
+        self.tau_max = self.setup.torque_max
+        self._lim = [float(t) * (1.0 + TORQUE_SLACK) for t in self.tau_max]
+        q0 = self.setup.q_initial
+        x0 = np.zeros(design.estimator.c.shape[1])
+        x0[0] = q0[0]
+        self.estimator = ModalEstimator(design.estimator, x0=x0, mode=estimator_mode)
+        self._tables: Joint1Tables = self.setup.joint1   # type: ignore[assignment]
+        self.n_modes = design.modes.n_modes
+        self.wants_estimate = bool(getattr(controller, "wants_estimate", False))
+        prepare = getattr(controller, "prepare", None)
+        if prepare is not None:
+            try:
+                prepare(self.setup)
+            except (InputError, UserError) as e:
+                raise InputError(f"controller {name!r}: {e}") from None
+            except Exception as e:  # noqa: BLE001 - a controller that cannot prepare: one line, nothing moves
+                raise InputError(f"controller {name!r}: prepare failed: {_one_line(e)}") from None
+        self._last: tuple[dict, float, float] | None = None
+
+    # ------------------------------------------------------------------ checks
+    def _checked(self, what: str, value: Any) -> np.ndarray:
+        """``value`` as n torques (N*m) if it passes the checks, else :class:`UnsafeCommand`."""
+        try:
+            tau = np.array(value, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise UnsafeCommand(f"controller {self.name!r}: {what} returned {type(value).__name__}, not "
+                                f"{self.n} numbers") from None
+        if tau.size != self.n:
+            raise UnsafeCommand(f"controller {self.name!r}: {what} returned {tau.size} torque(s) for "
+                                f"{self.n} joints")
+        tl = tau.tolist()
+        for j in range(self.n):
+            t = tl[j]
+            if not math.isfinite(t):
+                raise UnsafeCommand(f"controller {self.name!r}: {what}: torque of joint {j + 1} not finite ({t})")
+            if abs(t) > self._lim[j]:
+                raise UnsafeCommand(f"controller {self.name!r}: {what}: torque of joint {j + 1} {t:.4g} N*m beyond "
+                                    f"the drive's limit {float(self.tau_max[j]):g} N*m")
+        return tau
+
+    def _call(self, what: str, fn: Callable[..., Any], arg: Any) -> np.ndarray:
+        try:
+            value = fn(arg)
+        except UnsafeCommand:
+            raise
+        except Exception as e:  # noqa: BLE001 - any error of the controller: stop safely, one line, traceback kept
+            raise UnsafeCommand(f"controller {self.name!r} raised in {what}: {_one_line(e)}",
+                                traceback.format_exc()) from None
+        return self._checked(what, value)
+
+    # ------------------------------------------------------------------ before the loop
+    def holding_torque(self, q: np.ndarray) -> np.ndarray:
+        """Torques (N*m) that hold the arm still at ``q`` (rad): the controller's, checked; default gravity."""
+        fn = getattr(self.controller, "holding_torque", None)
+        if fn is None:
+            fn = self.setup.model.gravity
+        return self._call("holding_torque", fn, np.asarray(q, dtype=float))
+
     def prepare(self, n_cycles: int) -> None:
-        """Sample the trajectory at every SYNC time k*P (k = 0..n_cycles) before the loop starts."""
+        """Sample the trajectory at every SYNC time k*P (k = 0..n_cycles+1) before the loop starts."""
         ts = np.arange(n_cycles + 2) * self.period
         q, qd, qdd = self.trajectory.sample_many(ts)
-        self._ref = (np.ascontiguousarray(q), np.ascontiguousarray(qd), np.ascontiguousarray(qdd))
-        self._jerk1 = np.gradient(qdd[:, 0], self.period).tolist()
-        self._ref_lists = list(zip(q.tolist(), qd.tolist(), qdd.tolist()))
+        self._ref = (np.ascontiguousarray(q), np.ascontiguousarray(qd), np.ascontiguousarray(qdd),
+                     np.ascontiguousarray(_jerk(self.trajectory, ts, qdd)))
+        for a in self._ref:
+            a.flags.writeable = False
 
-    def reference(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Reference (q, qd, qdd) at SYNC k (precomputed by :meth:`prepare`, else sampled)."""
+    def reference(self, k: int) -> Reference:
+        """The reference at SYNC k, t = k*P (precomputed by :meth:`prepare`, else sampled)."""
         ref = getattr(self, "_ref", None)
         if ref is not None and k < len(ref[0]):
-            return ref[0][k], ref[1][k], ref[2][k]
-        return self.trajectory.sample(k * self.period)
+            return Reference(k * self.period, ref[0][k], ref[1][k], ref[2][k], ref[3][k])
+        t = k * self.period
+        q, qd, qdd = self.trajectory.sample(t)
+        jerk = _jerk(self.trajectory, np.array([t]), np.atleast_2d(qdd))[0]
+        return Reference(t, q, qd, qdd, jerk)
 
-    def _friction_ff(self, j: int, qd_ref: float) -> float:
-        return self.viscous[j] * qd_ref + self.coulomb[j] * math.tanh(qd_ref / 0.01)
+    # ------------------------------------------------------------------ cycles
+    def _estimate(self) -> ModalEstimate:
+        x = self.estimator.x.copy()
+        x.flags.writeable = False
+        return ModalEstimate(x, self.n_modes, self.estimator.tip_deflection())
 
     def update(self, k: int, q: np.ndarray, qd: np.ndarray, strain: float) -> StepResult:
         """Cycle k (SYNC at t = k*P) with the SYNC-time measurements (rad, rad/s, strain)."""
@@ -131,62 +356,74 @@ class ControllerManager:
             raise UnsafeCommand("measurement not finite")
         q2, q3 = (ql[1], ql[2]) if self.n > 1 else (0.0, 0.0)
         fast = self.estimator.mode == "fast"
-        sched = self.design.bank.at(q2, q3)  # every scheduled table, interpolated once
+        sched = self._tables.bank_at(q2, q3)
         y = np.array([ql[0], strain])
         s_hat = self.estimator.correct_with(y, sched["gain"]) if fast else self.estimator.correct(y, q2, q3)
         if not math.isfinite(s_hat.sum()) or abs(s_hat[0] - ql[0]) > 0.5:
             raise UnsafeCommand("estimate diverged (not finite or joint-1 estimate 0.5 rad off the encoder)")
-        q_ref = self.reference(k)[0]
-        # the torque sent now acts from the next SYNC: feed forward the reference of that cycle
-        refs = getattr(self, "_ref_lists", None)
-        if refs is not None and k + 1 < len(refs):
-            r_q, r_qd, r_qdd = refs[k + 1]
-        else:
-            r_q, r_qd, r_qdd = (a.tolist() for a in self.reference(k + 1))
-        j1 = float(sched["j1"][0])
-        vis, cou = self._visc, self._coul
-        ff = [vis[j] * r_qd[j] + cou[j] * math.tanh(r_qd[j] * 100.0) for j in range(self.n)]
-        u_ff = j1 * r_qdd[0] + ff[0]
-        tau = [0.0] * self.n
-        if self.ctrl23 is not None:
-            g = self.rigid.gravity(q2, q3)
-            c, m = self.ctrl23, self._inertia
-            for i, j in enumerate((1, 2)):
-                tau[j] = c.torque_of(i, ql[j], qdl[j], r_q[j], r_qd[j], r_qdd[j], float(g[j]), m[j]) + ff[j]
-        if self.damping:
-            jerk = self._jerk1[k + 1] if k + 1 < len(self._jerk1) else 0.0
-            s_ref = reference_state(self.design.damping.n, r_q[0], r_qd[0], r_qdd[0], jerk,
-                                    sched["modal_gain"], u_ff)
-            tau[0] = u_ff - float(sched["k"][0] @ (s_hat - s_ref))
-        else:
-            tau[0] = self.ctrl1_pd.torque_of(0, ql[0], qdl[0], r_q[0], r_qd[0], r_qdd[0], 0.0, j1) + ff[0]
-        lim = self._tau_max
-        for j in range(self.n):
-            t = tau[j]
-            if not math.isfinite(t):
-                raise UnsafeCommand(f"commanded torque of joint {j + 1} not finite")
-            tau[j] = lim[j] if t > lim[j] else -lim[j] if t < -lim[j] else t
+        est = None
+        if self.wants_estimate:
+            st = s_hat.copy()
+            st.flags.writeable = False
+            est = ModalEstimate(st, self.n_modes, float(self.design.estimator.tip_row @ st))
+        qv, qdv = q.copy(), qd.copy()
+        qv.flags.writeable = qdv.flags.writeable = False
+        cyc = Cycle(k, k * self.period, qv, qdv, float(strain), self.reference(k + 1), est)
+        tau = self._call("step", self.controller.step, cyc)
+        sched = self._tables.bank_at(q2, q3)      # the same blend unless the controller asked for another
         if fast:
-            self.estimator.predict_with(tau[0], sched["ad"], sched["bd"])
+            self.estimator.predict_with(float(tau[0]), sched["ad"], sched["bd"])
         else:
-            self.estimator.predict(tau[0], q2, q3)
+            self.estimator.predict(float(tau[0]), q2, q3)
         self._last = (sched, q2, q3)
-        return StepResult(np.array(tau), q_ref, self.estimator.tip_deflection(), s_hat)
+        ref = getattr(self, "_ref", None)
+        q_ref = ref[0][k] if ref is not None and k < len(ref[0]) else self.reference(k).q
+        return StepResult(tau, q_ref, self.estimator.tip_deflection(), s_hat)
 
     def hold(self, k: int, tau: np.ndarray) -> StepResult:
-        """Cycle k without usable measurements: the torque ``tau`` (N*m) already commanded is kept.
+        """Cycle k without usable measurements: the controller's ``stale`` decides (default: ``tau`` again).
 
         Nothing is computed from the stale feedback: the filter only predicts one
         period with the joint-1 torque that acts (no correction), scheduled at the
-        configuration of the last good cycle.  Returns ``tau`` unchanged.
+        configuration of the last good cycle.
         """
-        last = getattr(self, "_last", None)
+        last = self._last
         t1 = float(tau[0])
         if last is not None:
-            sched, q2, q3 = last
+            _, q2, q3 = last
             if self.estimator.mode == "fast":
+                sched = self._tables.bank_at(q2, q3)
                 self.estimator.predict_with(t1, sched["ad"], sched["bd"])
             else:
                 self.estimator.predict(t1, q2, q3)
-        return StepResult(np.asarray(tau, dtype=float), self.reference(k)[0], self.estimator.tip_deflection(),
-                          self.estimator.x.copy())
+        fn = getattr(self.controller, "stale", None)
+        out = np.asarray(tau, dtype=float)
+        if fn is not None:
+            last_tau = out.copy()
+            last_tau.flags.writeable = False
+            cyc = StaleCycle(k, k * self.period, self.reference(k + 1), last_tau,
+                             self._estimate() if self.wants_estimate else None)
+            out = self._call("stale", fn, cyc)
+        return StepResult(out, self.reference(k).q, self.estimator.tip_deflection(), self.estimator.x.copy())
+
+
+def _jerk(trajectory: Any, ts: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+    """The reference's third derivative (rad/s^3) at ``ts``: exact for a piecewise polynomial, else differenced."""
+    pp = getattr(trajectory, "pp", None)
+    if pp is not None and hasattr(pp, "derivative"):
+        tc = np.clip(ts, 0.0, float(trajectory.duration))
+        j = np.asarray(pp.derivative(3)(tc), dtype=float).reshape(len(ts), -1)
+        inside = ((ts >= 0.0) & (ts <= float(trajectory.duration)))[:, None]
+        return np.where(inside, j, 0.0)
+    qdd = np.asarray(qdd, dtype=float).reshape(len(ts), -1)
+    if len(ts) < 2:
+        return np.zeros_like(qdd)
+    return np.gradient(qdd, ts, axis=0)
+
+
+def build_host(cfg: RobotConfig, design: LoopDesign, trajectory: Any, spec: str | None = None,
+               params: Mapping[str, Any] | None = None, *, estimator_mode: str = "fast") -> ControllerHost:
+    """The host of controller ``spec`` (default :data:`DEFAULT_CONTROLLER`) built with ``params``."""
+    name = spec or DEFAULT_CONTROLLER
+    ctl = load_controller(name, params)
+    return ControllerHost(cfg, design, trajectory, ctl, name=name, estimator_mode=estimator_mode)

@@ -2,7 +2,8 @@
 
 The loop owns the schedule, the per-cycle checks and the records; the hardware
 interface (:class:`fivebar_hil.hardware.CanopenHardware`) owns the bus; the
-controller manager (:class:`fivebar_hil.control.ControllerManager`) owns the math.
+controller host (:class:`fivebar_hil.control.ControllerHost`) runs the estimator and the
+controller (any object of :mod:`controllers.interface`) and checks what it returns.
 
 Pacing:
 
@@ -29,7 +30,7 @@ Reactions (each ends the loop; the session then runs the safe stop):
   per period plus ``STEP_TOLERANCE``: an encoder glitch).  The cycles before that
   *hold the last command*: the torque sent in the last cycle with usable
   feedback is repeated, nothing is computed from the bad values, the filter only
-  predicts (:meth:`ControllerManager.hold`).  Holding rather than zero torque: a
+  predicts (:meth:`ControllerHost.hold`; the controller's ``stale`` may decide otherwise).  Holding rather than zero torque: a
   robot holding against gravity would drop on one lost frame, and the allowance
   bounds how long a held command can act (2 periods at the default);
 * a joint speed over ``velocity_max * VELOCITY_FACTOR`` (1.2; the default
@@ -40,8 +41,10 @@ Reactions (each ends the loop; the session then runs the safe stop):
   jump there is an encoder glitch, above).  Order of the checks on a cycle's
   measurements: speed, plausibility of the position step, position;
 * a commanded torque at a drive's limit for ``SATURATION_S`` (0.2 s) in a row;
-* the control law's own checks (:class:`~fivebar_hil.control.UnsafeCommand`:
-  a measurement or torque not finite, the estimate diverged);
+* the controller host's checks (:class:`~fivebar_hil.control.UnsafeCommand`:
+  a measurement not finite, the estimate diverged; a controller that returns
+  too few or too many torques, a torque not finite or beyond the drive's
+  limit, or raises);
 * the bus refusing a frame (:class:`~fivebar_hil.hardware.HardwareFault`), a
   drive's power state machine timing out (:class:`~drivers.errors.DeviceError`);
 * a stop request (SIGINT, SIGTERM through :meth:`ControlLoop.request_stop`);
@@ -64,7 +67,7 @@ import numpy as np
 
 from drivers.errors import DeviceError
 
-from .control import ControllerManager, UnsafeCommand
+from .control import ControllerHost, UnsafeCommand
 from .hardware import Fault, HardwareFault
 from .realtime import Pacer, RealtimeConditions, enter_realtime, leave_realtime
 from .runlog import CycleLog
@@ -197,14 +200,14 @@ class LoopResult:
 
 
 class ControlLoop:
-    """Runs ``manager`` against ``hardware`` for ``n_cycles`` SYNC periods.
+    """Runs ``manager`` (a :class:`ControllerHost`) against ``hardware`` for ``n_cycles`` SYNC periods.
 
     ``limits``: the checks outside the control law (default: from the manager's
     config); ``on_start``: called once right before the first cycle (the loop's
     clock starts then).
     """
 
-    def __init__(self, hardware, manager: ControllerManager, log: CycleLog, period: float, *,
+    def __init__(self, hardware, manager: ControllerHost, log: CycleLog, period: float, *,
                  realtime: bool, status: Callable[[int, float, int, float], None] | None = None,
                  status_every: int = 50, limits: SafetyLimits | None = None,
                  on_start: Callable[[], None] | None = None):
@@ -310,7 +313,12 @@ class ControlLoop:
                         res.stop(Fault("feedback", f"feedback unusable for {bad_run} cycle(s) in a row: {bad}",
                                        bad_node, t=t_run))
                         break
-                    out = self.mgr.hold(k, last_tau)
+                    try:
+                        out = self.mgr.hold(k, last_tau)
+                    except UnsafeCommand as e:
+                        res.traceback = e.traceback
+                        res.stop(Fault("command", e.reason, t=t_run))
+                        break
                     res.held_cycles += 1
                 else:
                     bad_run = 0
@@ -322,7 +330,8 @@ class ControlLoop:
                     try:
                         out = self.mgr.update(k, fb.q, fb.qd, fb.strain)
                     except UnsafeCommand as e:
-                        kind = "estimate" if "estimate" in e.reason else "command"
+                        kind = "estimate" if e.reason.startswith("estimate") else "command"
+                        res.traceback = e.traceback
                         res.stop(Fault(kind, e.reason, t=t_run))
                         break
                     tl = out.tau.tolist()

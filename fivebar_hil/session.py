@@ -123,6 +123,10 @@ class SessionOptions:
     truth: bool = True
     max_missing_cycles: int = 3
     plant_late_rpdo_limit: int | None = None
+    #: the controller: a registered name or ``module:Class`` (``None``: the config's ``[controller]``, else
+    #: the default); ``controller_params`` replace the config's parameters when given
+    controller: str | None = None
+    controller_params: dict | None = None
 
     @property
     def embedded(self) -> bool:
@@ -178,7 +182,7 @@ class Session:
                  signals: StopSignals | None = None):
         from controllers.trajectory import trajectory_from_spec
 
-        from .control import ControllerManager
+        from .control import build_host
         from .design import design_loop
 
         self.opts = opts
@@ -210,9 +214,10 @@ class Session:
         self.trajectory, _ = trajectory_from_spec(opts.trajectory, cfg, torque_fn, limit)
         duration = opts.duration if opts.duration is not None else self.trajectory.duration
         self.n_cycles = max(1, int(round(duration * self.rate)))
+        self.controller_name, params = self._controller_choice(opts, cfg)
         self.design = design_loop(cfg, self.rate)
-        self.manager = ControllerManager(cfg, self.design, self.trajectory, damping=opts.damping,
-                                         estimator_mode=opts.estimator)
+        self.manager = build_host(cfg, self.design, self.trajectory, self.controller_name, params,
+                                  estimator_mode=opts.estimator)
         self.log_dir = Path(opts.log_dir) if opts.log_dir else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         try:
             self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -231,6 +236,24 @@ class Session:
         self.safe_stop_s: float | None = None
         self.stop_report = None
         self.startup_error: str | None = None
+
+    @staticmethod
+    def _controller_choice(opts: SessionOptions, cfg: RobotConfig) -> tuple[str, dict]:
+        """(name, parameters) of the run's controller: the option over the config's ``[controller]`` table.
+
+        The table's parameters go with the table's controller only; ``damping = False``
+        (``--no-damping``) is a parameter of the controller (the default one takes it).
+        """
+        from .control import DEFAULT_CONTROLLER
+
+        choice = cfg.controller
+        name = opts.controller or choice.name or DEFAULT_CONTROLLER
+        same = opts.controller is None or opts.controller == (choice.name or DEFAULT_CONTROLLER)
+        params = dict(opts.controller_params) if opts.controller_params is not None else \
+            (dict(choice.params) if same else {})
+        if not opts.damping:
+            params["damping"] = False
+        return name, params
 
     @staticmethod
     def _parse_faults(specs, cfg: RobotConfig) -> tuple:

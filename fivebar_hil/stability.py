@@ -20,10 +20,22 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
+from typing import Any
+
+from controllers.standard import DampedRigidController
+
 from .config import RobotConfig
-from .control import ControllerManager
 from .design import LoopDesign
 from .model.flexible import FlexibleFiveBar
+from .model.rigid import RigidFiveBar
+
+
+def default_controller(manager: Any) -> DampedRigidController:
+    """The built-in default controller (prepared) behind ``manager`` (a ControllerHost or the controller)."""
+    ctl = getattr(manager, "controller", manager)
+    if not isinstance(ctl, DampedRigidController) or not hasattr(ctl, "ctrl23"):
+        raise TypeError("the stability analysis is of the prepared built-in default controller")
+    return ctl
 
 
 def _jacobians(model: FlexibleFiveBar, x0: np.ndarray, tau0: np.ndarray, h: float = 1e-6):
@@ -49,14 +61,20 @@ class StabilityPoint:
     slowest_hz: float        # frequency of the eigenvalue with the largest magnitude
 
 
-def closed_loop_radius(cfg: RobotConfig, design: LoopDesign, manager: ControllerManager, q2: float,
+def closed_loop_radius(cfg: RobotConfig, design: LoopDesign, manager: Any, q2: float,
                        q3: float) -> StabilityPoint:
-    """Spectral radius of the controller closed around the linearised full model at rest at (q2, q3)."""
+    """Spectral radius of the controller closed around the linearised full model at rest at (q2, q3).
+
+    ``manager``: the :class:`~fivebar_hil.control.ControllerHost` of the default controller (or that
+    controller, prepared).
+    """
+    ctl = default_controller(manager)
+    rigid = RigidFiveBar(cfg)
     full = FlexibleFiveBar(cfg, friction=False)
     n = full.n
     x0 = np.zeros(2 * n)
     x0[1], x0[2] = q2, q3
-    g = manager.rigid.gravity(q2, q3)
+    g = rigid.gravity(q2, q3)
     tau0 = np.array([0.0, g[1], g[2]])
     f0, a, b = _jacobians(full, x0, tau0)
     # viscous friction of the joints (friction=False dropped it with Coulomb): add it back
@@ -84,9 +102,9 @@ def closed_loop_radius(cfg: RobotConfig, design: LoopDesign, manager: Controller
     for j in (1, 2):
         dq = np.zeros(2)
         dq[j - 1] = hstep
-        gq[:, j] = (manager.rigid.gravity(q2 + dq[0], q3 + dq[1]) - manager.rigid.gravity(q2 - dq[0], q3 - dq[1])) \
+        gq[:, j] = (rigid.gravity(q2 + dq[0], q3 + dq[1]) - rigid.gravity(q2 - dq[0], q3 - dq[1])) \
             / (2 * hstep)
-    kp, kd, m = manager.ctrl23.kp, manager.ctrl23.kd, manager.inertia[1:]
+    kp, kd, m = ctl.ctrl23.kp, ctl.ctrl23.kd, ctl.inertia[1:]
     # controller outputs as linear maps of (x, s_prior)
     post_x = gain @ cy                       # s_post = (I - L C) s_prior + L Cy x
     post_s = np.eye(dim) - gain @ c
@@ -113,7 +131,7 @@ def closed_loop_radius(cfg: RobotConfig, design: LoopDesign, manager: Controller
     return StabilityPoint(q2, q3, float(np.abs(ev[i])), float(abs(s.imag) / (2 * np.pi)))
 
 
-def sweep(cfg: RobotConfig, design: LoopDesign, manager: ControllerManager, n2: int = 7,
+def sweep(cfg: RobotConfig, design: LoopDesign, manager: Any, n2: int = 7,
           n3: int = 7) -> list[StabilityPoint]:
     """Closed-loop radius over the joint-limit box of q2, q3 (the workspace the limits allow)."""
     j2, j3 = cfg.joints[1], cfg.joints[2]

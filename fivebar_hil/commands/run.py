@@ -35,9 +35,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--config", default=None, help="robot description (TOML file, or 'fivebar' / 'single_link')")
     p.add_argument("--rate", type=float, default=None, help="loop = SYNC rate in Hz (default: the config's)")
+    p.add_argument("--controller", default=None, metavar="NAME|MODULE:CLASS",
+                   help="the controller: a registered name (default, pd-gravity, ...) or module:Class "
+                        "(default: the config's [controller] table, else 'default')")
     p.add_argument("--duration", type=float, default=None, help="run length in s (default: the trajectory's)")
     p.add_argument("--trajectory", default="pick-and-place", help="a named trajectory or a CSV file (t,q1,q2,q3)")
-    p.add_argument("--no-damping", action="store_true", help="joint 1 without vibration damping (rigid PD only)")
+    p.add_argument("--no-damping", action="store_true",
+                   help="joint 1 without vibration damping (rigid control only): the controller's damping = false")
     p.add_argument("--realtime", action="store_true", help="pace the embedded plant by the wall clock too")
     p.add_argument("--seed", type=int, default=0, help="seed of the embedded plant's sensor noise")
     p.add_argument("--log-dir", default=None, help="run directory (default: runs/<date-time>)")
@@ -107,7 +111,7 @@ def options_from_args(args: argparse.Namespace, **overrides) -> SessionOptions:
     """Session options from the command line (shared with ``timing``)."""
     kw = dict(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
               bitrate=args.bitrate, duration=args.duration, seed=args.seed, log_dir=args.log_dir,
-              force=args.force)
+              force=args.force, controller=args.controller)
     kw.update(overrides)
     return SessionOptions(**kw)
 

@@ -29,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     add_bus_arguments(p)
     p.add_argument("--config", default=None, help="robot description (TOML file, or 'fivebar' / 'single_link')")
     p.add_argument("--rate", type=float, default=None, help="loop = SYNC rate in Hz (default: the config's)")
+    p.add_argument("--controller", default=None, metavar="NAME|MODULE:CLASS",
+                   help="the controller: a registered name (default, pd-gravity, ...) or module:Class "
+                        "(default: the config's [controller] table, else 'default')")
     p.add_argument("--duration", type=float, default=10.0, help="measurement length in s (default 10)")
     p.add_argument("--plant-tpdo-delay-us", type=float, default=0.0, dest="tpdo_delay_us",
                    help="embedded plant: hold the TPDOs this long after SYNC (proves the measurement)")
@@ -50,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
                           realtime=True, seed=args.seed, log_dir=str(report_dir), force=args.force,
                           tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles,
                           # the embedded drives count late RPDOs (reported) instead of faulting on them
-                          plant_late_rpdo_limit=0, truth=False)
+                          plant_late_rpdo_limit=0, truth=False, controller=args.controller)
     session = Session(opts)
     order = session.busload.order
     budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s)

@@ -15,7 +15,7 @@ from scipy.optimize import brentq
 from controllers.rigid import FrictionFeedforward, PDGravityController, RigidJointController, rigid_joints
 from controllers.trajectory import named_trajectory, pick_and_place
 from fivebar_hil.config import load_config
-from fivebar_hil.errors import UserError
+from controllers.errors import InputError as UserError
 
 CFG = load_config()
 M = np.array([0.20, 0.062, 0.031])          # kg*m^2 (joint 1 entry unused by the plant)

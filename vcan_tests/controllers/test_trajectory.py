@@ -16,7 +16,7 @@ from controllers.trajectory import (KINDS, CsvTrajectory, MoveSequence, PPolyTra
                                     named_trajectory, pick_and_place, point_to_point, through_waypoints,
                                     trajectory_from_spec)
 from fivebar_hil.config import config_from_dict, load_config
-from fivebar_hil.errors import UserError
+from controllers.errors import InputError as UserError
 
 CFG = load_config()
 CFG1 = load_config("single_link")

@@ -9,7 +9,7 @@ import pytest
 
 from controllers.trajectory import named_trajectory
 from fivebar_hil.config import load_config
-from fivebar_hil.control import ControllerManager
+from fivebar_hil.control import build_host
 from fivebar_hil.design import design_loop
 from fivebar_hil.stability import closed_loop_radius, sweep
 
@@ -20,7 +20,7 @@ DELTA = math.radians(15)
 def setup():
     cfg = load_config()
     design = design_loop(cfg)
-    return cfg, design, ControllerManager(cfg, design, named_trajectory("hold", cfg))
+    return cfg, design, build_host(cfg, design, named_trajectory("hold", cfg))
 
 
 def test_default_workspace_keeps_delta_from_vertical(setup):
