@@ -28,11 +28,20 @@ from typing import Any, Protocol
 class DiscreteModel(Protocol):
     """The augmented discrete joint-1 + modal model: ``s[k+1] = ad s[k] + bd u[k]``, tip = ``tip_row @ s``."""
 
-    ad: np.ndarray       # (dim, dim)
-    bd: np.ndarray       # (dim, 1)
-    tip_row: np.ndarray  # (dim,), m per unit state
-    n: int               # 1 + number of modes
-    period: float        # s
+    @property
+    def ad(self) -> np.ndarray: ...       # (dim, dim)
+
+    @property
+    def bd(self) -> np.ndarray: ...       # (dim, 1)
+
+    @property
+    def tip_row(self) -> np.ndarray: ...  # (dim,), m per unit state
+
+    @property
+    def n(self) -> int: ...               # 1 + number of modes
+
+    @property
+    def period(self) -> float: ...        # s
 
     @property
     def dim(self) -> int: ...

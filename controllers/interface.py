@@ -51,13 +51,16 @@ these dataclasses.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol, Sequence, runtime_checkable
+from typing import Any, ClassVar, Protocol, Sequence, Union, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["Reference", "ModalEstimate", "Cycle", "StaleCycle", "JointLimits", "RobotModel", "Joint1Schedule",
-           "Joint1Design", "ControllerSetup", "Controller", "ControllerBase", "clip_torque"]
+#: what a controller returns: one torque per joint (N*m), as a sequence of floats or an array
+Torques = Union[Sequence[float], np.ndarray]
+
+__all__ = ["Torques", "Reference", "ModalEstimate", "Cycle", "StaleCycle", "JointLimits", "RobotModel",
+           "Joint1Schedule", "Joint1Design", "ControllerSetup", "Controller", "ControllerBase", "clip_torque"]
 
 
 @dataclass(frozen=True)
@@ -231,7 +234,7 @@ class ControllerSetup:
 class Controller(Protocol):
     """The one method a controller must have (see the module docstring for the optional ones)."""
 
-    def step(self, cycle: Cycle) -> Sequence[float]:
+    def step(self, cycle: Cycle) -> Torques:
         """Joint torques (N*m, n_joints values) for this cycle."""
         ...
 
@@ -250,15 +253,15 @@ class ControllerBase:
         """Called once before the bus is opened; keep what the run needs."""
         self.setup = setup
 
-    def holding_torque(self, q: np.ndarray) -> Sequence[float]:
+    def holding_torque(self, q: np.ndarray) -> Torques:
         """Torque (N*m) that holds the robot still at ``q`` (rad) while the drives are enabled: gravity."""
         return self.setup.model.gravity(np.asarray(q, dtype=float))
 
-    def step(self, cycle: Cycle) -> Sequence[float]:
+    def step(self, cycle: Cycle) -> Torques:
         """Joint torques (N*m) for this cycle."""
         raise NotImplementedError
 
-    def stale(self, cycle: StaleCycle) -> Sequence[float]:
+    def stale(self, cycle: StaleCycle) -> Torques:
         """Torques for a cycle without usable feedback: repeat the last command."""
         return cycle.last_torque
 

@@ -39,9 +39,14 @@ class RobotLimits(Protocol):
     The harness's robot description satisfies it; :class:`RobotSpec` is the plain dataclass.
     """
 
-    name: str
-    kind: str
-    source: str
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def source(self) -> str: ...
 
     @property
     def joints(self) -> Sequence[Any]: ...

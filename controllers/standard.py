@@ -23,7 +23,7 @@ import numpy as np
 
 from .damping import reference_state
 from .errors import InputError
-from .interface import ControllerBase, ControllerSetup, Cycle
+from .interface import ControllerBase, ControllerSetup, Cycle, Torques
 from .rigid import PDGravityController, RigidJointController
 
 __all__ = ["DampedRigidController", "JointPDController"]
@@ -91,13 +91,13 @@ class DampedRigidController(ControllerBase):
         self._n_modes = setup.joint1.n_modes
         self._xi = 0.0          # integrated joint-1 error (rad*s)
 
-    def step(self, c: Cycle) -> Sequence[float]:
+    def step(self, c: Cycle) -> Torques:
         setup = self.setup
         ql, qdl = c.q.tolist(), c.qd.tolist()
         r = c.reference
         r_q, r_qd, r_qdd = r.q.tolist(), r.qd.tolist(), r.qdd.tolist()
         q2, q3 = (ql[1], ql[2]) if self.n > 1 else (0.0, 0.0)
-        sched = setup.joint1.at(q2, q3)   # type: ignore[union-attr]
+        sched = setup.joint1.at(q2, q3)
         j1 = sched.inertia
         vis, cou = self._visc, self._coul
         ff = [vis[j] * r_qd[j] + cou[j] * math.tanh(r_qd[j] * 100.0) for j in range(self.n)]
@@ -156,7 +156,7 @@ class JointPDController(ControllerBase):
                                                           friction=friction)
         self._lim = np.asarray(setup.torque_max, dtype=float)
 
-    def step(self, c: Cycle) -> Sequence[float]:
+    def step(self, c: Cycle) -> Torques:
         r = c.reference
         tau = self.law.torques(c.q, c.qd, r.q, r.qd, gravity=self.setup.model.gravity(c.q))
         return np.clip(tau, -self._lim, self._lim)

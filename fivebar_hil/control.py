@@ -216,7 +216,7 @@ class Joint1Tables:
     def bank_at(self, q2: float, q3: float) -> dict[str, np.ndarray]:
         key = (q2, q3)
         if key != self._key:
-            self._sched = self.bank.at(q2, q3)   # type: ignore[union-attr]
+            self._sched = self.bank.at(q2, q3)
             self._key = key
             self._j1s = None
         return self._sched

@@ -30,9 +30,9 @@ Reactions (each ends the loop; the session then runs the safe stop):
   per period plus ``STEP_TOLERANCE``: an encoder glitch).  The cycles before that
   *hold the last command*: the torque sent in the last cycle with usable
   feedback is repeated, nothing is computed from the bad values, the filter only
-  predicts (:meth:`ControllerHost.hold`; the controller's ``stale`` may decide otherwise).  Holding rather than zero torque: a
-  robot holding against gravity would drop on one lost frame, and the allowance
-  bounds how long a held command can act (2 periods at the default);
+  predicts (:meth:`ControllerHost.hold`; the controller's ``stale`` may decide
+  otherwise).  Holding rather than zero torque: a robot holding against gravity
+  would drop on one lost frame, and the allowance bounds how long a held command can act (2 periods at the default);
 * a joint speed over ``velocity_max * VELOCITY_FACTOR`` (1.2; the default
   moves stay under 0.5 of the limit), or a joint position outside
   ``[position_min - POSITION_MARGIN, position_max + POSITION_MARGIN]`` (0.05 rad:
