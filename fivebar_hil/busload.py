@@ -282,22 +282,35 @@ def percent(fraction: float, other: float | None = None) -> str:
     return f"{fraction * 100:.0f} %"
 
 
-def over_budget_message(report: BusLoadReport) -> str:
-    """One line saying by how much a rate is over its budget and what to change."""
+#: how a command without ``--shared-rpdo`` selects the shared RPDO layout
+SHARED_RPDO_IN_CONFIG = "shared_rpdo = true in the config's [bus]"
+
+
+def over_budget_message(report: BusLoadReport, *, shared_rpdo_hint: str | None = "--shared-rpdo",
+                        force_hint: str | None = "--force") -> str:
+    """One line saying by how much a rate is over its budget and what to change.
+
+    ``shared_rpdo_hint`` / ``force_hint``: how the calling command selects the shared
+    RPDO layout / runs over budget anyway (``None``: it cannot, and it is not suggested).
+    """
     max_hz = math.floor(report.max_rate_hz_at_budget)
     cure = []
-    if not report.shared_rpdo:
-        cure.append("--shared-rpdo")
+    if not report.shared_rpdo and shared_rpdo_hint:
+        cure.append(shared_rpdo_hint)
     if report.bitrate < MAX_BITRATE:
         cure.append("a higher bitrate")
-    cure += ["a lower rate", "--force"]
+    cure.append("a lower rate")
+    if force_hint:
+        cure.append(force_hint)
     head = (f"{report.rate_hz:g} Hz needs {percent(report.load_worst, report.budget)} of "
             f"{format_bitrate(report.bitrate)} (worst case), over the {percent(report.budget)} budget")
     limit = f"max {max_hz} Hz" if max_hz > 0 else "no rate fits (the heartbeats alone exceed it)"
-    return f"{head}; {limit}; use {', '.join(cure[:-1])}, or {cure[-1]}"
+    use = cure[0] if len(cure) == 1 else f"{', '.join(cure[:-1])}, or {cure[-1]}"
+    return f"{head}; {limit}; use {use}"
 
 
-def require_fits(report: BusLoadReport, force: bool) -> str | None:
+def require_fits(report: BusLoadReport, force: bool, *, shared_rpdo_hint: str | None = "--shared-rpdo",
+                 force_hint: str | None = "--force") -> str | None:
     """Refuse a rate over the budget.
 
     Returns ``None`` when the report fits; when it does not, raises
@@ -306,7 +319,7 @@ def require_fits(report: BusLoadReport, force: bool) -> str | None:
     """
     if report.fits:
         return None
-    msg = over_budget_message(report)
+    msg = over_budget_message(report, shared_rpdo_hint=shared_rpdo_hint, force_hint=force_hint)
     if not force:
         raise UserError(msg)
     return msg

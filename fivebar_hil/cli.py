@@ -14,6 +14,7 @@ import importlib
 import sys
 from typing import NoReturn
 
+from . import __version__
 from .errors import ConfigError, InputError
 
 #: sub-command name -> module implementing it
@@ -35,6 +36,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="fivebar-hil", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"fivebar-hil {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for name, modname in COMMANDS.items():

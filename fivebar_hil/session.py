@@ -27,7 +27,6 @@ import os
 import signal
 import sys
 import threading
-import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,12 +38,24 @@ import numpy as np
 from drivers.errors import DeviceError
 from drivers.network import open_bus, open_network
 
-from .busload import check_rate, require_fits
+from .busload import SHARED_RPDO_IN_CONFIG, check_rate, require_fits
 from .config import RobotConfig, load_config
 from .errors import UserError
+from .rundir import RunDir, check_log_dir, claim
 
 #: environment variable naming the embedded plant's virtual CAN channel (tests put a second handle on it)
 EMBEDDED_CHANNEL_ENV = "FIVEBAR_HIL_EMBEDDED_CHANNEL"
+
+
+class _Refused(UserError):
+    """The run directory or the bus could not be had: nothing was created, nothing moved."""
+
+
+def check_seed(seed) -> int:
+    """The plant's noise seed: a whole number >= 0 (one-line UserError otherwise)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise UserError(f"--seed {seed}: must be an integer >= 0")
+    return int(seed)
 
 
 class StopRequested(Exception):
@@ -127,6 +138,12 @@ class SessionOptions:
     #: the default); ``controller_params`` replace the config's parameters when given
     controller: str | None = None
     controller_params: dict | None = None
+    #: take a ``log_dir`` that already holds a run (its run files are removed)
+    overwrite: bool = False
+    #: the option that named ``log_dir``, for messages (``--log-dir``, ``--report``)
+    log_dir_option: str = "--log-dir"
+    #: prefix of the default run directory's name (``runs/<prefix><date-time>``)
+    log_prefix: str = ""
 
     @property
     def embedded(self) -> bool:
@@ -141,6 +158,36 @@ def with_rate(cfg: RobotConfig, rate: float | None) -> RobotConfig:
         raise UserError(f"--rate {rate:g}: must be a number of Hz in (0, 10000]")
     window = int(min(cfg.bus.sync_window_us * cfg.bus.rate_hz / rate, 0.9 * 1e6 / rate))
     return dataclasses.replace(cfg, bus=dataclasses.replace(cfg.bus, rate_hz=rate, sync_window_us=window))
+
+
+#: the loop rate must be at least this many times the first (lowest) mode of the flexible link
+MIN_RATE_PER_MODE = 4.0
+
+
+def check_loop_rate(cfg: RobotConfig, design, manager) -> None:
+    """Refuse a loop rate too slow for the model (one-line UserError), before anything moves.
+
+    Two checks: the rate is at least :data:`MIN_RATE_PER_MODE` times the link's first
+    natural frequency (the design's modal model, clamped-free), and, on the 5-bar, the
+    design's own stability check: the controller closed around the linearised full model
+    at the initial pose (:func:`fivebar_hil.stability.closed_loop_radius`) has a spectral
+    radius below 1.
+    """
+    rate = cfg.bus.rate_hz
+    f1 = float(design.modes.omega[0]) / (2 * math.pi)
+    floor = MIN_RATE_PER_MODE * f1
+    if rate < floor:
+        raise UserError(f"--rate {rate:g}: too slow for the model: the loop needs at least {floor:.1f} Hz "
+                        f"({MIN_RATE_PER_MODE:g} x the link's first mode, {f1:.2f} Hz)")
+    if cfg.kind == "fivebar" and getattr(manager, "rigid", None) is not None:
+        from .stability import closed_loop_radius
+
+        q2, q3 = cfg.joints[1].initial_position, cfg.joints[2].initial_position
+        pt = closed_loop_radius(cfg, design, manager, q2, q3)
+        if not pt.radius < 1.0:
+            raise UserError(f"--rate {rate:g}: too slow for the model: the closed loop is unstable at {rate:g} Hz "
+                            f"(spectral radius {pt.radius:.4f} >= 1 at the initial pose q2 = {q2:g}, q3 = {q3:g} "
+                            "rad); use a higher rate")
 
 
 def rigid_torque_check(cfg: RobotConfig):
@@ -207,22 +254,32 @@ class Session:
         if late is not None and not opts.embedded:
             raise UserError("--plant-late-rpdo-limit works on the embedded plant only (give --late-rpdo-limit to "
                             "`fivebar-hil plant`)")
+        check_seed(opts.seed)
         self.faults = self._parse_faults(opts.faults, cfg)
         self.busload = check_rate(cfg)
-        self.warning = require_fits(self.busload, opts.force)
+        self.warning = require_fits(self.busload, opts.force, shared_rpdo_hint=SHARED_RPDO_IN_CONFIG)
         torque_fn, limit = rigid_torque_check(cfg)
         self.trajectory, _ = trajectory_from_spec(opts.trajectory, cfg, torque_fn, limit)
         duration = opts.duration if opts.duration is not None else self.trajectory.duration
         self.n_cycles = max(1, int(round(duration * self.rate)))
+        if self.faults:
+            from .plant.faults import check_in_run
+
+            for f in self.faults:
+                try:
+                    check_in_run(f, self.n_cycles / self.rate)
+                except UserError as e:
+                    raise UserError(f"--{e}") from None
         self.controller_name, params = self._controller_choice(opts, cfg)
         self.design = design_loop(cfg, self.rate)
         self.manager = build_host(cfg, self.design, self.trajectory, self.controller_name, params,
                                   estimator_mode=opts.estimator)
-        self.log_dir = Path(opts.log_dir) if opts.log_dir else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-        try:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise UserError(f"--log-dir {self.log_dir}: cannot create the run directory: {e.strerror}") from None
+        check_loop_rate(cfg, self.design, self.manager)
+        # a directory that cannot take the run is refused now; it is claimed (created) by execute()
+        check_log_dir(opts.log_dir, opts.overwrite, opts.log_dir_option)
+        #: the run directory: ``--log-dir`` as given, else set when execute() claims a new one
+        self.log_dir: Path | None = Path(opts.log_dir) if opts.log_dir else None
+        self.run_dir: RunDir | None = None
         self.status = status
         self.on_startup = on_startup
         self.on_loop_start = on_loop_start
@@ -305,9 +362,12 @@ class Session:
         sig.mode = "raise"
         self._plant_bus = None
         hw = None
+        refused: _Refused | None = None
         try:
             try:
                 self.result = self._run(sig)
+            except _Refused as e:
+                refused = e
             except StopRequested as e:
                 self.result = LoopResult()
                 self.result.stop(self._fault("signal", e.signame, hw))
@@ -325,9 +385,30 @@ class Session:
         finally:
             sig.mode = "hold"
             self._finish()
+            if refused is not None and self.run_dir is not None:
+                self.run_dir.release()
+                self.run_dir = None
+                if not self.opts.log_dir:
+                    self.log_dir = None
             if own:
                 sig.__exit__(None, None, None)
+        if refused is not None:
+            raise UserError(str(refused))
         return self.result
+
+    @property
+    def log_dir_created(self) -> bool:
+        """True once the run directory is claimed (and kept)."""
+        return self.run_dir is not None
+
+    def _claim_log_dir(self) -> None:
+        opts = self.opts
+        try:
+            self.run_dir = claim(opts.log_dir, overwrite=opts.overwrite, prefix=opts.log_prefix,
+                                 option=opts.log_dir_option)
+        except UserError as e:
+            raise _Refused(str(e)) from None
+        self.log_dir = self.run_dir.path
 
     def _fault(self, kind: str, detail: str, hw, node: int | None = None):
         from .hardware import Fault
@@ -344,16 +425,20 @@ class Session:
         from .runlog import CycleLog
 
         cfg, opts = self.cfg, self.opts
+        self._claim_log_dir()
         if opts.embedded:
             self.bus = bus = self._open_embedded(cfg)
         else:
             try:
-                self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate, receive_own_messages=True)
+                try:
+                    self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate, receive_own_messages=True)
+                except UserError as e:
+                    if "own messages" not in str(e):
+                        raise
+                    # an interface without the option (udp_multicast loops its frames back by itself)
+                    self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate)
             except UserError as e:
-                if "own messages" not in str(e):
-                    raise
-                # an interface without the option (udp_multicast loops its frames back by itself)
-                self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate)
+                raise _Refused(str(e).replace(", receive_own_messages=True", "")) from None
         self._network = network = open_network(bus)
         self.log = log = CycleLog(self.log_dir, log_columns(cfg.n_joints), capacity=self.n_cycles + 2)
         network.notifier.add_listener(_TraceListener(log))
@@ -413,7 +498,7 @@ class Session:
             self.plant.stop()
         if self._plant_bus is not None:
             self._plant_bus.shutdown()
-        if res.traceback:
+        if res.traceback and self.log_dir is not None and self.run_dir is not None:
             try:
                 (self.log_dir / "error.txt").write_text(res.traceback)
             except OSError as e:

@@ -98,7 +98,7 @@ def format_report(r: BusLoadReport) -> str:
         lines.append(f"verdict: fits: {r.load_worst * 100:.1f} % worst case is within the "
                      f"{percent(r.budget)} budget")
     else:
-        lines.append(f"verdict: over budget: {over_budget_message(r)}")
+        lines.append(f"verdict: over budget: {over_budget_message(r, force_hint=None)}")
     return "\n".join(lines)
 
 

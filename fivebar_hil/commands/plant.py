@@ -27,6 +27,7 @@ from drivers.network import bus_kwargs, open_bus
 from ..config import load_config
 from ..errors import UserError
 from ..plant.faults import KINDS, parse_faults
+from ..session import check_seed
 
 PROG = "fivebar-hil plant"
 
@@ -65,8 +66,7 @@ def _resolved(kw: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seed < 0:
-        raise UserError(f"--seed {args.seed}: must be an integer >= 0")
+    check_seed(args.seed)
     if not math.isfinite(args.tpdo_delay_us) or args.tpdo_delay_us < 0:
         raise UserError(f"--tpdo-delay-us {args.tpdo_delay_us:g}: must be a finite number >= 0 (us)")
     if args.bitrate is not None and args.bitrate <= 0:

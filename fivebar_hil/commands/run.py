@@ -43,8 +43,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--no-damping", action="store_true",
                    help="joint 1 without vibration damping (rigid control only): the controller's damping = false")
     p.add_argument("--realtime", action="store_true", help="pace the embedded plant by the wall clock too")
-    p.add_argument("--seed", type=int, default=0, help="seed of the embedded plant's sensor noise")
-    p.add_argument("--log-dir", default=None, help="run directory (default: runs/<date-time>)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the embedded plant's sensor noise (integer >= 0)")
+    p.add_argument("--log-dir", default=None,
+                   help="run directory (default: a new runs/<date-time>); refused if it already holds a run")
+    p.add_argument("--overwrite", action="store_true", help="--log-dir may hold a run: its files are replaced")
     p.add_argument("--estimator", choices=("fast", "filterpy"), default="fast",
                    help="steady-state Kalman gain (fast) or filterpy's full predict/update")
     p.add_argument("--force", action="store_true", help="run even if the bus load exceeds the budget")
@@ -87,7 +89,7 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
         "deadline_misses": int(res.deadline_misses),
         "tracking_rms_rad": track,
         "damping": bool(damping),
-        "log_dir": str(log_dir),
+        "log_dir": None if log_dir is None else str(log_dir),
         "stopped_by": res.stopped_by,
         "stop_time_s": res.stop_time_s,
         "wall_s": round(res.wall_s, 3),
@@ -111,7 +113,7 @@ def options_from_args(args: argparse.Namespace, **overrides) -> SessionOptions:
     """Session options from the command line (shared with ``timing``)."""
     kw = dict(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
               bitrate=args.bitrate, duration=args.duration, seed=args.seed, log_dir=args.log_dir,
-              force=args.force, controller=args.controller)
+              force=args.force, controller=args.controller, overwrite=getattr(args, "overwrite", False))
     kw.update(overrides)
     return SessionOptions(**kw)
 
@@ -161,7 +163,8 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     if rep is not None:
         summary["safe_stop"] = {"cycles": rep.cycles, "complete": rep.complete, "states": rep.states,
                                 "silent": rep.silent, "coasted": rep.coasted}
-    write_summary(session.log_dir, summary)
+    if session.log_dir_created:
+        write_summary(session.log_dir, summary)
     if not args.no_plots and log is not None and log.n:
         try:
             plot_run(log, session.cfg.n_joints, session.log_dir)

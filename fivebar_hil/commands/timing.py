@@ -12,8 +12,6 @@ import json
 import os
 import platform
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 
@@ -36,7 +34,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--plant-tpdo-delay-us", type=float, default=0.0, dest="tpdo_delay_us",
                    help="embedded plant: hold the TPDOs this long after SYNC (proves the measurement)")
     p.add_argument("--budget", default=None, help="TOML file with a [budget] table overriding the defaults")
-    p.add_argument("--report", default=None, help="report directory (default: runs/timing-<date-time>)")
+    p.add_argument("--report", default=None,
+                   help="report directory (default: a new runs/timing-<date-time>); refused if it already holds a run")
+    p.add_argument("--overwrite", action="store_true", help="--report may hold a run: its files are replaced")
     p.add_argument("--seed", type=int, default=0, help="seed of the embedded plant's sensor noise")
     p.add_argument("--force", action="store_true", help="run even if the bus load exceeds the budget")
     p.add_argument("--max-missing-cycles", type=int, default=25, metavar="N",
@@ -47,24 +47,30 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    report_dir = Path(args.report) if args.report else Path("runs") / time.strftime("timing-%Y%m%d-%H%M%S")
     opts = SessionOptions(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
                           bitrate=args.bitrate, trajectory="hold", duration=args.duration, damping=True,
-                          realtime=True, seed=args.seed, log_dir=str(report_dir), force=args.force,
+                          realtime=True, seed=args.seed, log_dir=args.report, force=args.force,
+                          overwrite=args.overwrite, log_dir_option="--report", log_prefix="timing-",
                           tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles,
                           # the embedded drives count late RPDOs (reported) instead of faulting on them
-                          plant_late_rpdo_limit=0, truth=False, controller=args.controller)
-    session = Session(opts)
+                          plant_late_rpdo_limit=0 if args.interface is None and args.channel is None else None,
+                          truth=False, controller=args.controller)
+    where = "embedded plant" if opts.embedded else f"{args.interface or 'default'}:{args.channel}"
+
+    def startup() -> None:              # once the bus is open (a bus that does not open: one error line only)
+        if not args.json:
+            print(f"timing: {session.n_cycles} cycles at {session.rate:g} Hz ({where}) ...", file=sys.stderr,
+                  flush=True)
+
+    session = Session(opts, on_startup=startup)
     order = session.busload.order
     budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s)
     if args.budget:
         budget = load_budget(args.budget, budget)
     if session.warning:
         print(f"warning: {session.warning}", file=sys.stderr)
-    where = "embedded plant" if opts.embedded else f"{args.interface or 'default'}:{args.channel}"
-    if not args.json:
-        print(f"timing: {session.n_cycles} cycles at {session.rate:g} Hz ({where}) ...", file=sys.stderr)
     res = session.execute()
+    report_dir = session.log_dir
     if session.startup_error:
         print(f"fivebar-hil timing: error: {session.startup_error}", file=sys.stderr)
         return 2
@@ -94,7 +100,6 @@ def run(args: argparse.Namespace) -> int:
     if res.stopped_by != "completed":
         rep.violations.append(f"run stopped early: {res.stopped_by}")
     out = rep.as_dict()
-    report_dir.mkdir(parents=True, exist_ok=True)
     plot_histograms(cols, rep, report_dir / "timing.png")
     (report_dir / "timing.json").write_text(json.dumps(out, indent=2) + "\n")
     if args.json:

@@ -2,7 +2,8 @@
 
 A spec is ``KIND[:key=value]...``; numbers are decimal or ``0x`` hex, times are on the
 run clock (s) and a fault given ``at=T`` starts at the first SYNC whose run time is
-``>= T`` (default 0: the first SYNC).  The run clock of SYNC ``k`` (1-based) is
+``>= T``.  ``at`` is required for the kinds that happen at a moment (:data:`TIME_BOUND`:
+all but ``tpdo-drop``, ``tpdo-delay`` and ``babble``, which default to 0: the first SYNC).  The run clock of SYNC ``k`` (1-based) is
 ``(k - 1) * P``: the SYNCs processed before it times the cycle period ``P`` (0x1006),
 i.e. the plant's mechanics time ``mechanics.t`` at that SYNC (the time of the state the
 SYNC samples).  Nothing is injected before the first SYNC, so a master's start-up is
@@ -76,7 +77,8 @@ if TYPE_CHECKING:  # pragma: no cover - the spec language stays light to import 
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FaultSpec", "FaultInjector", "parse_fault", "parse_faults", "check_targets", "KINDS",
+__all__ = ["FaultSpec", "FaultInjector", "parse_fault", "parse_faults", "check_targets", "check_in_run", "KINDS",
+           "TIME_BOUND",
            "GENERIC_ERROR", "GLITCH_COUNTS", "ERROR_BURST", "BABBLE_MAX_HZ"]
 
 #: 0x603F / EMCY code of ``fault-state`` (CiA 301: generic error)
@@ -119,6 +121,11 @@ KINDS: dict[str, _Kind] = {
     "bus-error": _Kind((), ("at", "frames"), False, "bus"),
     "babble": _Kind(("rate",), ("at", "until"), True, "bus"),
 }
+
+#: the kinds that happen at a moment of the run: ``at=`` is required (no silent "at the first SYNC");
+#: the others (a drop rate, a delay, a babbler) may run from the start
+TIME_BOUND = ("heartbeat-stop", "node-crash", "emcy", "fault-state", "encoder-glitch", "strain-saturate",
+              "bus-error")
 
 
 @dataclass(frozen=True)
@@ -267,7 +274,19 @@ def parse_fault(spec: str, cfg: "RobotConfig | None" = None) -> FaultSpec:
             raise _fail(spec, f"frames={raw.get('frames')}: must be 1-{MAX_BURST} (error frames in the burst)")
         f["frames"] = v
     fault = FaultSpec(**f)  # type: ignore[arg-type]
-    return check_targets(fault, cfg) if cfg is not None else fault
+    if cfg is not None:
+        fault = check_targets(fault, cfg)
+    if kind_name in TIME_BOUND and "at" not in raw:
+        raise _fail(spec, f"missing at=: {kind_name} happens at a time of the run (s, run clock), e.g. "
+                          f"{text}:at=1.5")
+    return fault
+
+
+def check_in_run(fault: FaultSpec, duration: float) -> None:
+    """Refuse a fault whose start ``at`` is not within a run of ``duration`` s (it would never fire)."""
+    if fault.at >= duration:
+        raise _fail(fault.text or fault.kind, f"at={fault.at:g}: the run ends at {duration:g} s (run clock); "
+                                              "the fault would never start")
 
 
 def parse_faults(specs: Iterable[str] | None, cfg: "RobotConfig | None" = None) -> tuple[FaultSpec, ...]:

@@ -199,18 +199,18 @@ def test_parse_fields_defaults_and_numbers():
     assert parse_fault("tpdo-drop:node=0x3:rate=0.25:at=1.5:until=3") == FaultSpec(
         "tpdo-drop", node=3, at=1.5, until=3.0, rate=0.25, text="tpdo-drop:node=0x3:rate=0.25:at=1.5:until=3")
     assert parse_fault("tpdo-delay:node=3:us=800").us == 800.0
-    assert parse_fault("heartbeat-stop:node=2").at == 0.0                      # at defaults to 0
+    assert parse_fault("tpdo-delay:node=3:us=800").at == 0.0                   # at defaults to 0 where it may
     assert parse_fault("fault-state:node=3:at=2").code == 0x1000                # generic error
-    assert parse_fault("encoder-glitch:node=1").counts == 1 << 20
-    assert parse_fault("encoder-glitch:node=1:counts=-0x100").counts == -256
-    assert parse_fault("bus-error:at=1").frames == 16 and parse_fault("bus-error:frames=3").frames == 3
+    assert parse_fault("encoder-glitch:node=1:at=1").counts == 1 << 20
+    assert parse_fault("encoder-glitch:node=1:at=1:counts=-0x100").counts == -256
+    assert parse_fault("bus-error:at=1").frames == 16 and parse_fault("bus-error:at=1:frames=3").frames == 3
     assert parse_fault(" babble : rate = 500 : at = 0x2 ").rate == 500.0 and parse_fault("babble:rate=5:at=0x2").at == 2
     assert parse_fault("strain-saturate:at=1").node is None
     assert parse_fault("strain-saturate:at=1", FIVEBAR).node == 4               # bound to the gauge of the robot
-    assert parse_fault("node-crash:node=2:until=4").continuous
-    assert not parse_fault("emcy:node=4:code=1").continuous
+    assert parse_fault("node-crash:node=2:at=1:until=4").continuous
+    assert not parse_fault("emcy:node=4:code=1:at=1").continuous
     assert str(parse_fault("node-crash:node=2:at=1.5")) == "node-crash:node=2:at=1.5"
-    assert parse_faults(None) == () and len(parse_faults(["babble:rate=1", "bus-error"], FIVEBAR)) == 2
+    assert parse_faults(None) == () and len(parse_faults(["babble:rate=1", "bus-error:at=0"], FIVEBAR)) == 2
 
 
 @pytest.mark.parametrize("spec,cfg,words", [
@@ -244,6 +244,10 @@ def test_parse_fields_defaults_and_numbers():
     ("encoder-glitch:node=1:counts=0", None, ["counts=0", "non-zero"]),
     ("bus-error:frames=0", None, ["frames=0", "1-1000"]),
     ("heartbeat-stop:node=2:node=3", None, ["node given twice"]),
+    ("heartbeat-stop:node=2", "fivebar", ["missing at=", "heartbeat-stop:node=2:at=1.5"]),
+    ("node-crash:node=2:until=4", None, ["missing at="]),
+    ("emcy:node=1:code=0x2310", None, ["missing at="]),
+    ("bus-error", None, ["missing at="]),
     ("heartbeat-stop:node2", None, ["'node2' is not key=value"]),
     ("heartbeat-stop:node=", None, ["'node=' is not key=value"]),
 ])
@@ -261,12 +265,12 @@ def test_simulator_checks_the_faults_against_its_robot():
     bus = can.Bus(interface="virtual", channel="faults-args")
     try:
         with pytest.raises(UserError, match=r"node=3: not in the robot .*drive 1, strain gauge 4"):
-            PlantSimulator(bus, cfg, faults=(parse_fault("node-crash:node=3"),))
+            PlantSimulator(bus, cfg, faults=(parse_fault("node-crash:node=3:at=1"),))
         with pytest.raises(TypeError, match="FaultSpec"):
             PlantSimulator(bus, cfg, faults=("node-crash:node=1",))
         with pytest.raises(ValueError, match="late_rpdo_limit"):
             PlantSimulator(bus, cfg, late_rpdo_limit=-1)
-        sim = PlantSimulator(bus, cfg, faults=(parse_fault("strain-saturate"),))
+        sim = PlantSimulator(bus, cfg, faults=(parse_fault("strain-saturate:at=1"),))
         assert sim.faults[0].node == 4 and sim.injected() == [] and sim.late_rpdo_limit == 10
     finally:
         bus.shutdown()

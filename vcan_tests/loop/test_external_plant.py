@@ -44,8 +44,9 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-#: the emulated VM (vcan_tests/vm/run) runs Python ~20x slower: a slower loop there
-RATE, SECONDS, MISSING = (10, 4, 10) if os.environ.get("FIVEBAR_VM") else (100, 2, 3)
+#: the emulated VM (vcan_tests/vm/run) runs Python ~20x slower: a slower loop there (20 Hz: the slowest
+#: rate the loop accepts on the default robot is 4 x its first mode, 16.6 Hz)
+RATE, SECONDS, MISSING = (20, 4, 10) if os.environ.get("FIVEBAR_VM") else (100, 2, 3)
 
 
 def test_run_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
