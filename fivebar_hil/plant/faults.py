@@ -3,7 +3,8 @@
 A spec is ``KIND[:key=value]...``; numbers are decimal or ``0x`` hex, times are on the
 run clock (s) and a fault given ``at=T`` starts at the first SYNC whose run time is
 ``>= T``.  ``at`` is required for the kinds that happen at a moment (:data:`TIME_BOUND`:
-all but ``tpdo-drop``, ``tpdo-delay`` and ``babble``, which default to 0: the first SYNC).  The run clock of SYNC ``k`` (1-based) is
+all but ``tpdo-drop``, ``tpdo-delay`` and ``babble``, which default to 0: the first SYNC).
+The run clock of SYNC ``k`` (1-based) is
 ``(k - 1) * P``: the SYNCs processed before it times the cycle period ``P`` (0x1006),
 i.e. the plant's mechanics time ``mechanics.t`` at that SYNC (the time of the state the
 SYNC samples).  Nothing is injected before the first SYNC, so a master's start-up is
