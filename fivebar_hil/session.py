@@ -168,8 +168,8 @@ def check_loop_rate(cfg: RobotConfig, design, manager) -> None:
     """Refuse a loop rate too slow for the model (one-line UserError), before anything moves.
 
     Two checks: the rate is at least :data:`MIN_RATE_PER_MODE` times the link's first
-    natural frequency (the design's modal model, clamped-free), and, on the 5-bar, the
-    design's own stability check: the controller closed around the linearised full model
+    natural frequency (the design's modal model, clamped-free), and, on the 5-bar with the
+    built-in controller, the design's own stability check: the controller closed around the linearised full model
     at the initial pose (:func:`fivebar_hil.stability.closed_loop_radius`) has a spectral
     radius below 1.
     """
@@ -179,9 +179,13 @@ def check_loop_rate(cfg: RobotConfig, design, manager) -> None:
     if rate < floor:
         raise UserError(f"--rate {rate:g}: too slow for the model: the loop needs at least {floor:.1f} Hz "
                         f"({MIN_RATE_PER_MODE:g} x the link's first mode, {f1:.2f} Hz)")
-    if cfg.kind == "fivebar" and getattr(manager, "rigid", None) is not None:
-        from .stability import closed_loop_radius
+    if cfg.kind == "fivebar":
+        from .stability import closed_loop_radius, default_controller
 
+        try:
+            default_controller(manager)
+        except TypeError:          # another controller: the analysis is of the built-in one
+            return
         q2, q3 = cfg.joints[1].initial_position, cfg.joints[2].initial_position
         pt = closed_loop_radius(cfg, design, manager, q2, q3)
         if not pt.radius < 1.0:
