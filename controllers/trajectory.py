@@ -393,12 +393,154 @@ def sweep(cfg: RobotLimits, *, fraction: float = 0.8, speed_fraction: float = 0.
     return seq.dwell(rest).build("quintic", "sweep")
 
 
+
+# ---------------------------------------------------------------------- excitation
+
+def clamped_free_hz(length: float, ei: float, rho: float, payload_mass: float = 0.0, n: int = 2) -> np.ndarray:
+    """First ``n`` natural frequencies (Hz) of a uniform clamped-free beam with a tip point mass.
+
+    Roots of ``1 + cos(bL) cosh(bL) + mu bL (cos(bL) sinh(bL) - sin(bL) cosh(bL)) = 0``,
+    ``mu = payload_mass / (rho length)``, ``omega = (bL)^2 sqrt(ei / (rho length^4))``; the tip's
+    rotary inertia is left out (it only sets how wide the excitation band must be here).
+    """
+    from scipy.optimize import brentq
+
+    mu = payload_mass / (rho * length)
+
+    def f(x: float) -> float:
+        # divided by cosh(x) to keep it bounded
+        return 1.0 / math.cosh(x) + math.cos(x) + mu * x * (math.cos(x) * math.tanh(x) - math.sin(x))
+
+    roots: list[float] = []
+    x, step = 1e-3, 0.01
+    while len(roots) < n:
+        if f(x) * f(x + step) < 0:
+            roots.append(brentq(f, x, x + step, xtol=1e-12))
+        x += step
+    return np.array(roots) ** 2 * math.sqrt(ei / (rho * length ** 4)) / (2 * math.pi)
+
+
+class ChirpTrajectory(PPolyTrajectory):
+    """A joint-1 chirp (:func:`chirp`); ``band_hz`` (f_lo, f_hi) and ``sweep_time`` (s) say what it covers."""
+
+    band_hz: tuple[float, float]
+    sweep_time: float
+    start_hold: float
+
+
+def chirp(cfg: RobotConfig, *, band_hz: Sequence[float] | None = None, sweep_time: float = 24.0,
+          amplitude: float = 0.015, speed_fraction: float = 0.3, torque_fraction: float = 0.25,
+          taper: float = 0.5, start_hold: float = 0.2, rest: float = 2.0,
+          torque_fn: TorqueFn | None = None, torque_limit: ArrayLike | None = None,
+          knot_step: float = 1e-3) -> ChirpTrajectory:
+    """An exponential chirp of joint 1 about its initial position; the other joints hold theirs.
+
+    ``q1(t) = q1_0 + w(t) A(f(t)) sin(phi(t))`` with the instantaneous frequency
+    ``f(t) = f_lo (f_hi / f_lo)^(t / sweep_time)`` (s after ``start_hold``), so every mode
+    gets the same number of cycles per octave; ``w`` raises and lowers the envelope over
+    ``taper`` s (raised cosine: the move starts and ends at rest); then ``rest`` s still (the
+    free decay).  The amplitude (rad) is the smallest of ``amplitude``, the joint's limits
+    (``amplitude`` also keeps ``2 amplitude`` inside them), ``speed_fraction * velocity_max /
+    (2 pi f)`` and ``torque_fraction * torque_limit / (J1 (2 pi f)^2)`` (smoothly combined),
+    ``J1`` the joint-1 inertia from ``torque_fn`` at the start (N*m per rad/s^2); without a
+    torque model the torque bound is left to the limit check.
+
+    ``band_hz``: default from 0.5 x the first to 1.5 x the second clamped-free mode of the
+    configured strip (:func:`clamped_free_hz`, payload included): the band covers the link's
+    first two modes whatever the hub does.  The polynomial is a quintic Hermite interpolant of
+    the exact position, velocity and acceleration at knots ``knot_step`` s apart.
+    """
+    if band_hz is None:
+        b = cfg.beam
+        f = clamped_free_hz(b.length, b.ei, b.rho, b.payload_mass, 2)
+        band_hz = (0.5 * float(f[0]), 1.5 * float(f[1]))
+    f_lo, f_hi = (float(v) for v in band_hz)
+    if not (math.isfinite(f_lo) and math.isfinite(f_hi) and 0 < f_lo < f_hi):
+        raise UserError(f"chirp: band {f_lo:g}-{f_hi:g} Hz: needs 0 < f_lo < f_hi")
+    for name, v in (("sweep_time", sweep_time), ("amplitude", amplitude), ("taper", taper)):
+        if not (math.isfinite(v) and v > 0):
+            raise UserError(f"chirp: {name} = {v!r}: must be > 0")
+    if not (0 < speed_fraction <= 1 and 0 < torque_fraction <= 1):
+        raise UserError("chirp: speed_fraction and torque_fraction must be in (0, 1]")
+    h, lo, hi = _joint_arrays(cfg)
+    room = min(h[0] - lo[0], hi[0] - h[0])
+    a0 = min(float(amplitude), 0.5 * room)
+    if not a0 > 0:
+        raise UserError(f"{cfg.source}: chirp: joint q1 starts at its limit; no room to move")
+    vmax = cfg.joints[0].velocity_max
+    inertia = None
+    if torque_fn is not None and torque_limit is not None:
+        z = np.zeros(cfg.n_joints)
+        e1 = z.copy()
+        e1[0] = 1.0
+        inertia = float(np.asarray(torque_fn(h, z, e1))[0] - np.asarray(torque_fn(h, z, z))[0])
+        tau1 = float(np.broadcast_to(np.asarray(torque_limit, dtype=float), (cfg.n_joints,))[0])
+    k = f_hi / f_lo
+    lnk = math.log(k)
+
+    def amp(fr: np.ndarray) -> np.ndarray:
+        w = 2 * math.pi * fr
+        parts = [np.full_like(fr, a0) ** -4, (speed_fraction * vmax / w) ** -4]
+        if inertia is not None and inertia > 0:
+            parts.append((torque_fraction * tau1 / (inertia * w * w)) ** -4)
+        return sum(parts) ** -0.25
+
+    def envelope(s: np.ndarray) -> np.ndarray:
+        fr = f_lo * k ** (np.clip(s, 0.0, sweep_time) / sweep_time)
+        up = np.clip(s / taper, 0.0, 1.0)
+        down = np.clip((sweep_time - s) / taper, 0.0, 1.0)
+        w = 0.25 * (1 - np.cos(np.pi * up)) * (1 - np.cos(np.pi * down))
+        return w * amp(fr)
+
+    n_knots = int(math.ceil(sweep_time / knot_step))
+    s = np.linspace(0.0, sweep_time, n_knots + 1)
+    d = 1e-5
+    e = envelope(s)
+    e1 = (envelope(s + d) - envelope(s - d)) / (2 * d)
+    e2 = (envelope(s + d) - 2 * e + envelope(s - d)) / (d * d)
+    e[[0, -1]] = e1[[0, -1]] = e2[[0, -1]] = 0.0
+    phi = 2 * math.pi * f_lo * sweep_time / lnk * (k ** (s / sweep_time) - 1.0)
+    w1 = 2 * math.pi * f_lo * k ** (s / sweep_time)
+    w2 = w1 * lnk / sweep_time
+    sp, cp = np.sin(phi), np.cos(phi)
+    q = e * sp
+    qd = e1 * sp + e * w1 * cp
+    qdd = e2 * sp + 2 * e1 * w1 * cp + e * w2 * cp - e * w1 * w1 * sp
+    n = cfg.n_joints
+    t = s + start_hold
+    y = np.zeros((len(s), 3, n))
+    y[:, 0, :] = h
+    y[:, 0, 0] += q
+    y[:, 1, 0] = qd
+    y[:, 2, 0] = qdd
+    pieces = [y]
+    times = [t]
+    if start_hold > 0:
+        first = np.zeros((1, 3, n))
+        first[0, 0] = h
+        pieces.insert(0, first)
+        times.insert(0, np.array([0.0]))
+    if rest > 0:
+        last = np.zeros((1, 3, n))
+        last[0, 0] = h
+        pieces.append(last)
+        times.append(np.array([t[-1] + rest]))
+    pp = PPoly.from_bernstein_basis(BPoly.from_derivatives(np.concatenate(times), np.concatenate(pieces)))
+    traj = ChirpTrajectory(pp, "chirp")
+    traj.band_hz = (f_lo, f_hi)
+    traj.sweep_time = float(sweep_time)
+    traj.start_hold = float(start_hold)
+    return traj
+
+
 _REGISTRY: dict[str, tuple[Callable[..., PPolyTrajectory], str]] = {
     "pick-and-place": (pick_and_place, "swing q1 90 deg in 1 s while lowering q2/q3, dwell, swing back, "
                                        "rest 2 s (single link: 60 deg hub move and back)"),
     "step-q1": (step_q1, "quick 0.2 rad quintic step of q1 in 0.2 s after 0.5 s, then rest 2 s"),
     "hold": (hold, "stand still at the initial positions for 3 s"),
     "sweep": (sweep, "all joints through 80 % of their range and back at half speed, then rest 1.5 s"),
+    "chirp": (chirp, "joint 1 alone: exponential chirp over 0.5 x the first to 1.5 x the second mode of the "
+                     "strip in 24 s within speed and torque limits, then rest 2 s (excitation for identify)"),
 }
 
 #: the trajectory used when none is named
@@ -565,7 +707,9 @@ def trajectory_from_spec(spec: str, cfg: RobotLimits, torque_fn: TorqueFn | None
     """A checked trajectory from a name (:func:`list_trajectories`) or a CSV file path, and its peaks."""
     key = spec.strip().lower().replace("_", "-")
     if key in _REGISTRY:
-        traj = named_trajectory(key, cfg)
+        # the chirp sizes its amplitude from the torque model (joint-1 inertia) and limits
+        extra = {"torque_fn": torque_fn, "torque_limit": torque_limit} if key == "chirp" else {}
+        traj = named_trajectory(key, cfg, **extra)
         return traj, check_limits(traj, cfg, torque_fn, torque_limit, dt, q_start=q_start)
     if Path(spec).is_file():
         csv = load_csv(spec, cfg, torque_fn, torque_limit, q_start=q_start, dt=dt)

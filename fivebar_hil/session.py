@@ -144,6 +144,9 @@ class SessionOptions:
     log_dir_option: str = "--log-dir"
     #: prefix of the default run directory's name (``runs/<prefix><date-time>``)
     log_prefix: str = ""
+    #: the embedded plant's own robot description (a file, a builtin name or a RobotConfig); None: the
+    #: controller's.  The plant differs, the controller keeps the description it was designed for.
+    plant_config: object = None
 
     @property
     def embedded(self) -> bool:
@@ -239,6 +242,7 @@ class Session:
         self.opts = opts
         self.cfg = cfg = with_rate(load_config(opts.config), opts.rate)
         self.rate = cfg.bus.rate_hz
+        self.plant_cfg = self._plant_config(opts, cfg)
         if opts.duration is not None and not (math.isfinite(opts.duration) and opts.duration > 0):
             raise UserError(f"--duration {opts.duration:g}: must be a positive number of seconds")
         if not (math.isfinite(opts.tpdo_delay_us) and opts.tpdo_delay_us >= 0):
@@ -317,6 +321,21 @@ class Session:
         return name, params
 
     @staticmethod
+    def _plant_config(opts: SessionOptions, cfg: RobotConfig) -> RobotConfig:
+        """The embedded plant's description: ``opts.plant_config`` at the loop's rate, else ``cfg``."""
+        pc = opts.plant_config
+        if pc is None:
+            return cfg
+        if not opts.embedded:
+            raise UserError("--plant-config works on the embedded plant only (give --config to `fivebar-hil plant`)")
+        plant = pc if isinstance(pc, RobotConfig) else load_config(str(pc))
+        if plant.kind != cfg.kind:
+            raise UserError(f"--plant-config {plant.source}: a {plant.kind} robot; the controller's config "
+                            f"{cfg.source} is a {cfg.kind}")
+        # the bus is the controller's: the plant runs at the master's rate and sync window
+        return dataclasses.replace(plant, bus=cfg.bus)
+
+    @staticmethod
     def _parse_faults(specs, cfg: RobotConfig) -> tuple:
         """The plant's faults (``--fault`` strings or parsed specs, checked against the robot), before any bus."""
         if not specs:
@@ -344,8 +363,8 @@ class Session:
             # "late" against the wall clock means a busy machine, not a command the drive missed
             late = 0
         kw = {} if late is None else {"late_rpdo_limit": late}
-        self.plant = PlantSimulator(self._plant_bus, cfg, seed=self.opts.seed, tpdo_delay_us=self.opts.tpdo_delay_us,
-                                    faults=self.faults, **kw)
+        self.plant = PlantSimulator(self._plant_bus, self.plant_cfg, seed=self.opts.seed,
+                                    tpdo_delay_us=self.opts.tpdo_delay_us, faults=self.faults, **kw)
         self.plant.start()
         # own frames come back so that the CAN trace holds both directions
         return can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
@@ -457,12 +476,36 @@ class Session:
         loop.prepare(self.n_cycles)      # before the drives are enabled: no pause between enable and cycle 0
         if self.on_startup is not None:
             self.on_startup()
+        self._write_record(None)         # before the start-up: nothing to write between enable and cycle 0
         hw.start(lockstep=not realtime, holding_torque=self.manager.holding_torque)
         sig.target = loop.request_stop
         sig.mode = "flag"
         if sig.received:               # arrived between the start-up and now
             loop.request_stop(sig.received)
         return loop.run(self.n_cycles)
+
+    def _write_record(self, hw) -> None:
+        """``run.json``: config, options, start SYNC and PDO layout, for replay and identification.
+
+        Written before the start-up with the layout the harness configures (``loop_start_sync`` null),
+        and again after the safe stop with the layout read back from the devices and the loop's first SYNC.
+        """
+        from .runrecord import config_to_dict, default_layout, layout_of, write_record
+
+        o = self.opts
+        rec = {"config": config_to_dict(self.cfg),
+               "plant_config": (config_to_dict(self.plant_cfg)
+                                if o.embedded and self.plant_cfg is not self.cfg else None),
+               "trajectory": o.trajectory, "damping": o.damping, "estimator": o.estimator,
+               "rate_hz": self.rate, "seed": o.seed, "embedded": o.embedded, "n_cycles": self.n_cycles,
+               "loop_start_sync": None, "layout": default_layout(self.cfg)}
+        if hw is not None and self.result is not None and hw.master.io is not None:
+            rec["loop_start_sync"] = int(round(self.result.loop_start_s * self.rate))
+            rec["layout"] = layout_of(hw.master)
+        try:
+            write_record(self.log_dir, rec)
+        except OSError as e:
+            print(f"warning: cannot write {self.log_dir / 'run.json'}: {e.strerror}", file=sys.stderr)
 
     def _finish(self) -> None:
         """Safe stop, bus and log closed, faults gathered, error.txt written (each step on its own)."""
@@ -488,6 +531,8 @@ class Session:
                 hw.close()
             except Exception as e:  # noqa: BLE001
                 print(f"warning: closing the master: {e}", file=sys.stderr)
+            if self.result is not None and self.result.cycles:
+                self._write_record(hw)
         network = getattr(self, "_network", None)
         if network is not None:
             network.disconnect()  # stops the notifier (and the trace) before the log closes

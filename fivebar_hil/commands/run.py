@@ -34,6 +34,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                        description=__doc__.splitlines()[0])
     add_bus_arguments(p)
     p.add_argument("--config", default=None, help="robot description (TOML file, or 'fivebar' / 'single_link')")
+    p.add_argument("--plant-config", default=None, metavar="FILE",
+                   help="embedded plant: its own robot description (TOML file or builtin name); the controller "
+                        "keeps --config (default: the same as --config)")
     p.add_argument("--rate", type=float, default=None, help="loop = SYNC rate in Hz (default: the config's)")
     p.add_argument("--controller", default=None, metavar="NAME|MODULE:CLASS",
                    help="the controller: a registered name (default, pd-gravity, ...) or module:Class "
@@ -137,7 +140,8 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     opts = options_from_args(args, trajectory=args.trajectory, damping=not args.no_damping,
                              realtime=args.realtime, estimator=args.estimator, faults=tuple(args.fault),
                              max_missing_cycles=args.max_missing_cycles,
-                             plant_late_rpdo_limit=args.plant_late_rpdo_limit)
+                             plant_late_rpdo_limit=args.plant_late_rpdo_limit,
+                             plant_config=args.plant_config)
     status = _StatusLine(0, 0.0, quiet=args.json)
 
     def startup() -> None:

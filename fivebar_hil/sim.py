@@ -1,0 +1,403 @@
+"""The closed loop without the bus: lockstep CAN runs reproduced in one thread, for sweeps and identification.
+
+:func:`simulate` composes what a lockstep ``fivebar-hil run`` on the embedded plant composes,
+minus the bus and the CANopen protocol: the plant's mechanics (:func:`~.plant.physics.make_mechanics`)
+and sensor models (:mod:`.plant.sensors`: encoder and torque quantisation, the seeded gauge), the
+drives' torque stage and holding brakes, the drivers' PDO codecs and unit scaling
+(:class:`drivers.cyclic_io.CyclicIO` encodes the RPDOs and decodes the TPDOs, built from the same PDO
+layout the start-up configures), the same controller manager and the loop's checks
+(:class:`~.loop.SafetyLimits`).  The order of work per SYNC is the plant simulator's and the loop's:
+
+1. the drives apply the target torque latched from the RPDO sent after the previous SYNC (only in
+   OPERATION ENABLED; a disabled drive's brake holds its joint);
+2. the sensors sample the state at the SYNC (one gauge noise draw per SYNC, from the SYNC that
+   starts the power sequence on, as the gauge node does);
+3. the master decodes the TPDO bytes, the controller computes, the RPDO bytes are encoded;
+4. the mechanics integrate one period with the torques of 1.
+
+The start-up the master runs in lockstep is reproduced SYNC by SYNC: SYNC 1-3 of the power
+sequence see the drives SWITCH ON DISABLED, READY TO SWITCH ON, SWITCHED ON (braked, no torque;
+the master already sends the gravity-holding torque of the last feedback), SYNC 4 OPERATION
+ENABLED (brakes released, the holding torque acts), and the loop's cycle 0 is SYNC 5
+(:data:`START_SYNCS` = 4 before it, the ``loop_start_sync`` of ``run.json``).
+
+The result is the same per-cycle record and the same summary as ``run --json`` for the same
+description, plant, rate, trajectory and seed (``vcan_tests/loop/test_sim.py`` checks it against
+the CAN path, value for value); what only the bus has (timing columns, the safe stop) is left out.
+Faults are not injected here.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.cia402_states import State, statusword_for
+from drivers.cyclic_io import CyclicIO
+from drivers.pdo_codec import PdoCodec
+from drivers.units import GaugeScaling, JointScaling
+
+from .config import RobotConfig, load_config
+from .errors import UserError
+from .hardware import Fault
+from .loop import LoopResult, SafetyLimits, log_columns
+from .plant.physics import make_mechanics
+from .plant.sensors import Encoder, StrainGauge, TorqueStage
+from .session import rigid_torque_check, with_rate
+
+#: SYNCs of the lockstep start-up before the loop's first cycle (power sequence: 3 transitions + the SYNC
+#: that shows OPERATION ENABLED)
+START_SYNCS = 4
+#: the SYNC (1-based) from which the drives are OPERATION ENABLED
+ENABLE_SYNC = 4
+#: controlwords the master sends during the power sequence and the loop (values do not reach the physics)
+_CW_ENABLE = 0x000F
+
+
+@dataclass
+class SimResult:
+    """A bus-less run: per-cycle columns (as ``cycles.csv``), the loop result and the summary."""
+
+    columns: list[str]
+    data: np.ndarray
+    result: LoopResult
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(self.data.shape[0])
+
+    def column(self, name: str) -> np.ndarray:
+        return self.data[:, self.columns.index(name)]
+
+    def write_cycles(self, path: Path) -> None:
+        """Write the columns as a ``cycles.csv`` (the run log's number format)."""
+        from .runlog import _fmt
+
+        lines = [",".join(self.columns)] + [",".join(_fmt(v) for v in row) for row in self.data]
+        Path(path).write_text("\n".join(lines) + "\n")
+
+
+class _Net:
+    """What :class:`~drivers.cyclic_io.CyclicIO` needs of a network to build its codecs (no bus traffic)."""
+
+    class _Notifier:
+        def add_listener(self, listener) -> None:
+            pass
+
+        def remove_listener(self, listener) -> None:
+            pass
+
+    def __init__(self) -> None:
+        self.bus = None
+        self.notifier = self._Notifier()
+
+
+@dataclass
+class _DriveView:
+    node_id: int
+    scaling: JointScaling
+    tpdos: tuple
+    rpdos: tuple
+
+
+@dataclass
+class _GaugeView:
+    node_id: int
+    scaling: GaugeScaling
+    tpdos: tuple
+
+
+def cyclic_io_for(cfg: RobotConfig, layout: dict | None = None) -> CyclicIO:
+    """The master's cyclic codecs for ``cfg`` with ``layout`` (``run.json``'s, default: the harness's)."""
+    from .runrecord import default_layout, pdo_from_dict
+
+    layout = layout or default_layout(cfg)
+    drives = [_DriveView(d["node_id"], JointScaling.from_params(cfg.drives[j]),
+                         tuple(pdo_from_dict(p) for p in d["tpdos"]), tuple(pdo_from_dict(p) for p in d["rpdos"]))
+              for j, d in enumerate(layout["drives"])]
+    g = layout.get("gauge")
+    gauge = None if g is None else _GaugeView(g["node_id"], GaugeScaling.from_params(cfg.gauge),
+                                              tuple(pdo_from_dict(p) for p in g["tpdos"]))
+    return CyclicIO(_Net(), drives, gauge, sync=_NoSync())  # type: ignore[arg-type]
+
+
+class _NoSync:
+    def send(self) -> float:
+        return 0.0
+
+
+@dataclass
+class _Setup:
+    """What a run needs that does not depend on the plant: controller design, trajectory, codecs."""
+
+    cfg: RobotConfig
+    trajectory: Any
+    design: Any
+    n_cycles: int
+
+
+_SETUP_CACHE: dict[tuple, _Setup] = {}
+
+
+def _setup(cfg: RobotConfig, trajectory: str, duration: float | None) -> _Setup:
+    """Design and trajectory for the controller's description (cached: sweeps reuse them)."""
+    from controllers.trajectory import trajectory_from_spec
+
+    from .design import design_loop
+
+    key = (cfg, trajectory, duration)
+    s = _SETUP_CACHE.get(key)
+    if s is None:
+        torque_fn, limit = rigid_torque_check(cfg)
+        traj, _ = trajectory_from_spec(trajectory, cfg, torque_fn, limit)
+        d = duration if duration is not None else traj.duration
+        s = _SETUP_CACHE[key] = _Setup(cfg, traj, design_loop(cfg, cfg.bus.rate_hz),
+                                       max(1, int(round(d * cfg.bus.rate_hz))))
+    return s
+
+
+def resolve(config: str | RobotConfig | None, rate: float | None) -> RobotConfig:
+    cfg = config if isinstance(config, RobotConfig) else load_config(config)
+    return with_rate(cfg, rate)
+
+
+def simulate(config: str | RobotConfig | None = None, *, plant_config: str | RobotConfig | None = None,
+             rate: float | None = None, trajectory: str = "pick-and-place", duration: float | None = None,
+             damping: bool = True, seed: int = 0, estimator: str = "fast",
+             max_missing_cycles: int = 3, controller: str | None = None,
+             controller_params: dict | None = None) -> SimResult:
+    """One closed-loop run without the bus (see the module docstring); returns columns, result and summary.
+
+    ``config``: the controller's description; ``plant_config``: the plant's (default: the same);
+    the plant runs on the controller's bus settings (rate, sync window), as ``run --plant-config``.
+    """
+    from .commands.run import summarize
+    from .control import build_host
+    from .session import Session, SessionOptions
+
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise UserError(f"--seed {seed!r}: must be a whole number >= 0")
+    cfg = resolve(config, rate)
+    plant = cfg if plant_config is None else dataclasses.replace(
+        plant_config if isinstance(plant_config, RobotConfig) else load_config(plant_config), bus=cfg.bus)
+    setup = _setup(cfg, trajectory, duration)
+    n_cycles = setup.n_cycles
+    name, params = Session._controller_choice(
+        SessionOptions(controller=controller, controller_params=controller_params, damping=damping), cfg)
+    manager = build_host(cfg, setup.design, setup.trajectory, name, params, estimator_mode=estimator)
+    manager.prepare(n_cycles)
+    P = 1.0 / cfg.bus.rate_hz
+    n = cfg.n_joints
+    io = cyclic_io_for(cfg)
+    lim = SafetyLimits.from_config(cfg, P, manager.tau_max, max_missing_cycles)
+
+    # ---- the plant: mechanics, sensors, drives' torque stage (the plant's own description)
+    mech = make_mechanics(plant)
+    rng = np.random.default_rng(seed)
+    gauge = StrainGauge(GaugeScaling.from_params(plant.gauge), plant.gauge.noise_std, rng)
+    enc = [Encoder(JointScaling.from_params(d)) for d in plant.drives[:n]]
+    stage = [TorqueStage(JointScaling.from_params(d)) for d in plant.drives[:n]]
+    limit_pm = [d.max_torque_permille for d in plant.drives[:n]]
+    brakes = [i for i, j in enumerate(plant.joints[:n]) if j.brake]
+
+    # TPDO payloads from the plant's values through the codecs of the layout: (codec, joint or -1) per frame
+    tx_codecs = _frame_owners(io)
+    # per drive: (COB-ID, codec, position of the target torque) of the RPDO that carries its torque
+    rx_torque = _torque_rpdos(io)
+
+    target = [0] * n
+    applied = [0] * n
+    got = [True] * len(io.frames)
+    rx = [0.0] * len(io.frames)
+    cols = log_columns(n)
+    rows: list[list] = []
+    nan = math.nan
+    res = LoopResult()
+    s0 = START_SYNCS
+    res.loop_start_s = s0 * P
+    zero = np.zeros(n)
+    last_fb = None
+    sat_run = [0] * n
+    tau_lim = [0.999999 * t for t in lim.torque_max]
+    last_q: list[float] | None = None
+    last_tau = np.zeros(n)
+    bad_run = 0
+    tip_of, strain_of = _readouts(mech)
+    N = mech.n
+    substeps = mech.substeps(P)
+    h_sub = P / substeps
+    kernel = mech._step_list
+    pad = [0.0] * (3 - n)
+    sw_on = statusword_for(State.OPERATION_ENABLED)
+    sw_off = statusword_for(State.SWITCH_ON_DISABLED)
+    cws = [_CW_ENABLE] * n
+    tx_cobs = io.tx_cob_ids
+    pos_of = [e.position for e in enc]
+    vel_of = [e.velocity for e in enc]
+    to_si = [st.to_si for st in stage]
+    commands = [st.command for st in stage]
+    packers = [(codec.keys, codec.encode, j) for codec, j in tx_codecs]
+    from .control import UnsafeCommand
+
+    wall0 = time.monotonic()
+    sync = 0
+    k = -1
+    while True:
+        sync += 1
+        enabled = sync >= ENABLE_SYNC
+        # 1. torques from the latched targets
+        if enabled:
+            for j in range(n):
+                applied[j] = commands[j](target[j], limit_pm[j])[0]
+        tau = [to_si[j](applied[j]) for j in range(n)]
+        # 2. sensors at the SYNC instant
+        x = mech._x
+        tip_true = tip_of(x)
+        counts = gauge.sample(strain_of(x))
+        sw = sw_on if enabled else sw_off
+        payloads = []
+        for keys, pack, j in packers:
+            if j < 0:
+                vals = {(0x6401, 1): counts}
+            else:
+                vals = {(0x6041, 0): sw, (0x6064, 0): pos_of[j](x[j]), (0x606C, 0): vel_of[j](x[N + j]),
+                        (0x6077, 0): applied[j]}
+            payloads.append(pack(*[vals[kk] for kk in keys]))
+        fb = io.decode(got, payloads, rx)
+        # 3. master
+        if sync <= s0:           # power sequence: holding torque from the previous cycle's feedback
+            tau_cmd = zero if last_fb is None else _hold(manager, last_fb)
+            last_fb = fb
+        else:
+            k = sync - s0 - 1
+            t_run = round((s0 + k) * P, 9)
+            ql, qdl = fb.q.tolist(), fb.qd.tolist()
+            bad = None
+            fault = None
+            out = None
+            if fb.strain_saturated:     # the loop's order: missing frames, saturation, speed, step, position
+                bad, bad_node = f"strain gauge (node {lim.gauge_node}) at its ADC's full scale", lim.gauge_node
+            else:
+                fault = lim.velocity_fault(qdl)
+                if fault is None and last_q is not None:
+                    step = lim.step_problem(ql, last_q, bad_run + 1)
+                    if step is not None:
+                        bad, bad_node = step
+            if fault is None and bad is not None:
+                bad_run += 1
+                if bad_run >= lim.max_missing_cycles:
+                    fault = Fault("feedback", f"feedback unusable for {bad_run} cycle(s) in a row: {bad}", bad_node)
+                else:
+                    try:
+                        out = manager.hold(k, last_tau)
+                        res.held_cycles += 1
+                    except UnsafeCommand as e:
+                        fault = Fault("command", e.reason)
+            elif fault is None:
+                bad_run = 0
+                last_q = ql
+                fault = lim.position_fault(ql)
+                if fault is None:
+                    try:
+                        out = manager.update(k, fb.q, fb.qd, fb.strain)
+                    except UnsafeCommand as e:
+                        fault = Fault("estimate" if e.reason.startswith("estimate") else "command", e.reason)
+                if fault is None:
+                    tl = out.tau.tolist()
+                    for j in range(n):
+                        if abs(tl[j]) >= tau_lim[j]:
+                            sat_run[j] += 1
+                            if sat_run[j] >= lim.saturation_cycles:
+                                fault = Fault("saturation", f"joint {j + 1} (node {lim.node(j)}): torque at the "
+                                                            f"drive's limit {lim.torque_max[j]:g} N*m for "
+                                                            f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
+                                              lim.node(j))
+                        else:
+                            sat_run[j] = 0
+            if fault is not None:
+                res.stop(dataclasses.replace(fault, t=t_run))
+                break
+            tl = out.tau.tolist()
+            tau_cmd = last_tau = out.tau
+            row = [k * P, k, 0.0, nan, nan, nan, 0, 0 if bad is None else 1]
+            qa, ra, ta, qt = fb.torque.tolist(), out.q_ref.tolist(), tl, x
+            for j in range(n):
+                row += (ql[j], qdl[j], ra[j], ta[j], qa[j], qt[j], tau[j])
+            row += (fb.strain, out.tip_estimate, tip_true)
+            rows.append(row)
+            res.cycles = k + 1
+        # RPDO bytes -> the drives' latched targets
+        frames = dict(zip(tx_cobs, io.encode(tau_cmd, cws)))
+        for j, (cob_id, codec, pos) in enumerate(rx_torque):
+            target[j] = codec.decode(frames[cob_id])[pos]
+        # 4. mechanics (brakes hold disabled joints)
+        t3 = tau + pad
+        xn = kernel(x, t3[0], t3[1], t3[2], h_sub, substeps)
+        if not enabled:
+            for i in brakes:
+                xn[i] = x[i]
+                xn[N + i] = 0.0
+        mech._x = xn
+        mech._t += P
+        if not math.isfinite(sum(xn)):
+            res.stop(Fault("exception", "the plant's mechanics diverged", t=round(sync * P, 9)))
+            break
+        if k == n_cycles - 1:
+            break
+    res.wall_s = time.monotonic() - wall0
+    data = np.array(rows, dtype=float).reshape(len(rows), len(cols))
+    sim = SimResult(cols, data, res)
+    sim.summary = summarize(sim, res, cfg, setup.trajectory, cfg.bus.rate_hz, damping, Path("-"))
+    return sim
+
+
+def _hold(manager, fb) -> np.ndarray:
+    q = np.asarray(fb.q, dtype=float)
+    return manager.holding_torque(q) if np.all(np.isfinite(q)) else np.zeros(len(q))
+
+
+def _readouts(mech) -> tuple:
+    """(tip deflection, surface strain at the gauge) of a mechanics state list, as its properties compute them."""
+    from .plant.physics import FiveBarMechanics
+
+    if isinstance(mech, FiveBarMechanics):
+        model, a, th = mech.model, mech.cfg.beam.gauge_position, mech.cfg.beam.thickness
+        tip = model.modes.tip
+        sv = model.modes.surface_strain(a, th)
+        N = mech.n
+
+        def tip_of(x):
+            return float(tip @ np.asarray(x[3:N], float))
+
+        def strain_of(x):
+            return float(np.asarray(x[3:N], float) @ sv)
+
+        return tip_of, strain_of
+    N = mech.n
+    tipv, gv = mech._tip, mech._gauge
+    return (lambda x: float(tipv @ np.asarray(x[1:N]))), (lambda x: float(gv @ np.asarray(x[1:N])))
+
+
+def _frame_owners(io: CyclicIO) -> list[tuple[PdoCodec, int]]:
+    """(codec, joint or -1 for the gauge) of each TPDO frame, in the order of ``io.frames``."""
+    return list(zip(io._codecs, io._frame_joint))
+
+
+def _torque_rpdos(io: CyclicIO) -> list[tuple[int, PdoCodec, int]]:
+    """Per drive (joint order): COB-ID, codec and value position of the RPDO mapping its target torque."""
+    out = []
+    for d in io.drives:
+        for spec in d.rpdos:
+            codec = PdoCodec.compile(spec)
+            if (0x6071, 0) in codec.keys:
+                out.append((spec.cob_id, codec, codec.keys.index((0x6071, 0))))
+                break
+        else:
+            raise UserError(f"node {d.node_id}: no RPDO maps the target torque 0x6071")
+    return out

@@ -1,0 +1,77 @@
+"""The bus-less lockstep path against the CAN path: the same records and the same summary, value for value."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from fivebar_hil.commands.run import summarize
+from fivebar_hil.config import load_config
+from fivebar_hil.session import Session, SessionOptions
+from fivebar_hil.sim import simulate
+
+#: what only the bus path has: the machine's timing and the safe stop's protocol
+BUS_ONLY = {"wall_s", "log_dir", "safe_stop_s", "safe_stop"}
+#: columns that time the machine (the bus-less path has no bus to time)
+TIMING = {"sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us"}
+
+
+def _config(tmp_path) -> str:
+    """The default robot with heartbeat consumer times of 10 s: a loaded machine may starve the heartbeat
+    threads of a lockstep run for longer than 300 ms; what is compared here is the physics."""
+    path = tmp_path / "robot.toml"
+    path.write_text('base = "fivebar"\n[bus]\nheartbeat_consumer_ms = 10000\n')
+    return str(path)
+
+
+def _can_run(tmp_path, **kw):
+    kw.setdefault("config", _config(tmp_path))
+    s = Session(SessionOptions(log_dir=str(tmp_path / "run"), **kw))
+    res = s.execute()
+    return s, res, summarize(s.log, res, s.cfg, s.trajectory, s.rate, kw.get("damping", True), s.log_dir)
+
+
+def _compare(session, summary, sim) -> None:
+    a = {k: v for k, v in summary.items() if k not in BUS_ONLY}
+    b = {k: v for k, v in sim.summary.items() if k not in BUS_ONLY}
+    assert a == b
+    log = session.log
+    assert log.n == sim.n
+    for name in log.columns:
+        if name in TIMING:
+            continue
+        np.testing.assert_array_equal(log.column(name), sim.column(name), err_msg=name)
+
+
+def test_default_move_same_as_the_can_path(tmp_path) -> None:
+    session, res, summary = _can_run(tmp_path, seed=7)
+    assert res.stopped_by == "completed"
+    _compare(session, summary, simulate(_config(tmp_path), seed=7))
+
+
+def test_other_plant_rate_and_no_damping_same_as_the_can_path(tmp_path) -> None:
+    """A plant that is not the controller's (stiffer strip, heavier payload, more friction) at 250 Hz."""
+    base = load_config(_config(tmp_path))
+    plant = dataclasses.replace(
+        base, beam=dataclasses.replace(base.beam, youngs_modulus=1.25 * base.beam.youngs_modulus, payload_mass=0.3),
+        joints=tuple(dataclasses.replace(j, viscous=1.5 * j.viscous, coulomb=1.5 * j.coulomb) for j in base.joints))
+    kw = dict(seed=3, rate=250.0, plant_config=plant, duration=2.0, damping=False)
+    session, res, summary = _can_run(tmp_path, **kw)
+    sim = simulate(base, seed=3, rate=250.0, plant_config=plant, duration=2.0, damping=False)
+    _compare(session, summary, sim)
+    # and the plant did differ: the controller's own plant gives another record
+    other = simulate(base, seed=3, rate=250.0, duration=2.0, damping=False)
+    assert not np.array_equal(other.column("tip_true"), sim.column("tip_true"))
+
+
+def test_a_stop_by_the_loop_checks_same_as_the_can_path(tmp_path) -> None:
+    """A plant the design cannot hold (a strip 3 % as stiff): the same stop, at the same cycle, same reason."""
+    base = load_config(_config(tmp_path))
+    soft = dataclasses.replace(base.beam, youngs_modulus=0.03 * base.beam.youngs_modulus)
+    plant = dataclasses.replace(base, beam=soft)
+    session, res, summary = _can_run(tmp_path, seed=1, plant_config=plant)
+    sim = simulate(base, seed=1, plant_config=plant)
+    if res.stopped_by == "completed":
+        pytest.fail("the soft strip was expected to trip a check; pick a plant that does")
+    _compare(session, summary, sim)
