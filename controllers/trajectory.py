@@ -428,7 +428,7 @@ class ChirpTrajectory(PPolyTrajectory):
     start_hold: float
 
 
-def chirp(cfg: RobotConfig, *, band_hz: Sequence[float] | None = None, sweep_time: float = 24.0,
+def chirp(cfg: RobotLimits, *, band_hz: Sequence[float] | None = None, sweep_time: float = 24.0,
           amplitude: float = 0.015, speed_fraction: float = 0.3, torque_fraction: float = 0.25,
           taper: float = 0.5, start_hold: float = 0.2, rest: float = 2.0,
           torque_fn: TorqueFn | None = None, torque_limit: ArrayLike | None = None,
@@ -451,22 +451,24 @@ def chirp(cfg: RobotConfig, *, band_hz: Sequence[float] | None = None, sweep_tim
     the exact position, velocity and acceleration at knots ``knot_step`` s apart.
     """
     if band_hz is None:
-        b = cfg.beam
+        b = getattr(cfg, "beam", None)
+        if b is None:
+            raise InputError(f"{cfg.source}: chirp: give band_hz (the robot description has no flexible link)")
         f = clamped_free_hz(b.length, b.ei, b.rho, b.payload_mass, 2)
         band_hz = (0.5 * float(f[0]), 1.5 * float(f[1]))
     f_lo, f_hi = (float(v) for v in band_hz)
     if not (math.isfinite(f_lo) and math.isfinite(f_hi) and 0 < f_lo < f_hi):
-        raise UserError(f"chirp: band {f_lo:g}-{f_hi:g} Hz: needs 0 < f_lo < f_hi")
+        raise InputError(f"chirp: band {f_lo:g}-{f_hi:g} Hz: needs 0 < f_lo < f_hi")
     for name, v in (("sweep_time", sweep_time), ("amplitude", amplitude), ("taper", taper)):
         if not (math.isfinite(v) and v > 0):
-            raise UserError(f"chirp: {name} = {v!r}: must be > 0")
+            raise InputError(f"chirp: {name} = {v!r}: must be > 0")
     if not (0 < speed_fraction <= 1 and 0 < torque_fraction <= 1):
-        raise UserError("chirp: speed_fraction and torque_fraction must be in (0, 1]")
+        raise InputError("chirp: speed_fraction and torque_fraction must be in (0, 1]")
     h, lo, hi = _joint_arrays(cfg)
     room = min(h[0] - lo[0], hi[0] - h[0])
     a0 = min(float(amplitude), 0.5 * room)
     if not a0 > 0:
-        raise UserError(f"{cfg.source}: chirp: joint q1 starts at its limit; no room to move")
+        raise InputError(f"{cfg.source}: chirp: joint q1 starts at its limit; no room to move")
     vmax = cfg.joints[0].velocity_max
     inertia = None
     if torque_fn is not None and torque_limit is not None:

@@ -54,7 +54,7 @@ def test_chirp_covers_the_first_two_modes_within_the_limits() -> None:
 
 
 def test_chirp_band_is_checked() -> None:
-    from fivebar_hil.errors import UserError
+    from controllers.errors import InputError
 
-    with pytest.raises(UserError, match="band"):
+    with pytest.raises(InputError, match="band"):
         chirp(CFG, band_hz=(10.0, 5.0))
