@@ -27,7 +27,7 @@ Typical use::
 
     bus = open_bus(args.interface, args.channel, args.bitrate)
     network = open_network(bus)
-    master = Master(network, cfg)
+    master = Master(network, setup)             # a MasterSetup: fivebar_hil.devices.master_setup(cfg)
     try:
         master.startup()                       # DeviceError on any device problem
         master.run_power_sequence()            # all drives OPERATION ENABLED

@@ -16,7 +16,6 @@ cycle's TPDO, one transition per cycle, with a timeout per transition.
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +23,6 @@ from typing import Any
 
 import canopen
 from canopen.objectdictionary import ObjectDictionary
-
-from fivebar_hil.config import RobotConfig
 
 from .cia402_states import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN, State,
                             controlword_towards, decode_statusword)
@@ -50,6 +47,8 @@ COMMAND_OBJECTS: dict[tuple[int, int], str] = {
 FIXED_COMMAND_VALUES: dict[tuple[int, int], int] = {
     (Obj.MODES_OF_OPERATION, 0): MODE_CST,
 }
+#: how a drive's PDO mapping is set up: written by the harness, or the drive's own verified and used
+MAPPING_MODES = ("write", "verify")
 #: CiA 402 abort connection option codes (0x6007)
 ABORT_CONNECTION_OPTIONS = {0: "no action", 1: "fault signal", 2: "disable voltage", 3: "quick stop"}
 
@@ -65,6 +64,13 @@ class DriveSetup:
     ``abort_connection_option`` (0x6007, see :data:`ABORT_CONNECTION_OPTIONS`).
     ``shared_rpdo``: the drive's torque is slot ``slot`` of the shared RPDO of
     ``n_drives`` slots, its controlword an event-driven RPDO2.
+    ``expected_vendor`` / ``expected_product``: 0x1018:01 / :02 the drive must
+    show (``None``: not checked); ``eds``: the drive's EDS (path or
+    :class:`ObjectDictionary`).  ``mapping``: ``"write"`` (the harness writes
+    its PDO layout) or ``"verify"`` (the drive's own mapping is read and used
+    if the cyclic path can work with it).  ``tpdos`` / ``rpdos``: the PDOs to
+    write, in place of :meth:`default_layout` (PDO number from the name,
+    ``"tpdo3"`` -> TPDO3; empty: the default).
     """
 
     node_id: int
@@ -81,28 +87,26 @@ class DriveSetup:
     expected_vendor: int | None = None
     expected_product: int | None = None
     eds: Any = DRIVE_EDS
+    mapping: str = "write"
+    tpdos: tuple[PdoSpec, ...] = ()
+    rpdos: tuple[PdoSpec, ...] = ()
 
     def __post_init__(self) -> None:
         if self.abort_connection_option not in ABORT_CONNECTION_OPTIONS:
             raise ValueError(f"abort connection option {self.abort_connection_option}: must be one of "
                              + ", ".join(f"{k} ({v})" for k, v in ABORT_CONNECTION_OPTIONS.items()))
+        if self.mapping not in MAPPING_MODES:
+            raise ValueError(f"mapping {self.mapping!r}: must be one of {', '.join(MAPPING_MODES)}")
 
-    @classmethod
-    def from_config(cls, cfg: RobotConfig, joint: int, **overrides: Any) -> "DriveSetup":
-        """The set-up of the drive of joint ``joint`` (0-based) from a robot configuration."""
-        d = cfg.drives[joint]
-        b = cfg.bus
-        base = cls(node_id=d.node_id, scaling=JointScaling.from_params(d),
-                   cycle_period_us=int(round(1e6 / b.rate_hz)), sync_window_us=b.sync_window_us,
-                   heartbeat_ms=b.heartbeat_ms, master_node_id=b.master_node_id,
-                   master_heartbeat_timeout_ms=b.heartbeat_consumer_ms, shared_rpdo=b.shared_rpdo,
-                   slot=joint, n_drives=cfg.n_joints)
-        return dataclasses.replace(base, **overrides) if overrides else base
-
-    def layout(self) -> tuple[tuple[PdoSpec, ...], tuple[PdoSpec, ...]]:
-        """The harness's PDO layout for this drive: (TPDOs, RPDOs)."""
+    def default_layout(self) -> tuple[tuple[PdoSpec, ...], tuple[PdoSpec, ...]]:
+        """The harness's PDO layout for this drive on the predefined connection set: (TPDOs, RPDOs)."""
         return (drive_tpdos(self.node_id),
                 drive_rpdos(self.node_id, shared=self.shared_rpdo, slot=self.slot, n_drives=self.n_drives))
+
+    def layout(self) -> tuple[tuple[PdoSpec, ...], tuple[PdoSpec, ...]]:
+        """The PDO layout the harness writes (or, with ``mapping = "verify"``, compares with): (TPDOs, RPDOs)."""
+        tp, rp = self.default_layout()
+        return (self.tpdos or tp, self.rpdos or rp)
 
 
 class Cia402Drive(CanopenDevice):
@@ -152,7 +156,8 @@ class Cia402Drive(CanopenDevice):
             self.initial_state = decode_statusword(self.read(Obj.STATUSWORD))
         except DeviceError:
             self.initial_state = None
-        if o.verify_only:
+        verify = o.verify_only or s.mapping == "verify"
+        if verify:
             tp, rp = self.read_pdos("tpdo"), self.read_pdos("rpdo")
         else:
             want_t, want_r = s.layout()
@@ -160,7 +165,7 @@ class Cia402Drive(CanopenDevice):
         self.tpdos = self.select_tpdos(tp, FEEDBACK_OBJECTS)
         self.rpdos = self.select_rpdos(rp, COMMAND_OBJECTS, {k: "fixed" for k in FIXED_COMMAND_VALUES})
         self.report.tpdos, self.report.rpdos = self.tpdos, self.rpdos
-        if o.verify_only:
+        if verify:
             want_t, want_r = s.layout()
             for used, wanted in ((self.tpdos, want_t), (self.rpdos, want_r)):
                 if [describe_layout(x) for x in used] != [describe_layout(x) for x in wanted]:

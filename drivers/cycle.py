@@ -1,9 +1,11 @@
 """The CAN frames of one CANopen control cycle, and the background traffic around it.
 
-Built from a :class:`~fivebar_hil.config.RobotConfig` and the PDO layouts of
-:mod:`drivers.objects`; identifiers are taken from there, never restated.
+Built from a :class:`~drivers.master.MasterSetup`: each drive's and the
+gauge's PDO layout is the one its set-up writes (:meth:`DriveSetup.layout`,
+:meth:`GaugeSetup.layout`, from :mod:`drivers.objects`), so identifiers are
+never restated here.
 
-One cycle (period ``1 / cfg.bus.rate_hz`` s), in the order it crosses the bus:
+One cycle (period ``setup.period_s``), in the order it crosses the bus:
 
 1. ``sync``: the master's SYNC (DLC 0, no counter);
 2. ``tpdo``: every synchronous TPDO of the drives and of the gauge node, sent
@@ -15,7 +17,7 @@ One cycle (period ``1 / cfg.bus.rate_hz`` s), in the order it crosses the bus:
 
 Besides the cycle: ``event`` frames (the shared layout's per-drive controlword
 RPDO2, sent only when a controlword changes) and ``heartbeat`` frames (every
-device and the master, each every ``cfg.bus.heartbeat_ms``).  SDO, NMT and
+device and the master, each every ``setup.heartbeat_ms``).  SDO, NMT and
 EMCY traffic is not periodic and is not listed.
 """
 from __future__ import annotations
@@ -23,11 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .objects import (HEARTBEAT_BASE, SYNC_COB_ID, TRANS_SYNC_EVERY, PdoSpec, drive_rpdos, drive_tpdos,
-                      gauge_tpdos)
+from .objects import HEARTBEAT_BASE, SYNC_COB_ID, TRANS_SYNC_EVERY, PdoSpec
 
 if TYPE_CHECKING:  # pragma: no cover
-    from fivebar_hil.config import RobotConfig
+    from .master import MasterSetup
 
 #: Frame groups, in cycle order, then the traffic outside the cycle.
 GROUPS = ("sync", "tpdo", "rpdo", "event", "heartbeat")
@@ -61,67 +62,64 @@ def _drive_label(i: int, node_id: int) -> str:
     return f"drive {i + 1} (node {node_id})"
 
 
-def cycle_frames(cfg: "RobotConfig", shared_rpdo: bool | None = None) -> tuple[CycleFrame, ...]:
+def cycle_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
     """The frames sent once per cycle: SYNC, then the TPDOs, then the RPDOs.
 
-    ``shared_rpdo`` (default ``cfg.bus.shared_rpdo``) selects the shared
-    layout: one RPDO with one 16-bit torque slot per drive (slot = the drive's
-    position in ``cfg.drives``), received by all drives.
+    In the shared-RPDO layout (``DriveSetup.shared_rpdo``) one RPDO with one
+    16-bit torque slot per drive is received by all drives: one frame on the wire.
     """
-    shared = cfg.bus.shared_rpdo if shared_rpdo is None else bool(shared_rpdo)
     frames = [CycleFrame("SYNC", SYNC_COB_ID, SYNC_DLC, "master", "sync")]
 
     tpdos: list[CycleFrame] = []
-    for i, d in enumerate(cfg.drives):
-        for spec in drive_tpdos(d.node_id):
+    for i, d in enumerate(setup.drives):
+        for spec in d.layout()[0]:
             if spec.transmission_type == TRANS_SYNC_EVERY:
                 tpdos.append(CycleFrame(f"drive {i + 1} {spec.name.upper()}", spec.cob_id, spec.dlc,
                                         _drive_label(i, d.node_id), "tpdo", spec))
-    for spec in gauge_tpdos(cfg.gauge.node_id):
-        if spec.transmission_type == TRANS_SYNC_EVERY:
-            tpdos.append(CycleFrame(f"gauge {spec.name.upper()}", spec.cob_id, spec.dlc,
-                                    f"gauge (node {cfg.gauge.node_id})", "tpdo", spec))
+    if setup.gauge is not None:
+        for spec in setup.gauge.layout():
+            if spec.transmission_type == TRANS_SYNC_EVERY:
+                tpdos.append(CycleFrame(f"gauge {spec.name.upper()}", spec.cob_id, spec.dlc,
+                                        f"gauge (node {setup.gauge.node_id})", "tpdo", spec))
     frames += sorted(tpdos, key=lambda f: f.cob_id)
 
     rpdos: dict[int, CycleFrame] = {}
-    n = len(cfg.drives)
-    for i, d in enumerate(cfg.drives):
-        for spec in drive_rpdos(d.node_id, shared=shared, slot=i, n_drives=n):
+    n = len(setup.drives)
+    for i, d in enumerate(setup.drives):
+        for spec in d.layout()[1]:
             if spec.transmission_type != TRANS_SYNC_EVERY:
                 continue
             if spec.cob_id in rpdos:  # the shared frame: one on the wire for all drives
                 if rpdos[spec.cob_id].dlc != spec.dlc:
                     raise ValueError(f"RPDO 0x{spec.cob_id:03X} mapped with different lengths by the drives")
                 continue
-            name = (f"shared {spec.name.upper()} ({n} torque slots)" if shared
+            name = (f"shared {spec.name.upper()} ({n} torque slots)" if d.shared_rpdo
                     else f"drive {i + 1} {spec.name.upper()}")
             rpdos[spec.cob_id] = CycleFrame(name, spec.cob_id, spec.dlc, "master", "rpdo", spec)
     frames += sorted(rpdos.values(), key=lambda f: f.cob_id)
     return tuple(frames)
 
 
-def event_frames(cfg: "RobotConfig", shared_rpdo: bool | None = None) -> tuple[CycleFrame, ...]:
+def event_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
     """Event-driven PDOs of the master (not sent every cycle).
 
     Shared layout: each drive's controlword RPDO2, sent when its controlword
     changes.  Default layout: none (the controlword rides in RPDO1 every cycle).
     """
-    shared = cfg.bus.shared_rpdo if shared_rpdo is None else bool(shared_rpdo)
     out = []
-    n = len(cfg.drives)
-    for i, d in enumerate(cfg.drives):
-        for spec in drive_rpdos(d.node_id, shared=shared, slot=i, n_drives=n):
+    for i, d in enumerate(setup.drives):
+        for spec in d.layout()[1]:
             if spec.transmission_type != TRANS_SYNC_EVERY:
                 out.append(CycleFrame(f"drive {i + 1} {spec.name.upper()} (controlword)", spec.cob_id, spec.dlc,
                                       "master", "event", spec))
     return tuple(out)
 
 
-def heartbeat_frames(cfg: "RobotConfig") -> tuple[CycleFrame, ...]:
-    """Heartbeats of every device and of the master, each every ``cfg.bus.heartbeat_ms`` ms."""
-    period = cfg.bus.heartbeat_ms / 1000.0
-    nodes = [(f"drive {i + 1}", d.node_id) for i, d in enumerate(cfg.drives)]
-    nodes.append(("gauge", cfg.gauge.node_id))
-    nodes.append(("master", cfg.bus.master_node_id))
+def heartbeat_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
+    """Heartbeats of every device (each at its set-up's ``heartbeat_ms``) and of the master (``setup.heartbeat_ms``)."""
+    nodes = [(f"drive {i + 1}", d.node_id, d.heartbeat_ms) for i, d in enumerate(setup.drives)]
+    if setup.gauge is not None:
+        nodes.append(("gauge", setup.gauge.node_id, setup.gauge.heartbeat_ms))
+    nodes.append(("master", setup.master_node_id, setup.heartbeat_ms))
     return tuple(CycleFrame(f"heartbeat {who}", HEARTBEAT_BASE + node, HEARTBEAT_DLC, f"{who} (node {node})",
-                            "heartbeat", None, period) for who, node in nodes)
+                            "heartbeat", None, ms / 1000.0) for who, node, ms in nodes)

@@ -45,3 +45,7 @@ class MappingError(DeviceError):
 
 class StateTimeout(DeviceError):
     """A state (NMT or CiA 402 power state) was not reached in time."""
+
+
+class BusError(Exception):
+    """The CAN bus cannot be opened, or its options are wrong: a one-line message naming the options."""

@@ -7,13 +7,10 @@ ADC counts) on every SYNC, written or verified; NMT start.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import canopen
-
-from fivebar_hil.config import RobotConfig
 
 from .device import GAUGE_EDS, CanopenDevice, DeviceReport, StartupOptions
 from .objects import Obj, PdoSpec, gauge_tpdos
@@ -36,14 +33,6 @@ class GaugeSetup:
     expected_vendor: int | None = None
     expected_product: int | None = None
     eds: Any = GAUGE_EDS
-
-    @classmethod
-    def from_config(cls, cfg: RobotConfig, **overrides: Any) -> "GaugeSetup":
-        b = cfg.bus
-        base = cls(node_id=cfg.gauge.node_id, scaling=GaugeScaling.from_params(cfg.gauge),
-                   cycle_period_us=int(round(1e6 / b.rate_hz)), heartbeat_ms=b.heartbeat_ms,
-                   master_node_id=b.master_node_id, master_heartbeat_timeout_ms=b.heartbeat_consumer_ms)
-        return dataclasses.replace(base, **overrides) if overrides else base
 
     def layout(self) -> tuple[PdoSpec, ...]:
         return gauge_tpdos(self.node_id)

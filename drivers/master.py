@@ -1,8 +1,9 @@
 """The CANopen master: the robot's drives and gauge started up and run as one cyclic I/O unit.
 
-:class:`Master` builds one :class:`~drivers.cia402.Cia402Drive` per joint
-(``cfg.n_joints``: 3 for the 5-bar, 1 for the single link; joint j on
-``cfg.drives[j].node_id``) and the :class:`~drivers.gauge.StrainGauge`,
+:class:`Master` builds one :class:`~drivers.cia402.Cia402Drive` per
+:class:`~drivers.cia402.DriveSetup` of its :class:`MasterSetup` (joint j on
+``setup.drives[j].node_id``: 3 drives for the 5-bar, 1 for the single link)
+and the :class:`~drivers.gauge.StrainGauge` of ``setup.gauge``,
 runs the master heartbeat, supervises the devices' heartbeats and EMCYs,
 and after :meth:`Master.startup` offers :attr:`Master.io`, a
 :class:`~drivers.cyclic_io.CyclicIO`, plus one
@@ -32,13 +33,11 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import can
 import canopen
 import numpy as np
-
-from fivebar_hil.config import RobotConfig
 
 from .cia402 import Cia402Drive, DriveSetup, PowerControl
 from .cia402_states import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, State, decode_statusword
@@ -51,7 +50,7 @@ from .heartbeat import HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer
 from .objects import NmtState
 from .sync import SyncProducer
 
-__all__ = ["Master", "CyclicIO", "Feedback", "BusAlert", "BusErrorMonitor", "SafeStopReport"]
+__all__ = ["Master", "MasterSetup", "CyclicIO", "Feedback", "BusAlert", "BusErrorMonitor", "SafeStopReport"]
 
 #: SocketCAN error class bit "bus off" in an error frame's identifier (linux/can/error.h)
 CAN_ERR_BUSOFF = 0x00000040
@@ -177,35 +176,49 @@ class SafeStopReport:
         return out
 
 
-class Master:
-    """All devices of robot ``cfg`` on ``network``.
+@dataclass(frozen=True)
+class MasterSetup:
+    """What the master runs: the drives (joint order) and the gauge (``None``: none), the cycle and heartbeats.
 
-    ``drive_overrides[j]`` / ``gauge_overrides``: fields of
-    :class:`~drivers.cia402.DriveSetup` / :class:`~drivers.gauge.GaugeSetup`
-    to change (e.g. ``eds``, ``expected_vendor``, ``abort_connection_option``).
+    ``period_s``: the SYNC period (s); ``master_node_id``: node ID of the
+    master's heartbeat (``heartbeat_ms``, ms, also the devices' producer time);
+    ``heartbeat_consumer_ms``: how long a device's heartbeat may be missing (ms).
+    """
+
+    drives: tuple[DriveSetup, ...]
+    gauge: GaugeSetup | None
+    period_s: float
+    master_node_id: int = 127
+    heartbeat_ms: int = 100
+    heartbeat_consumer_ms: int = 300
+
+    def __post_init__(self) -> None:
+        if not self.drives:
+            raise ValueError("a master needs at least one drive")
+        if not self.period_s > 0:
+            raise ValueError(f"period {self.period_s!r} s: must be > 0")
+
+
+class Master:
+    """All devices of ``setup`` (a :class:`MasterSetup`) on ``network``.
+
     ``transition_timeout`` (s) per CiA 402 transition; ``sync_counter`` the
     SYNC counter overflow (0: no counter).
     """
 
-    def __init__(self, network: canopen.Network, cfg: RobotConfig, options: StartupOptions = StartupOptions(), *,
-                 drive_overrides: Sequence[Mapping[str, Any]] | None = None,
-                 gauge_overrides: Mapping[str, Any] | None = None,
-                 transition_timeout: float = 0.5, sync_counter: int = 0, with_gauge: bool = True):
+    def __init__(self, network: canopen.Network, setup: MasterSetup, options: StartupOptions = StartupOptions(), *,
+                 transition_timeout: float = 0.5, sync_counter: int = 0):
+        if not isinstance(setup, MasterSetup):
+            raise TypeError(f"Master needs a MasterSetup, not {type(setup).__name__}")
         self.network = network
-        self.cfg = cfg
+        self.setup = setup
         self.options = options
-        n = cfg.n_joints
-        ovr = list(drive_overrides) if drive_overrides is not None else [{}] * n
-        if len(ovr) != n:
-            raise ValueError(f"drive_overrides has {len(ovr)} entries for {n} drives")
-        self.drives = [Cia402Drive(network, DriveSetup.from_config(cfg, j, **ovr[j]), options) for j in range(n)]
-        self.gauge = (StrainGauge(network, GaugeSetup.from_config(cfg, **(gauge_overrides or {})), options)
-                      if with_gauge else None)
+        self.drives = [Cia402Drive(network, d, options) for d in setup.drives]
+        self.gauge = StrainGauge(network, setup.gauge, options) if setup.gauge is not None else None
         self.devices: list[CanopenDevice] = [*self.drives, *([self.gauge] if self.gauge else [])]
-        b = cfg.bus
-        self.heartbeat = HeartbeatProducer(network.bus, b.master_node_id, b.heartbeat_ms / 1000.0)
+        self.heartbeat = HeartbeatProducer(network.bus, setup.master_node_id, setup.heartbeat_ms / 1000.0)
         self.peers = HeartbeatConsumer.for_nodes(network, [d.node_id for d in self.devices],
-                                                 b.heartbeat_consumer_ms / 1000.0)
+                                                 setup.heartbeat_consumer_ms / 1000.0)
         self.emcy = EmcyMonitor(network, [d.node_id for d in self.devices])
         self.sync = SyncProducer(network.bus, counter_overflow=sync_counter)
         self.power = [PowerControl(d.node_id, transition_timeout) for d in self.drives]
@@ -215,7 +228,7 @@ class Master:
         self.bus_errors = BusErrorMonitor(network.bus)
         self._bus_listening = False
         self.io: CyclicIO | None = None
-        self.period = b.period
+        self.period = setup.period_s
 
     @property
     def n_joints(self) -> int:
@@ -241,7 +254,7 @@ class Master:
             self.io.close()
         self.io = CyclicIO(self.network, self.drives, self.gauge, self.sync)
         for d in self.devices:
-            d.nmt_start(self.cfg.bus.heartbeat_ms / 1000.0)
+            d.nmt_start(self.setup.heartbeat_ms / 1000.0)
         self.peers.monitor()
         return [d.report for d in self.devices]
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from fivebar_hil.config import DriveParams, GaugeParams
-
 INT16_MIN, INT16_MAX = -(1 << 15), (1 << 15) - 1
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
 
@@ -32,11 +30,6 @@ class JointScaling:
     rated_torque: float
     max_torque_permille: int = 1000
     velocity_divisor: int = 1
-
-    @classmethod
-    def from_params(cls, p: DriveParams) -> "JointScaling":
-        return cls(p.gear_ratio, p.encoder_increments, p.rated_torque, p.max_torque_permille,
-                   p.velocity_increments_per_s)
 
     @property
     def rad_per_increment(self) -> float:
@@ -83,14 +76,14 @@ class JointScaling:
 
 @dataclass(frozen=True)
 class GaugeScaling:
-    """Strain gauge chain: surface strain <-> signed ADC counts (see GaugeParams.strain_per_count)."""
+    """Strain gauge chain: surface strain <-> signed ADC counts.
+
+    ``strain_per_count``: surface strain of one ADC count (gauge factor, bridge,
+    amplifier and ADC together); ``adc_bits``: signed ADC resolution.
+    """
 
     strain_per_count: float
     adc_bits: int = 16
-
-    @classmethod
-    def from_params(cls, p: GaugeParams) -> "GaugeScaling":
-        return cls(p.strain_per_count, p.adc_bits)
 
     @property
     def count_min(self) -> int:

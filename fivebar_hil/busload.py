@@ -18,6 +18,8 @@ from typing import Any
 
 from drivers.cycle import CycleFrame, cycle_frames, event_frames, heartbeat_frames
 
+from .devices import master_setup
+
 from .config import RobotConfig
 from .errors import UserError
 
@@ -242,9 +244,10 @@ def check_rate(cfg: RobotConfig, rate_hz: float | None = None, bitrate: int | No
     rate = float(rate)
     frac = float(frac)
 
-    frames = tuple(_load(f) for f in cycle_frames(cfg, shared))
-    events = tuple(_load(f) for f in event_frames(cfg, shared))
-    beats = tuple(_load(f) for f in heartbeat_frames(cfg))
+    setup = master_setup(dataclasses.replace(cfg, bus=dataclasses.replace(bus, shared_rpdo=shared)))
+    frames = tuple(_load(f) for f in cycle_frames(setup))
+    events = tuple(_load(f) for f in event_frames(setup))
+    beats = tuple(_load(f) for f in heartbeat_frames(setup))
     worst = sum(f.bits_worst for f in frames)
     nominal = sum(f.bits_nominal for f in frames)
     bg_worst = sum(f.bits_worst / f.frame.period_s for f in beats)

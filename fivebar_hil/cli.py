@@ -15,7 +15,7 @@ import sys
 from typing import NoReturn
 
 from . import __version__
-from .errors import ConfigError, InputError
+from .errors import INPUT_ERRORS
 
 #: sub-command name -> module implementing it
 COMMANDS = {
@@ -24,6 +24,7 @@ COMMANDS = {
     "plant": "fivebar_hil.commands.plant",
     "run": "fivebar_hil.commands.run",
     "timing": "fivebar_hil.commands.timing",
+    "check": "fivebar_hil.commands.check",
 }
 
 
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
-    except (InputError, ConfigError) as e:
+    except INPUT_ERRORS as e:
         print(f"fivebar-hil {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -40,12 +40,16 @@ class ConfigError(ValueError):
 
 
 def _f(default: Any, unit: str, doc: str, *, gt: float | None = None, ge: float | None = None,
-       le: float | None = None, lt: float | None = None, choices: tuple | None = None) -> Any:
-    """A dataclass field carrying its unit, documentation and allowed range."""
-    meta = {"unit": unit, "doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices}
+       le: float | None = None, lt: float | None = None, choices: tuple | None = None,
+       items: str | None = None) -> Any:
+    """A dataclass field carrying its unit, documentation and allowed range.
+
+    ``items="int"``: a list of whole numbers of any length, each within the range.
+    """
+    meta = {"unit": unit, "doc": doc, "gt": gt, "ge": ge, "le": le, "lt": lt, "choices": choices, "items": items}
     if isinstance(default, (list, tuple)):
-        items = tuple(default)
-        return field(default_factory=lambda: items, metadata=meta)
+        frozen = tuple(default)
+        return field(default_factory=lambda: frozen, metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -130,6 +134,19 @@ class DriveParams:
     max_torque_permille: int = _f(2000, "per-mille", "torque limit (object 0x6072) in per-mille of rated",
                                    ge=1, le=65535)
     velocity_increments_per_s: int = _f(1, "-", "velocity actual 0x606C unit: increments/s divided by this", ge=1)
+    eds: str = _f("", "-", "the drive's EDS file (relative to the TOML file; empty: the packaged fivebar_drive.eds)")
+    vendor_id: int = _f(0, "-", "expected vendor ID 0x1018:01 (0: not checked)", ge=0, le=0xFFFFFFFF)
+    product_code: int = _f(0, "-", "expected product code 0x1018:02 (0: not checked)", ge=0, le=0xFFFFFFFF)
+    mapping: str = _f("write", "-", "PDO mapping: 'write' (the harness writes its layout) or 'verify' (the "
+                                    "drive's own mapping is read and used)", choices=("write", "verify"))
+    tpdo_numbers: tuple = _f((), "-", "TPDO numbers (1-512) for the layout's TPDOs, in order (empty: 1, 2, ...)",
+                             ge=1, le=512, items="int")
+    tpdo_cob_ids: tuple = _f((), "-", "COB-IDs (11-bit) of the layout's TPDOs, in order (empty: 0x180 + node, ...)",
+                             ge=1, le=0x7FF, items="int")
+    rpdo_numbers: tuple = _f((), "-", "RPDO numbers (1-512) for the layout's RPDOs, in order (empty: 1, 2, ...)",
+                             ge=1, le=512, items="int")
+    rpdo_cob_ids: tuple = _f((), "-", "COB-IDs (11-bit) of the layout's RPDOs, in order (empty: 0x200 + node, ...)",
+                             ge=1, le=0x7FF, items="int")
 
 
 @dataclass(frozen=True)
@@ -239,6 +256,15 @@ def _check_value(path: str, where: str, key: str, value: Any, f: dataclasses.Fie
         if meta.get("choices") and value not in meta["choices"]:
             raise fail("must be one of " + ", ".join(repr(c) for c in meta["choices"]))
         return value
+    if want == "tuple" and meta.get("items") == "int":
+        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            raise fail("must be a list of whole numbers")
+        for v in value:
+            if (meta.get("ge") is not None and v < meta["ge"]) or (meta.get("le") is not None and v > meta["le"]):
+                raise fail(f"{v} is outside [{meta['ge']:g}, {meta['le']:g}]")
+        if len(set(value)) != len(value):
+            raise fail("must not repeat a value")
+        return tuple(value)
     if want == "tuple":
         if (not isinstance(value, list) or len(value) != 3
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
@@ -327,6 +353,12 @@ def _validate_robot(cfg: RobotConfig, path: str) -> None:
         if not j.position_min <= j.initial_position <= j.position_max:
             raise ConfigError(f"{path}: [[joints]] #{i + 1} initial_position = {j.initial_position!r}: "
                               "must lie within [position_min, position_max]")
+    for i, d in enumerate(cfg.drives):
+        for kind in ("tpdo", "rpdo"):
+            nums, cobs = getattr(d, f"{kind}_numbers"), getattr(d, f"{kind}_cob_ids")
+            if nums and cobs and len(nums) != len(cobs):
+                raise ConfigError(f"{path}: [drives #{i + 1}] {kind}_numbers = {list(nums)} and {kind}_cob_ids = "
+                                  f"{[hex(c) for c in cobs]}: need as many COB-IDs as PDO numbers")
     if cfg.beam.gauge_position >= cfg.beam.length:
         raise ConfigError(f"{path}: [beam] gauge_position = {cfg.beam.gauge_position!r}: must be < length")
     if cfg.bus.sync_window_us > 1e6 / cfg.bus.rate_hz:
@@ -364,9 +396,23 @@ def config_from_dict(data: Mapping[str, Any], path: str = "<dict>",
         else:
             raise ConfigError(f"{path}: unknown key or table {key!r}; allowed: {', '.join(allowed)}")
     cfg = RobotConfig(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
-    cfg = dataclasses.replace(cfg, source=path)
+    cfg = dataclasses.replace(cfg, source=path, drives=tuple(_resolve_eds(d, path, i)
+                                                             for i, d in enumerate(cfg.drives)))
     _validate_robot(cfg, path)
     return cfg
+
+
+def _resolve_eds(d: "DriveParams", path: str, i: int) -> "DriveParams":
+    """A drive's ``eds`` as an absolute path (relative ones from the TOML file's folder), checked to exist."""
+    if not d.eds:
+        return d
+    p = Path(d.eds).expanduser()
+    if not p.is_absolute():
+        folder = Path(path).parent if not path.startswith("<") else Path.cwd()
+        p = folder / p
+    if not p.is_file():
+        raise ConfigError(f"{path}: [drives #{i + 1}] eds = {d.eds!r}: file not found ({p})")
+    return dataclasses.replace(d, eds=str(p.resolve()))
 
 
 def load_config(path: str | Path | None = None) -> RobotConfig:

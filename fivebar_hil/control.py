@@ -36,12 +36,12 @@ import numpy as np
 from controllers.errors import InputError
 from controllers.interface import (ControllerSetup, Cycle, Joint1Schedule, JointLimits, ModalEstimate, Reference,
                                    StaleCycle)
-from drivers.units import JointScaling
 
 from .config import RobotConfig
 from .design import LoopDesign
 from .errors import UserError
 from .estimator import ModalEstimator
+from .devices import joint_scaling
 
 #: the entry-point group in which controllers are registered (``name = "module:Class"``)
 ENTRY_POINT_GROUP = "fivebar_hil.controllers"
@@ -236,7 +236,7 @@ def controller_setup(cfg: RobotConfig, design: LoopDesign) -> ControllerSetup:
     js = cfg.joints[:n]
     return ControllerSetup(
         kind=cfg.kind, n_joints=n, period=design.period,
-        torque_max=np.array([JointScaling.from_params(d).max_torque for d in cfg.drives[:n]]),
+        torque_max=np.array([joint_scaling(d).max_torque for d in cfg.drives[:n]]),
         joints=tuple(JointLimits(j.position_min, j.position_max, j.velocity_max, j.initial_position) for j in js),
         viscous=np.array([j.viscous for j in js]), coulomb=np.array([j.coulomb for j in js]),
         model=RigidModel(cfg, design), joint1=Joint1Tables(design))

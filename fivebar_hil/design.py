@@ -13,12 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from controllers.damping import DampingController, DampingWeights, lqr_gain
-from drivers.units import GaugeScaling, JointScaling
 
 from .config import RobotConfig
 from .estimator import EstimatorDesign, NoiseModel, steady_state_gain
 from .model.beam import BeamModes, modes_for
 from .model.joint1 import DiscreteJoint1, Joint1Model, ScheduleBank, Scheduled, ScheduleGrid, discretise
+from .devices import gauge_scaling, joint_scaling
 
 
 def joint1_model(cfg: RobotConfig, q2: float, q3: float, modes: BeamModes, model=None) -> Joint1Model:
@@ -59,8 +59,8 @@ def default_grid(cfg: RobotConfig, n2: int = 5, n3: int = 5) -> ScheduleGrid:
 
 def noise_model(cfg: RobotConfig) -> NoiseModel:
     """Measurement noise from the sensor models; process noise from the torque resolution and the neglected terms."""
-    js = JointScaling.from_params(cfg.drives[0])
-    gs = GaugeScaling.from_params(cfg.gauge)
+    js = joint_scaling(cfg.drives[0])
+    gs = gauge_scaling(cfg.gauge)
     enc = js.rad_per_increment / math.sqrt(12.0)
     strain = math.sqrt(cfg.gauge.noise_std ** 2 + gs.strain_per_count ** 2 / 12.0)
     return NoiseModel(encoder_std=enc, strain_std=strain, torque_std=max(0.05, js.nm_per_permille),

@@ -35,12 +35,13 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from drivers.errors import DeviceError
+from drivers.errors import BusError, DeviceError
 from drivers.network import open_bus, open_network
 
 from .busload import SHARED_RPDO_IN_CONFIG, check_rate, require_fits
 from .config import RobotConfig, load_config
 from .errors import UserError
+from .devices import joint_scaling, master_setup
 from .rundir import RunDir, check_log_dir, claim
 
 #: environment variable naming the embedded plant's virtual CAN channel (tests put a second handle on it)
@@ -201,7 +202,6 @@ def rigid_torque_check(cfg: RobotConfig):
     """(torque_fn, limits) for checking trajectories against the drives' torque limits (5-bar), else (None, None)."""
     if cfg.kind != "fivebar":
         return None, None
-    from drivers.units import JointScaling
 
     from .model.rigid import RigidFiveBar
 
@@ -211,7 +211,7 @@ def rigid_torque_check(cfg: RobotConfig):
     def torque_fn(q, qd, qdd):  # rigid-model inverse dynamics (N*m)
         return (rigid.mass_matrix(q[1], q[2]) + hubs) @ qdd + rigid.forces(q, qd)
 
-    return torque_fn, np.array([JointScaling.from_params(d).max_torque for d in cfg.drives])
+    return torque_fn, np.array([joint_scaling(d).max_torque for d in cfg.drives])
 
 
 class _TraceListener(can.Listener):
@@ -264,7 +264,8 @@ class Session:
                             "`fivebar-hil plant`)")
         check_seed(opts.seed)
         self.faults = self._parse_faults(opts.faults, cfg)
-        self.busload = check_rate(cfg)
+        # the bitrate the bus runs at: -b / CAN_BITRATE / python-can's configuration, else the config's
+        self.busload = check_rate(cfg, bitrate=opts.bitrate)
         self.warning = require_fits(self.busload, opts.force, shared_rpdo_hint=SHARED_RPDO_IN_CONFIG)
         torque_fn, limit = rigid_torque_check(cfg)
         self.trajectory, _ = trajectory_from_spec(opts.trajectory, cfg, torque_fn, limit)
@@ -356,7 +357,8 @@ class Session:
 
         channel = os.environ.get(EMBEDDED_CHANNEL_ENV) or f"fivebar-embedded-{uuid.uuid4().hex[:8]}"
         self.channel = channel
-        self._plant_bus = can.Bus(interface="virtual", channel=channel)
+        # python-can's configuration (environment, files) is for real buses: never for the embedded one
+        self._plant_bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
         late = self.opts.plant_late_rpdo_limit
         if late is None and not self.opts.realtime:
             # lockstep: the plant takes each cycle's RPDO at the SYNC the master sends after it, so
@@ -367,7 +369,7 @@ class Session:
                                     tpdo_delay_us=self.opts.tpdo_delay_us, faults=self.faults, **kw)
         self.plant.start()
         # own frames come back so that the CAN trace holds both directions
-        return can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
+        return can.Bus(interface="virtual", channel=channel, receive_own_messages=True, ignore_config=True)
 
     def execute(self):
         """Open the bus, start the devices, run the loop, stop safely; returns the loop result.
@@ -455,12 +457,12 @@ class Session:
             try:
                 try:
                     self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate, receive_own_messages=True)
-                except UserError as e:
+                except BusError as e:
                     if "own messages" not in str(e):
                         raise
                     # an interface without the option (udp_multicast loops its frames back by itself)
                     self.bus = bus = open_bus(opts.interface, opts.channel, opts.bitrate)
-            except UserError as e:
+            except BusError as e:
                 raise _Refused(str(e).replace(", receive_own_messages=True", "")) from None
         self._network = network = open_network(bus)
         self.log = log = CycleLog(self.log_dir, log_columns(cfg.n_joints), capacity=self.n_cycles + 2)
@@ -468,7 +470,8 @@ class Session:
         realtime = opts.realtime or not opts.embedded
         # a CiA 402 transition may take a few cycles: at low rates, more than the 0.5 s default
         transition_timeout = max(0.5, 10.0 / self.rate)
-        self.hardware = hw = CanopenHardware(Master(network, cfg, transition_timeout=transition_timeout),
+        master = Master(network, master_setup(cfg), transition_timeout=transition_timeout)
+        self.hardware = hw = CanopenHardware(master,
                                              self.plant if self.opts.truth else None,
                                              max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime)
         self._loop = loop = ControlLoop(hw, self.manager, log, 1.0 / self.rate, realtime=realtime,

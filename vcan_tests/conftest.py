@@ -4,12 +4,39 @@ By default every bus test runs on python-can's in-process ``virtual``
 interface.  ``--can-interface socketcan --can-channel vcan0`` runs the same
 tests against kernel SocketCAN, with the plant as its own process where a test
 needs one (``vcan_tests/vm/run`` does this inside a VM).
+
+The suite does not depend on the developer's python-can set-up: the
+``CAN_INTERFACE``, ``CAN_CHANNEL``, ``CAN_BITRATE`` and ``CAN_CONFIG`` variables
+are removed from the environment (also for the commands the tests start), and
+python-can's configuration files are not read in the test process.  A test
+that exercises them sets them itself.
 """
 from __future__ import annotations
 
 import itertools
+import os
 
+import can.util
 import pytest
+
+#: the developer's python-can environment, removed for the suite
+_REMOVED = {k: os.environ.pop(k) for k in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
+            if k in os.environ}
+#: python-can's configuration files, not read in the test process
+_CONFIG_FILES = tuple(can.util.CONFIG_FILES)
+can.util.CONFIG_FILES = []
+can.rc.clear()
+
+
+def pytest_report_header(config):
+    lines = []
+    if _REMOVED:
+        lines.append("python-can environment removed for the suite: " + ", ".join(sorted(_REMOVED)))
+    found = [f for f in _CONFIG_FILES if os.path.isfile(os.path.expanduser(f))]
+    if found:
+        lines.append("python-can configuration files not read by the test process (commands the tests start "
+                     "with HOME left as it is may read them): " + ", ".join(found))
+    return lines
 
 _counter = itertools.count()
 

@@ -22,12 +22,13 @@ import sys
 import threading
 from typing import Any
 
-from drivers.network import bus_kwargs, open_bus
+from drivers.network import open_bus
 
 from ..config import load_config
 from ..errors import UserError
 from ..plant.faults import KINDS, parse_faults
 from ..session import check_seed
+from . import bus as cmdbus
 
 PROG = "fivebar-hil plant"
 
@@ -37,9 +38,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "plant", help="run the simulated robot (CiA 402 drives + strain-gauge node) on a CAN bus",
         description="Run the simulated robot as CANopen slaves on a CAN bus until SIGINT/SIGTERM. "
                     "The mechanics advance one cycle per SYNC (lockstep).")
-    p.add_argument("-i", "--interface", help="python-can interface (default: python-can's configuration)")
-    p.add_argument("-c", "--channel", help="python-can channel (default: python-can's configuration)")
-    p.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (default: python-can's configuration)")
+    cmdbus.add_arguments(p)
     p.add_argument("--config", metavar="FILE", help="robot description (TOML file, or 'fivebar'/'single_link'; "
                                                     "default: the packaged 5-bar)")
     p.add_argument("--seed", type=int, default=0, help="seed of the strain-gauge noise (integer >= 0, default 0)")
@@ -52,17 +51,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="late synchronous RPDOs in a row after which an enabled drive faults with EMCY 0x8250 "
                         "(0 = never; default: the simulator's, 10)")
     return p
-
-
-def _resolved(kw: dict[str, Any]) -> str:
-    """``interface channel`` as python-can resolved them (given options, then its configuration)."""
-    import can
-
-    try:
-        c: dict[str, Any] = dict(can.util.load_config(config=dict(kw)))
-    except Exception:  # noqa: BLE001 - only for the ready line
-        c = dict(kw)
-    return f"{c.get('interface')} {c.get('channel')}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -81,9 +69,9 @@ def run(args: argparse.Namespace) -> int:
 
     from ..plant.simulator import PlantSimulator
 
-    kw = bus_kwargs(args.interface, args.channel, args.bitrate)
+    where = cmdbus.command_bus(args)
     bus = open_bus(args.interface, args.channel, args.bitrate)
-    resolved = _resolved(kw)
+    resolved = f"{where.interface} {where.channel}"
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     sim = None

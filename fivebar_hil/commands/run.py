@@ -23,16 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.network import add_bus_arguments
-
 from ..config import RobotConfig
 from ..session import Session, SessionOptions, StopRequested, StopSignals, exit_status
+from . import bus as cmdbus
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the closed loop (embedded plant by default)",
                        description=__doc__.splitlines()[0])
-    add_bus_arguments(p)
+    cmdbus.add_arguments(p, embedded=True)
     p.add_argument("--config", default=None, help="robot description (TOML file, or 'fivebar' / 'single_link')")
     p.add_argument("--plant-config", default=None, metavar="FILE",
                    help="embedded plant: its own robot description (TOML file or builtin name); the controller "
@@ -113,9 +112,12 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
 
 
 def options_from_args(args: argparse.Namespace, **overrides) -> SessionOptions:
-    """Session options from the command line (shared with ``timing``)."""
-    kw = dict(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
-              bitrate=args.bitrate, duration=args.duration, seed=args.seed, log_dir=args.log_dir,
+    """Session options from the command line (shared with ``timing``); ``args.bus`` becomes the command's bus
+    (:func:`fivebar_hil.commands.bus.command_bus`: the options given, else python-can's configuration, else
+    the embedded plant)."""
+    args.bus = cmdbus.command_bus(args, allow_embedded=True)
+    kw = dict(config=args.config, rate=args.rate, interface=args.bus.interface, channel=args.bus.channel,
+              bitrate=args.bus.bitrate, duration=args.duration, seed=args.seed, log_dir=args.log_dir,
               force=args.force, controller=args.controller, overwrite=getattr(args, "overwrite", False))
     kw.update(overrides)
     return SessionOptions(**kw)
@@ -133,10 +135,6 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     from ..runlog import plot_run, write_summary
 
-    if args.fault and (args.interface is not None or args.channel is not None):
-        print("fivebar-hil run: error: --fault works on the embedded plant only; with -i/-c the faults are "
-              "injected with `fivebar-hil plant --fault`", file=sys.stderr)
-        return 2
     opts = options_from_args(args, trajectory=args.trajectory, damping=not args.no_damping,
                              realtime=args.realtime, estimator=args.estimator, faults=tuple(args.fault),
                              max_missing_cycles=args.max_missing_cycles,
@@ -145,7 +143,7 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     status = _StatusLine(0, 0.0, quiet=args.json)
 
     def startup() -> None:
-        where = "embedded plant" if opts.embedded else f"{args.interface or 'default'}:{args.channel}"
+        where = args.bus.describe()
         print(f"start-up: {session.cfg.n_joints} drives and the strain gauge ({where})", file=sys.stderr,
               flush=True)
 

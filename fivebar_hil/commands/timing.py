@@ -15,16 +15,15 @@ import sys
 
 import numpy as np
 
-from drivers.network import add_bus_arguments
-
 from ..session import Session, SessionOptions
 from ..timing import default_budget, evaluate, format_table, load_budget, plot_histograms
+from . import bus as cmdbus
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("timing", help="measure loop timing against its deadlines",
                        description=__doc__.splitlines()[0])
-    add_bus_arguments(p)
+    cmdbus.add_arguments(p, embedded=True)
     p.add_argument("--config", default=None, help="robot description (TOML file, or 'fivebar' / 'single_link')")
     p.add_argument("--rate", type=float, default=None, help="loop = SYNC rate in Hz (default: the config's)")
     p.add_argument("--controller", default=None, metavar="NAME|MODULE:CLASS",
@@ -47,15 +46,16 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    opts = SessionOptions(config=args.config, rate=args.rate, interface=args.interface, channel=args.channel,
-                          bitrate=args.bitrate, trajectory="hold", duration=args.duration, damping=True,
+    bus = cmdbus.command_bus(args, allow_embedded=True)
+    opts = SessionOptions(config=args.config, rate=args.rate, interface=bus.interface, channel=bus.channel,
+                          bitrate=bus.bitrate, trajectory="hold", duration=args.duration, damping=True,
                           realtime=True, seed=args.seed, log_dir=args.report, force=args.force,
                           overwrite=args.overwrite, log_dir_option="--report", log_prefix="timing-",
                           tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles,
                           # the embedded drives count late RPDOs (reported) instead of faulting on them
-                          plant_late_rpdo_limit=0 if args.interface is None and args.channel is None else None,
+                          plant_late_rpdo_limit=0 if bus.embedded else None,
                           truth=False, controller=args.controller)
-    where = "embedded plant" if opts.embedded else f"{args.interface or 'default'}:{args.channel}"
+    where = bus.describe()
 
     def startup() -> None:              # once the bus is open (a bus that does not open: one error line only)
         if not args.json:

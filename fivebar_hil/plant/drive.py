@@ -50,11 +50,11 @@ from canopen.sdo.constants import ABORT_INVALID_VALUE
 from drivers.cia402_states import (SW_FOLLOWING_COMMAND, SW_INTERNAL_LIMIT, SW_REMOTE, Command, State,
                                    command_of, next_state, statusword_for)
 from drivers.objects import MODE_CST, Obj
-from drivers.units import JointScaling
 
 from ..config import DriveParams
 from .node import EMCY_ERROR_RESET, EMCY_HEARTBEAT, ERR_COMMUNICATION, ERR_GENERIC, Key, SimulatedNode
 from .sensors import Encoder, TorqueStage
+from ..devices import joint_scaling
 
 __all__ = ["SimulatedDrive", "QUICK_STOP_SLOPE", "EMCY_RPDO_TIMEOUT"]
 
@@ -85,7 +85,7 @@ class SimulatedDrive(SimulatedNode):
     def __init__(self, params: DriveParams, network: canopen.Network, lock: threading.RLock, *,
                  cycle_us: int, sync_window_us: int, heartbeat_ms: int, serial: int = 0) -> None:
         self.params = params
-        self.base_scaling = JointScaling.from_params(params)
+        self.base_scaling = joint_scaling(params)
         self.scaling = self.base_scaling
         self.encoder = Encoder(self.scaling)
         self.torque_stage = TorqueStage(self.scaling)

@@ -12,11 +12,11 @@ import canopen
 import numpy as np
 
 from drivers.objects import Obj
-from drivers.units import GaugeScaling
 
 from ..config import ConfigError, GaugeParams
 from .node import SimulatedNode
 from .sensors import StrainGauge
+from ..devices import gauge_scaling
 
 __all__ = ["SimulatedGauge", "COUNTS"]
 
@@ -36,7 +36,7 @@ class SimulatedGauge(SimulatedNode):
             raise ConfigError(f"[gauge] adc_bits = {params.adc_bits}: the simulated node's analogue input "
                               f"0x{Obj.ANALOG_INPUT_16:04X} holds {_INPUT_BITS} bits")
         self.params = params
-        self.sensor = StrainGauge(GaugeScaling.from_params(params), params.noise_std, rng)
+        self.sensor = StrainGauge(gauge_scaling(params), params.noise_std, rng)
         commissioning: dict[tuple[int, int], int] = {(Obj.PRODUCER_HEARTBEAT, 0): int(heartbeat_ms),
                                                      (Obj.IDENTITY, 4): int(serial)}
         super().__init__(params.node_id, network, lock, commissioning)

@@ -8,7 +8,7 @@ import can
 import pytest
 
 from drivers.network import add_bus_arguments, bus_kwargs, open_bus, open_bus_from_args, open_network
-from fivebar_hil.errors import UserError
+from drivers.errors import BusError
 
 
 @pytest.fixture
@@ -16,6 +16,8 @@ def clean_env(monkeypatch, tmp_path):
     for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))     # no user config file unless the test writes one
+    # python-can's per-user configuration files (the suite switches them off: vcan_tests/conftest.py)
+    monkeypatch.setattr(can.util, "CONFIG_FILES", ["~/can.conf", "~/.can", "~/.canrc"])
     return tmp_path
 
 
@@ -50,10 +52,10 @@ def test_config_file_fills_in(clean_env):
 
 
 def test_bad_bus_is_one_line_user_error(clean_env):
-    with pytest.raises(UserError, match=r"^cannot open the CAN bus \(interface=nonesuch, channel=x\): ") as e:
+    with pytest.raises(BusError, match=r"^cannot open the CAN bus \(interface=nonesuch, channel=x\): ") as e:
         open_bus("nonesuch", "x")
     assert "\n" not in str(e.value)
-    with pytest.raises(UserError, match=r"no CAN interface given: use -i/--interface and -c/--channel"):
+    with pytest.raises(BusError, match=r"no CAN interface given: use -i/--interface and -c/--channel"):
         open_bus()
 
 

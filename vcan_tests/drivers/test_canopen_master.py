@@ -16,9 +16,9 @@ from drivers.device import StartupOptions
 from drivers.errors import StateTimeout
 from drivers.master import Master
 from drivers.objects import SHARED_RPDO_COB_ID
-from drivers.units import JointScaling
 from fake_canopen_devices import make_bus
 from fivebar_hil.config import load_config
+from fivebar_hil.devices import joint_scaling, master_setup
 
 CFG = load_config()
 FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
@@ -29,7 +29,7 @@ def started(rig, cfg=CFG, **kw):
     fakes = [rig.drive(d.node_id, hardware={(0x6076, 0): round(d.rated_torque * 1000)})
              for d in cfg.drives[:cfg.n_joints]]
     gauge = rig.gauge(cfg.gauge.node_id)
-    m = Master(rig.network, cfg, FAST, **kw)
+    m = Master(rig.network, master_setup(cfg), FAST, **kw)
     rig.on_close(m.close)
     m.startup()
     return m, fakes, gauge
@@ -64,7 +64,7 @@ def test_enable_sequence_one_step_per_cycle(rig):
 def test_torque_commands_reach_the_drives(rig):
     m, fakes, gauge = started(rig)
     m.run_power_sequence(feedback_budget=BUDGET)
-    s = [JointScaling.from_params(d) for d in CFG.drives]
+    s = [joint_scaling(d) for d in CFG.drives]
     tq = np.array([0.8, -0.35, 0.05])
     gauge.counts = 321
     m.cycle(tq, BUDGET)
@@ -130,7 +130,7 @@ def test_shared_rpdo_layout_end_to_end(rig):
     tq = np.array([0.5, -1.0, 2.0])
     m.cycle(tq, BUDGET)
     fb = m.cycle(tq, BUDGET)
-    s = JointScaling.from_params(CFG.drives[0])
+    s = joint_scaling(CFG.drives[0])
     want = [s.torque_to_device(t) for t in tq]
     assert bytes(rig.sniffer.wait(SHARED_RPDO_COB_ID)[-1].data) == struct.pack("<hhh", *want)
     assert [f.get(0x6071) for f in fakes] == want

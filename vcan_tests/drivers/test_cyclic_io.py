@@ -16,13 +16,14 @@ import pytest
 from drivers.cyclic_io import CyclicIO
 from drivers.errors import MappingError
 from drivers.objects import SHARED_RPDO_COB_ID, drive_rpdos, drive_tpdos, gauge_tpdos
-from drivers.units import GaugeScaling, JointScaling
+from drivers.units import JointScaling
 from fake_canopen_devices import make_bus
 from fivebar_hil.config import GaugeParams
+from fivebar_hil.devices import gauge_scaling
 
 # gear 10, 16384 increments/rev -> 163840 increments per joint turn; 1 per-mille = 0.5 mN*m * 10 = 5 mN*m
 SCALING = JointScaling(gear_ratio=10.0, encoder_increments=16384, rated_torque=0.5, max_torque_permille=2000)
-GAUGE = GaugeScaling.from_params(GaugeParams())
+GAUGE = gauge_scaling(GaugeParams())
 
 
 def drives(n=3, shared=False, slots=None):

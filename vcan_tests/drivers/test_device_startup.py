@@ -6,20 +6,21 @@ import struct
 
 import pytest
 
-from drivers.cia402 import Cia402Drive, DriveSetup
+from drivers.cia402 import Cia402Drive
 from drivers.device import StartupOptions
 from drivers.errors import (BootupTimeout, ConfigurationError, DeviceError, IdentityError, ReadbackError, SdoError,
                             StateTimeout)
-from drivers.gauge import GaugeSetup, StrainGauge
+from drivers.gauge import StrainGauge
 from drivers.objects import DUMMY_INT16, SHARED_RPDO_COB_ID, Obj, drive_tpdos, gauge_tpdos
 from fivebar_hil.config import load_config
+from fivebar_hil.devices import drive_setup, gauge_setup
 
 CFG = load_config()
 FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
 
 
 def drive_for(rig, joint: int = 1, options: StartupOptions = FAST, cfg=CFG, **overrides) -> Cia402Drive:
-    return Cia402Drive(rig.network, DriveSetup.from_config(cfg, joint, **overrides), options)
+    return Cia402Drive(rig.network, drive_setup(cfg, joint, **overrides), options)
 
 
 def sdo_requests(frames, node):
@@ -196,7 +197,7 @@ def test_missing_eds_is_one_line(rig):
 
 def test_gauge_startup_and_profile(rig):
     fake = rig.gauge(4)
-    g = StrainGauge(rig.network, GaugeSetup.from_config(CFG), FAST)
+    g = StrainGauge(rig.network, gauge_setup(CFG), FAST)
     rep = g.startup()
     assert rep.identity.profile == 401
     assert mapping_words(fake, 0x1A00) == [e.word for e in gauge_tpdos(4)[0].entries] == [0x64010110]
@@ -206,6 +207,6 @@ def test_gauge_startup_and_profile(rig):
     assert any("0x1016:01 not in the EDS" in n for n in rep.notes)
     # a drive at the gauge's node ID is refused
     rig.drive(5)
-    g5 = StrainGauge(rig.network, GaugeSetup.from_config(CFG, node_id=5), FAST)
+    g5 = StrainGauge(rig.network, gauge_setup(CFG, node_id=5), FAST)
     with pytest.raises(IdentityError, match=r"node 5: .*CiA 402; a CiA 401 strain-gauge node must be CiA 401"):
         g5.startup()

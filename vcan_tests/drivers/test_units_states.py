@@ -5,8 +5,9 @@ import pytest
 
 from drivers.cia402_states import (CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_SHUTDOWN, CW_SWITCH_ON, Command, State,
                                    command_of, controlword_towards, decode_statusword, next_state, statusword_for)
-from drivers.units import GaugeScaling, JointScaling
+from drivers.units import JointScaling
 from fivebar_hil.config import GaugeParams
+from fivebar_hil.devices import gauge_scaling
 
 
 def test_joint_scaling_hand_values():
@@ -27,7 +28,7 @@ def test_gauge_scaling_chain():
     p = GaugeParams()
     # half bridge: Vout = 5 V * 2/4 * 2.0 * strain * 500 = 2500 V per unit strain; 16-bit +-5 V: 152.6 uV/count
     assert p.strain_per_count == pytest.approx((5.0 / 32768) / 2500.0)
-    g = GaugeScaling.from_params(p)
+    g = gauge_scaling(p)
     assert g.strain_to_device(1e-4) == round(1e-4 / p.strain_per_count)
     assert g.strain_to_device(1.0) == 32767 and g.is_saturated(32767)
     assert g.strain_to_device(-1.0) == -32768

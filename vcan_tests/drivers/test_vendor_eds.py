@@ -15,6 +15,7 @@ from drivers.errors import MappingError
 from drivers.master import Master
 from drivers.objects import drive_rpdos, drive_tpdos
 from fivebar_hil.config import load_config
+from fivebar_hil.devices import master_setup
 
 VENDOR_EDS = Path(__file__).with_name("vendor_drive.eds")
 CFG = load_config("single_link")     # one drive (node 1, rated 0.3 N*m like the vendor drive) + gauge (node 4)
@@ -24,7 +25,7 @@ FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
 def vendor_master(rig, options=FAST, **drive_kw):
     fake = rig.drive(1, eds=VENDOR_EDS, **drive_kw)
     gauge = rig.gauge(4)
-    m = Master(rig.network, CFG, options, drive_overrides=[{"eds": VENDOR_EDS}])
+    m = Master(rig.network, master_setup(CFG, drive_overrides=[{"eds": VENDOR_EDS}]), options)
     rig.on_close(m.close)
     return m, fake, gauge
 

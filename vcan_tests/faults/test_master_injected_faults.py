@@ -21,18 +21,18 @@ import numpy as np
 import pytest
 
 from drivers.objects import emcy_meaning
-from drivers.units import JointScaling
 from fivebar_hil.config import load_config
 from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
 
 import master_fault_rig as rig
 from master_fault_rig import hook_session, read_trace, run_cli, stop_trace
+from fivebar_hil.devices import joint_scaling
 
 CFG = load_config("fivebar")
 P = CFG.bus.period
 STEP = math.ceil(QUICK_STOP_SLOPE * P)
 AT = 0.3
-TAU_MAX = [JointScaling.from_params(d).max_torque for d in CFG.drives]
+TAU_MAX = [joint_scaling(d).max_torque for d in CFG.drives]
 
 
 def check_safe_stop(msgs, s, answering=rig.DRIVES) -> rig.StopTrace:
@@ -136,7 +136,7 @@ def test_one_cycle_encoder_glitch_is_held_over_not_acted_on(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "r" / "cycles.csv")))
     k = cycle_of(s, AT)
     assert [int(float(r["held"])) for r in rows[k - 1:k + 2]] == [0, 1, 0]
-    jump = counts * JointScaling.from_params(CFG.drives[0]).rad_per_increment
+    jump = counts * joint_scaling(CFG.drives[0]).rad_per_increment
     assert float(rows[k]["q1"]) - float(rows[k - 1]["q1"]) == pytest.approx(jump, abs=0.02)
     assert [rows[k][f"tau{j}"] for j in (1, 2, 3)] == [rows[k - 1][f"tau{j}"] for j in (1, 2, 3)]   # held
     # with no allowance the glitch stops the run at once

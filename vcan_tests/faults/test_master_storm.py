@@ -26,12 +26,12 @@ import canopen
 import numpy as np
 import pytest
 
-from drivers.units import JointScaling
 from fivebar_hil.config import load_config
 from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
 
 import master_fault_rig as rig
 from master_fault_rig import hook_session, read_trace, run_cli
+from fivebar_hil.devices import joint_scaling
 
 CFG = load_config("fivebar")
 SECONDS = 10.0
@@ -99,7 +99,7 @@ def test_storm_at_the_master(tmp_path, monkeypatch):
     rows = list(csv.DictReader(open(d / "cycles.csv")))
     assert len(rows) == s["cycles"] > 1000
     for j, drive in enumerate(CFG.drives, start=1):
-        q = JointScaling.from_params(drive).nm_per_permille
+        q = joint_scaling(drive).nm_per_permille
         # row k's applied torque is the command of row k - 1 (row 0's is the start-up's holding torque)
         cmd = np.array([float(r[f"tau{j}"]) for r in rows[:-1]])
         applied = np.array([float(r[f"tau{j}_plant"]) if r[f"tau{j}_plant"] else np.nan for r in rows[1:]])

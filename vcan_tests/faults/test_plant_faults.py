@@ -30,20 +30,20 @@ from drivers.cia402_states import CW_ENABLE_OPERATION, CW_SHUTDOWN, CW_SWITCH_ON
 from drivers.master import Master
 from drivers.network import open_network
 from drivers.objects import drive_rpdos, drive_tpdos, gauge_tpdos
-from drivers.units import GaugeScaling, JointScaling
 from fivebar_hil.cli import main
 from fivebar_hil.config import load_config
 from fivebar_hil.errors import UserError
 from fivebar_hil.plant.faults import FaultSpec, parse_fault, parse_faults
 from fivebar_hil.plant.physics import make_mechanics
 from fivebar_hil.plant.simulator import PlantSimulator
+from fivebar_hil.devices import gauge_scaling, joint_scaling, master_setup
 
 # identifiers written out (CiA 301 predefined connection set)
 SYNC, EMCY, TPDO1, TPDO2, RPDO1, SDO_TX, SDO_RX, HEARTBEAT = 0x080, 0x080, 0x180, 0x280, 0x200, 0x580, 0x600, 0x700
 MASTER_ID = 127
 FIVEBAR = load_config("fivebar")
 P = FIVEBAR.bus.period                          # 2 ms
-RATED = JointScaling.from_params(FIVEBAR.drives[0])
+RATED = joint_scaling(FIVEBAR.drives[0])
 
 
 def tpdo1(data: bytes) -> tuple[int, int, int]:
@@ -129,7 +129,7 @@ class Rig:
         if settle:
             self.log.wait(lambda fs: bool(data_frames(fs, TPDO1 + self.cfg.gauge.node_id)), mark)
         fb = io.wait_feedback(t + budget)
-        io.send_commands([JointScaling.from_params(self.cfg.drives[j]).torque_to_si(tq[j]) for j in range(n)], cws)
+        io.send_commands([joint_scaling(self.cfg.drives[j]).torque_to_si(tq[j]) for j in range(n)], cws)
         if pace:
             time.sleep(pace)
         return fb
@@ -181,7 +181,7 @@ def rig(can_interface: str, can_channel: str) -> Iterator[Callable[..., Rig]]:
         network = open_network(can.Bus(interface=can_interface, channel=can_channel, receive_own_messages=True))
         log = FrameLog()
         network.notifier.add_listener(log)
-        r = Rig(cfg, sim, Master(network, cfg), network, log, plant_bus, can_interface)
+        r = Rig(cfg, sim, Master(network, master_setup(cfg)), network, log, plant_bus, can_interface)
         rigs.append(r)
         r.master.startup()
         if enable:
@@ -448,7 +448,7 @@ def test_fault_state_is_a_generic_error(rig):
 
 def test_encoder_glitch_one_cycle_jump(rig):
     r = rig("encoder-glitch:node=1:at=0.1", enable=False)
-    scale = JointScaling.from_params(FIVEBAR.drives[0])
+    scale = joint_scaling(FIVEBAR.drives[0])
     expected, seen = [], []
     for _ in range(80):
         q = r.sim.truth().q[0]                          # the state the next SYNC samples
@@ -475,7 +475,7 @@ def test_strain_saturate_full_scale_until(rig):
     for a, b in zip(syncs, syncs[1:] + [len(frames)]):
         g = data_frames(frames[a:b], TPDO1 + 4)
         counts.append(struct.unpack("<h", bytes(g[0].data))[0] if g else None)
-    full = GaugeScaling.from_params(FIVEBAR.gauge).count_max
+    full = gauge_scaling(FIVEBAR.gauge).count_max
     on = [i for i, c in enumerate(counts) if c == full]
     assert on == list(range(k_of(0.1), k_of(0.2)))
     assert all(c is not None and abs(c) < full // 2 for i, c in enumerate(counts) if i not in on)
@@ -734,7 +734,7 @@ def test_storm_of_random_frames(rig, can_interface, can_channel):
         assert r.sdo_int(n, 0x1000) == (0x00040191 if n == 4 else 0x00020192)
         assert r.sdo_int(n, 0x1018, 1) != 0
     # the drives were never driven beyond the master's command (zero) plus quantisation (half a per-mille)
-    half_permille = np.array([0.5 * JointScaling.from_params(d).nm_per_permille for d in cfg.drives[:3]])
+    half_permille = np.array([0.5 * joint_scaling(d).nm_per_permille for d in cfg.drives[:3]])
     assert np.all(r.sim.peak_torque() <= half_permille)
     c = r.sim.counters()
     assert c.callback_errors == 0 and c.frames >= sent["n"] and c.bad_frames > 0 and c.ignored_frames > 0

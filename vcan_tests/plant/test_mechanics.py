@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from drivers.units import GaugeScaling, JointScaling
 from fivebar_hil.config import load_config
 from fivebar_hil.model.beam import modes_for
 from fivebar_hil.model.single_link import single_link_matrices
 from fivebar_hil.plant.physics import (OSC_H_MAX, REAL_H_MAX, FiveBarMechanics, SingleLinkMechanics,
                                        jacobian_rates, make_mechanics, substeps_for)
 from fivebar_hil.plant.sensors import Encoder, StrainGauge, TorqueStage
+from fivebar_hil.devices import gauge_scaling, joint_scaling
 
 SINGLE = load_config("single_link")
 FIVEBAR = load_config("fivebar")
@@ -145,7 +145,7 @@ def test_rates_are_the_modes_and_the_friction(cfg):
 
 
 def test_encoder_and_torque_stage():
-    s = JointScaling.from_params(SINGLE.drives[0])
+    s = joint_scaling(SINGLE.drives[0])
     enc = Encoder(s)
     inc = 2 * math.pi / (s.encoder_increments * s.gear_ratio)
     assert enc.position(10.4 * inc) == 10 and enc.position(-10.6 * inc) == -11
@@ -159,7 +159,7 @@ def test_encoder_and_torque_stage():
 
 def test_strain_gauge_noise_and_saturation():
     p = SINGLE.gauge
-    scale = GaugeScaling.from_params(p)
+    scale = gauge_scaling(p)
     g = StrainGauge(scale, p.noise_std, np.random.default_rng(11))
     strain = 1000 * p.strain_per_count
     counts = np.array([g.sample(strain) for _ in range(20000)])

@@ -1,0 +1,79 @@
+"""The CAN bus of a command, as python-can's own tools choose it, and the embedded plant when there is none.
+
+Every command that opens a bus takes ``-i/--interface``, ``-c/--channel`` and
+``-b/--bitrate`` (:func:`drivers.network.add_bus_arguments`); what is not given
+comes from python-can's configuration (:func:`drivers.network.resolve_bus`, i.e.
+:func:`can.util.load_config`): the ``CAN_INTERFACE``, ``CAN_CHANNEL``,
+``CAN_BITRATE`` environment variables, then its configuration files.
+
+``run`` and ``timing`` use the embedded plant (an in-process python-can
+``virtual`` bus that python-can's configuration never touches) when no
+interface is named anywhere, or with ``--embedded``.  An interface named by
+the environment or a configuration file is a bus the user means: those commands
+then talk to it, and say so on stderr (``bus: socketcan:can0 (environment
+(CAN_INTERFACE))``) before anything is sent.  ``check`` and ``plant`` need a
+named bus.
+
+The bitrate the bus budget is checked at is the bus's: ``-b``, else
+``CAN_BITRATE`` or the configuration file's, else the robot description's
+``[bus] bitrate``.
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from typing import Any
+
+from drivers.network import BusChoice, add_bus_arguments, resolve_bus
+
+from ..errors import UserError
+
+EMBEDDED_NOTE = ("With no interface named anywhere (or with --embedded) the embedded plant simulator runs on an "
+                 "in-process virtual bus.")
+
+
+def add_arguments(parser: argparse.ArgumentParser, embedded: bool = False) -> None:
+    """``-i/-c/-b`` (and ``--embedded`` for the commands that can run the embedded plant)."""
+    add_bus_arguments(parser, EMBEDDED_NOTE if embedded else "")
+    if embedded:
+        parser.add_argument("--embedded", action="store_true",
+                            help="the embedded plant even if python-can's configuration names a bus")
+
+
+@dataclass(frozen=True)
+class CommandBus:
+    """A command's bus: ``interface``/``channel``/``bitrate`` to open (both ``None``: the embedded plant)."""
+
+    interface: str | None
+    channel: Any
+    bitrate: int | None
+    choice: BusChoice | None
+
+    @property
+    def embedded(self) -> bool:
+        return self.interface is None and self.channel is None
+
+    def describe(self) -> str:
+        return "embedded plant (in-process virtual bus)" if self.embedded else self.choice.describe()
+
+
+def command_bus(args: argparse.Namespace, allow_embedded: bool = False) -> CommandBus:
+    """The bus of a command from its ``-i/-c/-b`` (and ``--embedded``) and python-can's configuration.
+
+    Raises :class:`~drivers.errors.BusError` for bad bus options and, without
+    ``allow_embedded``, when no interface is named anywhere.
+    """
+    interface, channel, bitrate = (getattr(args, k, None) for k in ("interface", "channel", "bitrate"))
+    if getattr(args, "embedded", False):
+        if interface is not None or channel is not None:
+            raise UserError("--embedded runs the embedded plant: leave out -i/--interface and -c/--channel")
+        if bitrate is not None and bitrate <= 0:
+            raise UserError(f"--bitrate {bitrate}: must be a whole number of bit/s > 0")
+        return CommandBus(None, None, bitrate, None)
+    choice = resolve_bus(interface, channel, bitrate)
+    if not choice.named:
+        if not allow_embedded:
+            raise UserError("no CAN interface given: use -i/--interface and -c/--channel, CAN_INTERFACE/CAN_CHANNEL "
+                            "or a python-can configuration file")
+        return CommandBus(None, None, bitrate, choice)
+    return CommandBus(choice.interface, choice.channel, choice.bitrate, choice)
