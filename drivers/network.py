@@ -63,6 +63,8 @@ class BusChoice:
     given: dict[str, Any] = field(default_factory=dict)
     config: dict[str, Any] | None = None
     source: str = "none"
+    #: the bitrate python-can's configuration sets when no interface is named (bit/s), else ``None``
+    configured_bitrate: int | None = None
 
     @property
     def named(self) -> bool:
@@ -81,6 +83,8 @@ class BusChoice:
     def bitrate(self) -> int | None:
         """The bitrate (bit/s) python-can would pass to the interface, ``None`` if none is set anywhere."""
         b = (self.config or self.given).get("bitrate")
+        if b is None and self.config is None:
+            b = self.configured_bitrate
         return None if b is None else int(b)
 
     def describe(self) -> str:
@@ -118,14 +122,22 @@ def resolve_bus(interface: str | None = None, channel: str | int | None = None,
     if config is None and given.get("channel") is not None:
         raise BusError(f"channel {given['channel']} given without an interface: add -i/--interface, "
                        "CAN_INTERFACE or a python-can configuration file")
-    if config is not None and config.get("bitrate") is not None:
+    configured = None
+    if config is None:
+        # no interface anywhere: python-can's configuration may still set a bitrate (CAN_BITRATE, a file)
+        probe = dict(can.util.load_config(config={**given, "interface": "virtual"}))
+        configured = probe.get("bitrate")
+    for b in (config or {}).get("bitrate"), configured:
+        if b is None:
+            continue
         try:
-            b = int(config["bitrate"])
+            ok = int(b) > 0
         except (TypeError, ValueError):
-            b = 0
-        if b <= 0:
-            raise BusError(f"bitrate {config['bitrate']!r} ({source}): must be a whole number of bit/s > 0")
-    return BusChoice(given, config, source if config is not None else "none")
+            ok = False
+        if not ok:
+            raise BusError(f"bitrate {b!r} ({source}): must be a whole number of bit/s > 0")
+    return BusChoice(given, config, source if config is not None else "none",
+                     None if configured is None else int(configured))
 
 
 def open_bus(interface: str | None = None, channel: str | int | None = None,

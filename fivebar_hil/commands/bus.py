@@ -75,5 +75,5 @@ def command_bus(args: argparse.Namespace, allow_embedded: bool = False) -> Comma
         if not allow_embedded:
             raise UserError("no CAN interface given: use -i/--interface and -c/--channel, CAN_INTERFACE/CAN_CHANNEL "
                             "or a python-can configuration file")
-        return CommandBus(None, None, bitrate, choice)
+        return CommandBus(None, None, choice.bitrate, choice)
     return CommandBus(choice.interface, choice.channel, choice.bitrate, choice)

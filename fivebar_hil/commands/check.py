@@ -1,9 +1,10 @@
 """``fivebar-hil check``: a read-only pre-flight of the bus before anything can apply torque.
 
 For every device of the robot description (the drives of ``[[drives]]`` and the
-gauge of ``[gauge]``) it reads over SDO, and only reads (SDO uploads: no SDO
-download, no NMT command, no PDO, no SYNC; the nodes stay in the NMT state they
-are in and no drive is enabled):
+gauge of ``[gauge]``) it reads over SDO, and only reads (SDO uploads, and the
+SDO abort a client sends after a timeout: no SDO download, no NMT command, no
+PDO, no SYNC, no heartbeat; the nodes stay in the NMT state they are in and no
+drive is enabled):
 
 * device type 0x1000 (CiA 402 for a drive, 401 for the gauge);
 * identity 0x1018 (vendor ID, product code, revision, serial), against
