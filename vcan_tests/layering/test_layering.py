@@ -1,4 +1,5 @@
-"""The layers point one way: ``drivers/`` imports nothing from ``fivebar_hil`` (checked on the source's AST).
+"""The layers point one way: ``drivers/`` and ``controllers/`` import nothing from ``fivebar_hil`` (checked on the
+source's AST).
 
 Every ``import`` and ``from ... import`` statement is looked at, wherever it is
 (top level, inside a function, under ``if TYPE_CHECKING``), so a lazy import does
@@ -13,7 +14,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 #: packages that must not import the harness package
-INDEPENDENT = ("drivers",)
+INDEPENDENT = ("drivers", "controllers")
 FORBIDDEN = "fivebar_hil"
 
 
