@@ -20,7 +20,9 @@ drive is enabled):
   writes the layout, so the device must have those PDOs and enough mapping
   entries, and a different mapping found is only noted;
 * producer heartbeat 0x1017 and sync window 0x1007 (written by the start-up:
-  noted when they differ);
+  noted when they differ), and the NMT state of the node's next heartbeat
+  (listened to: a node whose 0x1017 promises heartbeats but sends none is a
+  problem);
 
 and the worst-case bus load of the layout at the configured rate and bitrate
 (``-b`` / python-can's configuration, else ``[bus] bitrate``).
@@ -37,6 +39,8 @@ import json
 import time
 from typing import Any
 
+import canopen.nmt
+
 from drivers.cia402 import Cia402Drive, DriveSetup
 from drivers.device import CanopenDevice, DevicePdo, StartupOptions, describe_layout
 from drivers.errors import DeviceError
@@ -47,6 +51,7 @@ from drivers.objects import PROFILE_DRIVE, PROFILE_IO, SUPPORTED_MODES_CST_BIT, 
 from ..busload import check_rate
 from ..config import RobotConfig, load_config
 from ..devices import master_setup
+from ..errors import UserError
 from ..session import with_rate
 from . import bus as cmdbus
 
@@ -129,6 +134,21 @@ class _NodeCheck:
         self.out[key] = {"found": found, "expected": expected}
         if found is not None and found != expected:
             self.notes.append(f"{self.dev.label(index, sub)} = {found} {unit}; the start-up writes {expected} {unit}")
+
+    def heartbeat(self) -> None:
+        """The NMT state from the node's next heartbeat (listened to, nothing sent), if 0x1017 says it sends one."""
+        period = (self.out.get("heartbeat_ms") or {}).get("found")
+        self.out["nmt_state"] = None
+        if not period:
+            self.notes.append("producer heartbeat 0x1017:00 is 0: no heartbeat to listen to until the start-up "
+                              "sets it")
+            return
+        timeout = 2.0 * period / 1000.0 + 0.1
+        try:
+            self.out["nmt_state"] = self.dev.node.nmt.wait_for_heartbeat(timeout)
+        except canopen.nmt.NmtError:
+            self.problem(f"heartbeat 0x{0x700 + self.node:03X}: expected every {period} ms (0x1017:00), found none "
+                         f"within {timeout:g} s")
 
     def mapping(self, mode: str, want_t: tuple[PdoSpec, ...], want_r: tuple[PdoSpec, ...]) -> None:
         out: dict[str, Any] = {"mode": mode, "expected": {}, "found": {}}
@@ -227,6 +247,7 @@ def check_drive(dev: Cia402Drive, setup: DriveSetup, role: str) -> dict[str, Any
             c.notes.append("gear ratio 0x6091 not in the EDS: gear_ratio not checked")
         c.out["scaling"] = scaling
         c.written("heartbeat_ms", Obj.PRODUCER_HEARTBEAT, 0, setup.heartbeat_ms, "ms")
+        c.heartbeat()
         c.written("sync_window_us", Obj.SYNC_WINDOW, 0, setup.sync_window_us, "us")
         want_t, want_r = setup.layout()
         c.mapping(setup.mapping, want_t, want_r)
@@ -237,6 +258,7 @@ def check_gauge(dev: StrainGauge, setup: GaugeSetup, role: str) -> dict[str, Any
     c = _NodeCheck(dev, role)
     if c.identity(PROFILE_IO, setup.expected_vendor, setup.expected_product):
         c.written("heartbeat_ms", Obj.PRODUCER_HEARTBEAT, 0, setup.heartbeat_ms, "ms")
+        c.heartbeat()
         c.mapping("write", setup.layout(), ())
     return c.result()
 
@@ -255,7 +277,7 @@ def run_check(network, cfg: RobotConfig, sdo_timeout: float = 0.5) -> list[dict[
 
 def run(args: argparse.Namespace) -> int:
     if not (args.sdo_timeout > 0 and args.sdo_timeout <= 10):
-        raise cmdbus.UserError(f"--sdo-timeout {args.sdo_timeout:g}: must be in (0, 10] s")
+        raise UserError(f"--sdo-timeout {args.sdo_timeout:g}: must be in (0, 10] s")
     cfg = with_rate(load_config(args.config), args.rate)
     bus_choice = cmdbus.command_bus(args)
     report = check_rate(cfg, bitrate=bus_choice.bitrate)

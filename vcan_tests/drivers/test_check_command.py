@@ -38,6 +38,16 @@ def sdo_requests_are_uploads_only(frames, nodes):
     return sent
 
 
+def power_on(rig, nodes):
+    """The fake devices ``nodes`` as after power-up: boot-up, then their heartbeats (an NMT reset node each, sent
+    before the check)."""
+    for n in nodes:
+        rig.network.send_message(0x000, bytes([0x81, n]))
+    for n in nodes:
+        assert rig.sniffer.wait(0x700 + n, 2), f"node {n} sent no heartbeat after its boot-up"
+    rig.sniffer.clear()
+
+
 @pytest.fixture
 def plant(rig):
     """The embedded plant's simulator on the rig's virtual channel (its four devices: drives 1-3, gauge 4)."""
@@ -71,6 +81,7 @@ def test_embedded_plant_matches_and_nothing_is_written(rig, plant, capsys):
     assert drive["cst_supported"] is True
     assert drive["rated_torque_mnm"] == {"found": 500, "expected": 500}          # 0.5 N*m in the config
     assert drive["heartbeat_ms"]["expected"] == 100 and drive["sync_window_us"]["expected"] == 1800
+    assert all(n["nmt_state"] == "PRE-OPERATIONAL" for n in res["nodes"])   # from their heartbeats
     assert drive["mapping"]["mode"] == "write"
     assert drive["mapping"]["expected"]["tpdo"][0] == "tpdo1: COB-ID 0x181, type 1, [6041:00/16 6064:00/32 6077:00/16]"
     # the bus load of the configured layout: the same report as `fivebar-hil busload --json`
@@ -105,6 +116,7 @@ def vendor_toml(tmp_path, **drive) -> Path:
 def test_vendor_drive_from_the_toml_alone_matches(rig, tmp_path, capsys):
     rig.drive(1, eds=VENDOR_EDS)
     rig.gauge(4)
+    power_on(rig, (1, 4))
     toml = vendor_toml(tmp_path, vendor_id=0xACED, product_code=0x00A20200, mapping="write")
     rc, out, err = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", str(toml), "--json")
     res = json.loads(out)
@@ -120,7 +132,7 @@ def test_vendor_drive_from_the_toml_alone_matches(rig, tmp_path, capsys):
 def test_vendor_drive_of_another_identity_and_mapping(rig, tmp_path, capsys):
     rig.drive(1, eds=VENDOR_EDS)
     rig.gauge(4)
-    rig.sniffer.clear()
+    power_on(rig, (1, 4))
     toml = vendor_toml(tmp_path, vendor_id=0xFB5, product_code=0x10402, mapping="verify")
     rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", str(toml), "--json")
     res = json.loads(out)
@@ -147,6 +159,7 @@ def test_vendor_drive_of_another_identity_and_mapping(rig, tmp_path, capsys):
 def test_drive_of_the_wrong_rated_torque_and_without_cst(rig, capsys):
     rig.drive(1, hardware={(0x6076, 0): 450, (0x6502, 0): 0x00000001})
     rig.gauge(4)
+    power_on(rig, (1, 4))
     rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", "single_link", "--json")
     d = json.loads(out)["nodes"][0]
     assert rc == 1
@@ -158,6 +171,7 @@ def test_drive_of_the_wrong_rated_torque_and_without_cst(rig, capsys):
 
 def test_silent_node_is_a_problem(rig, capsys):
     rig.drive(1, hardware={(0x6076, 0): 300})            # no gauge on the bus
+    power_on(rig, (1,))
     rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", "single_link", "--json",
                        "--sdo-timeout", "0.1")
     d, g = json.loads(out)["nodes"]
@@ -231,3 +245,14 @@ def test_vendor_drive_runs_from_the_toml_alone(rig, tmp_path, capsys):
               and 0x1400 <= struct.unpack_from("<H", m.data, 1)[0] <= 0x1BFF]
     assert writes == []
     assert fake.get(0x6060) == 10
+
+
+def test_node_promising_heartbeats_but_silent_is_a_problem(rig, capsys):
+    rig.drive(1, hardware={(0x6076, 0): 300, (0x1017, 0): 50})   # 0x1017 = 50 ms, but never reset: no heartbeat
+    rig.gauge(4)
+    power_on(rig, (4,))
+    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", "single_link", "--json")
+    d, g = json.loads(out)["nodes"]
+    assert rc == 1 and g["ok"] and d["nmt_state"] is None
+    assert d["problems"] == ["node 1 (drive 1): heartbeat 0x701: expected every 50 ms (0x1017:00), found none within "
+                             "0.2 s"]
