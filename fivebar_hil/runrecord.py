@@ -64,15 +64,14 @@ def layout_of(master) -> dict[str, Any]:
 
 def default_layout(cfg: RobotConfig) -> dict[str, Any]:
     """The layout the harness configures for ``cfg`` (what :func:`layout_of` gives after a normal start-up)."""
-    from drivers.cia402 import DriveSetup
-    from drivers.gauge import GaugeSetup
+    from .devices import drive_setup, gauge_setup
 
     drives = []
     for j in range(cfg.n_joints):
-        tp, rp = DriveSetup.from_config(cfg, j).layout()
+        tp, rp = drive_setup(cfg, j).layout()
         drives.append({"node_id": cfg.drives[j].node_id, "tpdos": [pdo_to_dict(p) for p in tp],
                        "rpdos": [pdo_to_dict(p) for p in rp]})
-    gs = GaugeSetup.from_config(cfg)
+    gs = gauge_setup(cfg)
     return {"drives": drives, "gauge": {"node_id": cfg.gauge.node_id, "tpdos": [pdo_to_dict(p) for p in gs.layout()]}}
 
 

@@ -43,6 +43,7 @@ from drivers.pdo_codec import PdoCodec
 from drivers.units import GaugeScaling, JointScaling
 
 from .config import RobotConfig, load_config
+from .devices import gauge_scaling, joint_scaling
 from .errors import UserError
 from .hardware import Fault
 from .loop import LoopResult, SafetyLimits, log_columns
@@ -118,11 +119,11 @@ def cyclic_io_for(cfg: RobotConfig, layout: dict | None = None) -> CyclicIO:
     from .runrecord import default_layout, pdo_from_dict
 
     layout = layout or default_layout(cfg)
-    drives = [_DriveView(d["node_id"], JointScaling.from_params(cfg.drives[j]),
+    drives = [_DriveView(d["node_id"], joint_scaling(cfg.drives[j]),
                          tuple(pdo_from_dict(p) for p in d["tpdos"]), tuple(pdo_from_dict(p) for p in d["rpdos"]))
               for j, d in enumerate(layout["drives"])]
     g = layout.get("gauge")
-    gauge = None if g is None else _GaugeView(g["node_id"], GaugeScaling.from_params(cfg.gauge),
+    gauge = None if g is None else _GaugeView(g["node_id"], gauge_scaling(cfg.gauge),
                                               tuple(pdo_from_dict(p) for p in g["tpdos"]))
     return CyclicIO(_Net(), drives, gauge, sync=_NoSync())  # type: ignore[arg-type]
 
@@ -200,9 +201,9 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     # ---- the plant: mechanics, sensors, drives' torque stage (the plant's own description)
     mech = make_mechanics(plant)
     rng = np.random.default_rng(seed)
-    gauge = StrainGauge(GaugeScaling.from_params(plant.gauge), plant.gauge.noise_std, rng)
-    enc = [Encoder(JointScaling.from_params(d)) for d in plant.drives[:n]]
-    stage = [TorqueStage(JointScaling.from_params(d)) for d in plant.drives[:n]]
+    gauge = StrainGauge(gauge_scaling(plant.gauge), plant.gauge.noise_std, rng)
+    enc = [Encoder(joint_scaling(d)) for d in plant.drives[:n]]
+    stage = [TorqueStage(joint_scaling(d)) for d in plant.drives[:n]]
     limit_pm = [d.max_torque_permille for d in plant.drives[:n]]
     brakes = [i for i, j in enumerate(plant.joints[:n]) if j.brake]
 
