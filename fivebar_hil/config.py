@@ -161,6 +161,9 @@ class GaugeParams:
     adc_bits: int = _f(16, "bits", "ADC resolution (signed, two's complement)", ge=8, le=32)
     adc_range: float = _f(5.0, "V", "ADC full scale (+/-)", gt=0.0)
     noise_std: float = _f(2.0e-7, "strain", "gauge noise standard deviation (referred to strain)", ge=0.0)
+    eds: str = _f("", "-", "the node's EDS file (relative to the TOML file; empty: the packaged strain_gauge.eds)")
+    vendor_id: int = _f(0, "-", "expected vendor ID 0x1018:01 (0: not checked)", ge=0, le=0xFFFFFFFF)
+    product_code: int = _f(0, "-", "expected product code 0x1018:02 (0: not checked)", ge=0, le=0xFFFFFFFF)
 
     @property
     def strain_per_count(self) -> float:
@@ -396,14 +399,15 @@ def config_from_dict(data: Mapping[str, Any], path: str = "<dict>",
         else:
             raise ConfigError(f"{path}: unknown key or table {key!r}; allowed: {', '.join(allowed)}")
     cfg = RobotConfig(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
-    cfg = dataclasses.replace(cfg, source=path, drives=tuple(_resolve_eds(d, path, i)
-                                                             for i, d in enumerate(cfg.drives)))
+    cfg = dataclasses.replace(cfg, source=path, drives=tuple(_resolve_eds(d, path, f"drives #{i + 1}")
+                                                             for i, d in enumerate(cfg.drives)),
+                              gauge=_resolve_eds(cfg.gauge, path, "gauge"))
     _validate_robot(cfg, path)
     return cfg
 
 
-def _resolve_eds(d: "DriveParams", path: str, i: int) -> "DriveParams":
-    """A drive's ``eds`` as an absolute path (relative ones from the TOML file's folder), checked to exist."""
+def _resolve_eds(d: Any, path: str, where: str) -> Any:
+    """A device's ``eds`` as an absolute path (relative ones from the TOML file's folder), checked to exist."""
     if not d.eds:
         return d
     p = Path(d.eds).expanduser()
@@ -411,7 +415,7 @@ def _resolve_eds(d: "DriveParams", path: str, i: int) -> "DriveParams":
         folder = Path(path).parent if not path.startswith("<") else Path.cwd()
         p = folder / p
     if not p.is_file():
-        raise ConfigError(f"{path}: [drives #{i + 1}] eds = {d.eds!r}: file not found ({p})")
+        raise ConfigError(f"{path}: [{where}] eds = {d.eds!r}: file not found ({p})")
     return dataclasses.replace(d, eds=str(p.resolve()))
 
 

@@ -80,7 +80,8 @@ def gauge_setup(cfg: RobotConfig, **overrides: Any) -> GaugeSetup:
     base = GaugeSetup(node_id=cfg.gauge.node_id, scaling=gauge_scaling(cfg.gauge),
                       cycle_period_us=cycle_period_us(cfg), heartbeat_ms=b.heartbeat_ms,
                       master_node_id=b.master_node_id, master_heartbeat_timeout_ms=b.heartbeat_consumer_ms,
-                      eds=GAUGE_EDS)
+                      expected_vendor=cfg.gauge.vendor_id or None, expected_product=cfg.gauge.product_code or None,
+                      eds=cfg.gauge.eds or GAUGE_EDS)
     return dataclasses.replace(base, **overrides) if overrides else base
 
 

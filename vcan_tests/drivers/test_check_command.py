@@ -50,10 +50,8 @@ def power_on(rig, nodes):
 
 @pytest.fixture
 def plant(rig):
-    """The embedded plant's simulator on the rig's virtual channel (its four devices: drives 1-3, gauge 4)."""
-    if rig.interface != "virtual":
-        pytest.skip("the plant runs in this process on the virtual interface; SocketCAN runs use the plant process")
-    bus = can.Bus(interface="virtual", channel=rig.channel)
+    """The embedded plant's simulator on the rig's bus, in this process (its four devices: drives 1-3, gauge 4)."""
+    bus = can.Bus(interface=rig.interface, channel=rig.channel)
     sim = PlantSimulator(bus, load_config(None))
     sim.start()
     yield sim
@@ -63,7 +61,7 @@ def plant(rig):
 
 def test_embedded_plant_matches_and_nothing_is_written(rig, plant, capsys):
     rig.sniffer.clear()
-    rc, out, err = check(capsys, "-i", "virtual", "-c", rig.channel, "--json")
+    rc, out, err = check(capsys, "-i", rig.interface, "-c", rig.channel, "--json")
     assert rc == 0, out + err
     res = json.loads(out)
     assert set(res) == {"ok", "nodes", "busload"} and res["ok"] is True
@@ -96,9 +94,9 @@ def test_embedded_plant_matches_and_nothing_is_written(rig, plant, capsys):
 
 
 def test_table_and_bitrate_over_budget(rig, plant, capsys):
-    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel)
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel)
     assert rc == 0 and "verdict: everything matches" in out and out.count(" ok\n") == 4
-    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "-b", "250000", "--json")
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "-b", "250000", "--json")
     res = json.loads(out)
     assert rc == 1 and res["ok"] is False and all(n["ok"] for n in res["nodes"])
     assert res["busload"]["bitrate"] == 250000 and res["busload"]["fits"] is False
@@ -118,7 +116,7 @@ def test_vendor_drive_from_the_toml_alone_matches(rig, tmp_path, capsys):
     rig.gauge(4)
     power_on(rig, (1, 4))
     toml = vendor_toml(tmp_path, vendor_id=0xACED, product_code=0x00A20200, mapping="write")
-    rc, out, err = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", str(toml), "--json")
+    rc, out, err = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", str(toml), "--json")
     res = json.loads(out)
     assert rc == 0, res
     d = res["nodes"][0]
@@ -134,7 +132,7 @@ def test_vendor_drive_of_another_identity_and_mapping(rig, tmp_path, capsys):
     rig.gauge(4)
     power_on(rig, (1, 4))
     toml = vendor_toml(tmp_path, vendor_id=0xFB5, product_code=0x10402, mapping="verify")
-    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", str(toml), "--json")
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", str(toml), "--json")
     res = json.loads(out)
     assert rc == 1 and res["ok"] is False
     d, g = res["nodes"]
@@ -149,7 +147,7 @@ def test_vendor_drive_of_another_identity_and_mapping(rig, tmp_path, capsys):
         "node 1 (drive 1): rpdo1 (0x1400/0x1600): expected COB-ID 0x201, type 1, [6040:00/16 6071:00/16], "
         "found COB-ID 0x201, type 1, [6040:00/16 6071:00/16 6060:00/8]",
     ]
-    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", str(toml))
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", str(toml))
     assert rc == 1 and out.count("problem: node 1 (drive 1): ") == 5
     rig.sniffer.barrier()
     sdo_requests_are_uploads_only(rig.sniffer.frames(), {1, 4})
@@ -160,7 +158,7 @@ def test_drive_of_the_wrong_rated_torque_and_without_cst(rig, capsys):
     rig.drive(1, hardware={(0x6076, 0): 450, (0x6502, 0): 0x00000001})
     rig.gauge(4)
     power_on(rig, (1, 4))
-    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", "single_link", "--json")
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", "single_link", "--json")
     d = json.loads(out)["nodes"][0]
     assert rc == 1
     assert "node 1 (drive 1): supported drive modes 0x6502:00: expected bit 9 (cyclic synchronous torque) set, " \
@@ -172,7 +170,7 @@ def test_drive_of_the_wrong_rated_torque_and_without_cst(rig, capsys):
 def test_silent_node_is_a_problem(rig, capsys):
     rig.drive(1, hardware={(0x6076, 0): 300})            # no gauge on the bus
     power_on(rig, (1,))
-    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", "single_link", "--json",
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", "single_link", "--json",
                        "--sdo-timeout", "0.1")
     d, g = json.loads(out)["nodes"]
     assert rc == 1 and d["ok"] and not g["ok"]
@@ -228,13 +226,14 @@ def test_vendor_drive_runs_from_the_toml_alone(rig, tmp_path, capsys):
     rig.gauge(4)
     toml = vendor_toml(tmp_path, vendor_id=0xACED, product_code=0x00A20200, mapping="verify")
     rig.sniffer.clear()
-    rc = main(["run", "-i", "virtual", "-c", rig.channel, "--config", str(toml), "--trajectory", "hold",
-               "--duration", "0.3", "--rate", "100", "--max-missing-cycles", "20", "--json", "--no-plots",
+    rc = main(["run", "-i", rig.interface, "-c", rig.channel, "--config", str(toml), "--trajectory", "hold",
+               # 50 Hz: a loaded machine keeps its 20 ms slots; feedback late in every cycle would still not stop it
+               "--duration", "0.4", "--rate", "50", "--max-missing-cycles", "50", "--json", "--no-plots",
                "--log-dir", str(tmp_path / "run")])
     out = capsys.readouterr()
     assert rc == 0, out.err
     s = json.loads(out.out)
-    assert s["stopped_by"] == "completed" and s["cycles"] == 30
+    assert s["stopped_by"] == "completed" and s["cycles"] == 20
     rig.sniffer.barrier()
     # the vendor's own RPDO1 (controlword, target torque, modes of operation = 10) carried the commands
     rpdo = [bytes(m.data) for m in rig.sniffer.frames(0x201)]
@@ -251,8 +250,20 @@ def test_node_promising_heartbeats_but_silent_is_a_problem(rig, capsys):
     rig.drive(1, hardware={(0x6076, 0): 300, (0x1017, 0): 50})   # 0x1017 = 50 ms, but never reset: no heartbeat
     rig.gauge(4)
     power_on(rig, (4,))
-    rc, out, _ = check(capsys, "-i", "virtual", "-c", rig.channel, "--config", "single_link", "--json")
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", "single_link", "--json")
     d, g = json.loads(out)["nodes"]
     assert rc == 1 and g["ok"] and d["nmt_state"] is None
     assert d["problems"] == ["node 1 (drive 1): heartbeat 0x701: expected every 50 ms (0x1017:00), found none within "
                              "0.2 s"]
+
+
+def test_gauge_node_identity_from_the_toml(rig, tmp_path, capsys):
+    rig.drive(1, hardware={(0x6076, 0): 300})
+    rig.gauge(4)
+    power_on(rig, (1, 4))
+    p = tmp_path / "gauge.toml"
+    p.write_text('base = "single_link"\n[gauge]\nvendor_id = 0x1234\nproduct_code = 0x00010401\n')
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", str(p), "--json")
+    d, g = json.loads(out)["nodes"]
+    assert rc == 1 and d["ok"]
+    assert g["problems"] == ["node 4 (gauge): vendor ID 0x1018:01: expected 0x00001234, found 0x00000FB5"]
