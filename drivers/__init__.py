@@ -21,13 +21,21 @@ Modules
                    (the power state machine through the cyclic controlword).
 ``gauge``          ``StrainGauge``: the CiA 401 strain-gauge node.
 ``cyclic_io``      ``CyclicIO`` / ``Feedback``: SYNC, TPDOs decoded to SI, RPDOs encoded from SI.
-``master``         ``Master``: the robot's devices started up and run as one cyclic I/O unit.
+``master``         ``Master`` / ``MasterSetup``: the robot's devices started up and run as one cyclic I/O unit.
+``cycle``          the frames of one control cycle from a ``MasterSetup`` (for the bus-load count).
+
+The package imports nothing from ``fivebar_hil``: it takes its own parameter
+dataclasses (``JointScaling``, ``GaugeScaling``, ``DriveSetup``, ``GaugeSetup``,
+``MasterSetup``), so it drives other CANopen set-ups alone;
+``fivebar_hil.devices`` builds them from a robot description.
 
 Typical use::
 
     bus = open_bus(args.interface, args.channel, args.bitrate)
     network = open_network(bus)
-    master = Master(network, setup)             # a MasterSetup: fivebar_hil.devices.master_setup(cfg)
+    setup = MasterSetup(drives=(DriveSetup(1, JointScaling(10.0, 16384, 0.5), cycle_period_us=2000), ...),
+                        gauge=GaugeSetup(4, GaugeScaling(6.1e-8), cycle_period_us=2000), period_s=0.002)
+    master = Master(network, setup)
     try:
         master.startup()                       # DeviceError on any device problem
         master.run_power_sequence()            # all drives OPERATION ENABLED

@@ -49,3 +49,19 @@ def test_the_scan_finds_imports_everywhere():
 def test_package_imports_nothing_from_the_harness(package):
     assert (ROOT / package / "__init__.py").is_file()
     assert offending(package) == []
+
+
+@pytest.mark.parametrize("package", INDEPENDENT)
+def test_package_imports_with_the_harness_absent(package):
+    """Every module of the package imports in an interpreter where ``fivebar_hil`` cannot be imported at all."""
+    import subprocess
+    import sys
+
+    code = ("import importlib, pkgutil, sys\n"
+            "sys.modules['fivebar_hil'] = None\n"          # any import of it raises ImportError
+            f"import {package}\n"
+            f"for m in pkgutil.walk_packages({package}.__path__, '{package}.'):\n"
+            "    importlib.import_module(m.name)\n"
+            "print('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
