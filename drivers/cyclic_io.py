@@ -37,6 +37,7 @@ import numpy as np
 
 from .cia402 import FIXED_COMMAND_VALUES
 from .errors import MappingError
+from .network import bus_of
 from .objects import Obj, PdoSpec
 from .pdo_codec import PdoCodec, is_dummy, struct_code
 from .sync import SyncProducer
@@ -171,8 +172,8 @@ class CyclicIO:
     def __init__(self, network: canopen.Network, drives: Sequence[DriveLike], gauge: GaugeLike | None,
                  sync: SyncProducer | None = None):
         self.network = network
-        self.bus = network.bus
-        self.sync = sync if sync is not None else SyncProducer(network.bus)
+        self.bus = bus_of(network)
+        self.sync = sync if sync is not None else SyncProducer(self.bus)
         self.drives = list(drives)
         self.gauge = gauge
         self.n_joints = n = len(self.drives)

@@ -47,6 +47,7 @@ from .emcy import EmcyMonitor, EmcyRecord
 from .errors import StateTimeout
 from .gauge import GaugeSetup, StrainGauge
 from .heartbeat import HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer
+from .network import bus_of
 from .objects import NmtState
 from .sync import SyncProducer
 
@@ -216,16 +217,17 @@ class Master:
         self.drives = [Cia402Drive(network, d, options) for d in setup.drives]
         self.gauge = StrainGauge(network, setup.gauge, options) if setup.gauge is not None else None
         self.devices: list[CanopenDevice] = [*self.drives, *([self.gauge] if self.gauge else [])]
-        self.heartbeat = HeartbeatProducer(network.bus, setup.master_node_id, setup.heartbeat_ms / 1000.0)
+        bus = bus_of(network)
+        self.heartbeat = HeartbeatProducer(bus, setup.master_node_id, setup.heartbeat_ms / 1000.0)
         self.peers = HeartbeatConsumer.for_nodes(network, [d.node_id for d in self.devices],
                                                  setup.heartbeat_consumer_ms / 1000.0)
         self.emcy = EmcyMonitor(network, [d.node_id for d in self.devices])
-        self.sync = SyncProducer(network.bus, counter_overflow=sync_counter)
+        self.sync = SyncProducer(bus, counter_overflow=sync_counter)
         self.power = [PowerControl(d.node_id, transition_timeout) for d in self.drives]
         self._alerts: deque[Any] = deque(maxlen=256)
         self.peers.add_callback(self._alert)
         self.emcy.add_callback(self._alert)
-        self.bus_errors = BusErrorMonitor(network.bus)
+        self.bus_errors = BusErrorMonitor(bus)
         self._bus_listening = False
         self.io: CyclicIO | None = None
         self.period = setup.period_s
@@ -422,7 +424,8 @@ class Master:
                 quiet[j] = 0
                 state = decode_statusword(sw)
                 rep.states[nodes[j]] = state.value
-                if disabled_at[j] is not None and disabled_at[j] < i and state in _STOPPED_STATES:
+                at = disabled_at[j]
+                if at is not None and at < i and state in _STOPPED_STATES:
                     done[j] = True
                 elif state in NO_TORQUE_STATES:
                     cw[j] = CW_DISABLE_VOLTAGE

@@ -183,6 +183,13 @@ class StandardFrameListener(MessageListener):
         super().on_message_received(msg)
 
 
+def bus_of(network: canopen.Network) -> can.BusABC:
+    """The bus a connected network sends on (``ValueError`` when it has none)."""
+    if network.bus is None:
+        raise ValueError("the CANopen network is not connected to a bus")
+    return network.bus
+
+
 def open_network(bus: can.BusABC, notifier_cycle: float = 0.1) -> canopen.Network:
     """A connected :class:`canopen.Network` on ``bus`` (its notifier thread receives from the bus).
 
