@@ -3,17 +3,39 @@ variables and python-can's configuration file, read by python-can itself; -b rea
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
+from pathlib import Path
 
 import can.util
 import pytest
 
 from fivebar_hil.busload import check_rate
-from fivebar_hil.cli import build_parser, main
+from fivebar_hil.cli import COMMANDS, build_parser, main
 from fivebar_hil.commands.bus import command_bus
 from fivebar_hil.config import load_config
 
 BUS_COMMANDS = ("run", "timing", "plant", "check")
+
+
+def opens_a_bus(modname: str) -> bool:
+    """A command module that opens a CAN bus (directly, or through a session)."""
+    text = Path(importlib.import_module(modname).__file__).read_text()
+    return any(w in text for w in ("open_bus(", "Session(", "can.Bus(", "open_network("))
+
+
+def _has_bus_options(command: str) -> bool:
+    try:
+        a = bus_args(command, "-i", "virtual", "-c", "ch", "-b", "500000")
+    except SystemExit:
+        return False
+    return (a.interface, a.channel, a.bitrate) == ("virtual", "ch", 500000)
+
+
+@pytest.mark.parametrize("command", [n for n, m in COMMANDS.items() if opens_a_bus(m)])
+def test_every_command_that_opens_a_bus_takes_i_c_b(command):
+    assert command in BUS_COMMANDS or _has_bus_options(command)
+    assert _has_bus_options(command)
 
 
 @pytest.fixture
