@@ -4,8 +4,13 @@ The producer sends ``0x700 + master node ID`` with the master's NMT state
 (0x05 operational) every ``period`` seconds through ``bus.send_periodic``
 (kernel broadcast manager on SocketCAN, a thread elsewhere).
 
+In a lockstep run (:meth:`HeartbeatProducer.beat_on_syncs`) the producer
+sends instead just before every n-th SYNC (n = period / cycle period): its
+period is counted in SYNCs, as the plant counts its time.
+
 The consumer records each device's last heartbeat (NMT state, receive time
-on :func:`time.monotonic`), reports the nodes whose heartbeat is older than
+on its clock, :mod:`drivers.clock`: :func:`time.monotonic`, or the SYNC clock
+in a lockstep run), reports the nodes whose heartbeat is older than
 their consumer time (``expired``), and raises events on expiry, on a
 heartbeat coming back, on an NMT state change and on a boot-up message (a
 device that reset itself).  Expiry needs someone to look at the clock: the
@@ -15,14 +20,15 @@ control loop calls :meth:`HeartbeatConsumer.poll` each cycle, or
 from __future__ import annotations
 
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import Callable, Iterable, Mapping
 
 import can
 import canopen
 
+from .clock import CLOCK_EPS, WALL, Clock
 from .objects import HEARTBEAT_BASE, NmtState
 
 _STATE_NAMES = {0x00: "BOOT-UP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
@@ -47,19 +53,45 @@ class HeartbeatProducer:
         self._msg = can.Message(arbitration_id=HEARTBEAT_BASE + node_id, is_extended_id=False,
                                 data=bytes([int(state)]))
         self._task: can.broadcastmanager.CyclicSendTaskABC | None = None
+        self._every: int | None = None      # lockstep: one heartbeat every n SYNCs (None: the timer)
+        self._sync_every: int | None = None  # set by beat_on_syncs: n, taking over at the next SYNC
+        self._first = 1                     # the SYNC the count started at
+        self._started = False
 
     @property
     def running(self) -> bool:
-        return self._task is not None
+        return self._started
 
     @property
     def state(self) -> int:
         return self._msg.data[0]
 
     def start(self) -> None:
-        """Start sending every ``period`` s."""
-        if self._task is None:
+        """Start sending every ``period`` s (on the wall clock until :meth:`before_sync` takes over)."""
+        self._started = True
+        if self._task is None and self._every is None:
             self._task = self.bus.send_periodic(self._msg, self.period)
+
+    def beat_on_syncs(self, cycle_period: float) -> None:
+        """Lockstep: from the first SYNC on, the heartbeat goes out just before every n-th SYNC,
+        n = ``period / cycle_period`` (rounded, >= 1), called by the SYNC producer through
+        :meth:`before_sync`; the wall-clock timer runs only until then (the start-up)."""
+        if not cycle_period > 0:
+            raise ValueError(f"cycle period {cycle_period!r} s must be > 0")
+        self._sync_every = max(1, round(self.period / cycle_period))
+
+    def before_sync(self, number: int) -> None:
+        """SYNC number ``number`` (1-based) is about to go out: send the heartbeat if it is due."""
+        if self._sync_every is None or not self._started:
+            return
+        if self._every is None:             # first SYNC: the SYNC count takes over from the timer
+            self._every = self._sync_every
+            self._first = number
+            if self._task is not None:
+                self._task.stop()
+                self._task = None
+        if (number - self._first) % self._every == 0:
+            self.bus.send(self._msg)
 
     def set_state(self, state: int) -> None:
         """Change the NMT state carried from the next heartbeat on."""
@@ -72,35 +104,44 @@ class HeartbeatProducer:
             self.start()
 
     def stop(self) -> None:
+        self._started = False
+        self._every = None
         if self._task is not None:
             self._task.stop()
             self._task = None
+
+
+class HeartbeatEventKind(StrEnum):
+    """What a :class:`HeartbeatEvent` reports (the values are the names in JSON and logs)."""
+
+    BOOTUP = "bootup"        #: boot-up message: the device reset
+    EXPIRED = "expired"      #: no heartbeat within the consumer time
+    RESUMED = "resumed"      #: a heartbeat after an expiry
+    STATE = "state"          #: the NMT state changed
 
 
 @dataclass(frozen=True)
 class HeartbeatEvent:
     """Something the consumer saw.
 
-    ``kind``: ``"bootup"`` (boot-up message: the device reset), ``"expired"``
-    (no heartbeat within the consumer time), ``"resumed"`` (a heartbeat after
-    an expiry), ``"state"`` (NMT state changed).  ``monitored``: the node was
+    ``kind``: a :class:`HeartbeatEventKind`.  ``monitored``: the node was
     under supervision (a boot-up of a monitored node is an unexpected reset).
-    ``time`` on :func:`time.monotonic` (s).
+    ``time`` on the consumer's clock (s).
     """
 
     node: int
-    kind: str
+    kind: HeartbeatEventKind
     state: int | None
     previous: int | None
     time: float
     monitored: bool
 
     def __str__(self) -> str:
-        if self.kind == "expired":
+        if self.kind is HeartbeatEventKind.EXPIRED:
             return f"node {self.node}: heartbeat lost (last state {nmt_state_name(self.state)})"
-        if self.kind == "bootup":
+        if self.kind is HeartbeatEventKind.BOOTUP:
             return f"node {self.node}: boot-up message (the device reset)"
-        if self.kind == "resumed":
+        if self.kind is HeartbeatEventKind.RESUMED:
             return f"node {self.node}: heartbeat back, state {nmt_state_name(self.state)}"
         return f"node {self.node}: NMT state {nmt_state_name(self.previous)} -> {nmt_state_name(self.state)}"
 
@@ -129,11 +170,15 @@ class HeartbeatConsumer:
     with :meth:`add_callback` (called from the receiving thread for boot-up,
     resumed and state events, from :meth:`poll`'s caller for expiries), to
     :attr:`events` (the latest 256) and set :attr:`alarm` for expiries and for
-    boot-ups of monitored nodes.
+    boot-ups of monitored nodes.  ``clock``: where the receive times and expiries
+    are read (:mod:`drivers.clock`; the wall clock by default, the SYNC clock in a
+    lockstep run: a node then expires at the first poll more than its consumer
+    time of run time after its last heartbeat, however slow the machine).
     """
 
-    def __init__(self, network: canopen.Network, timeouts: Mapping[int, float]):
+    def __init__(self, network: canopen.Network, timeouts: Mapping[int, float], clock: Clock = WALL):
         self.network = network
+        self.clock = clock
         self._peers = {int(n): _Peer(float(t)) for n, t in timeouts.items()}
         self._lock = threading.Lock()
         self._callbacks: list[Callable[[HeartbeatEvent], None]] = []
@@ -145,9 +190,10 @@ class HeartbeatConsumer:
         self._stop_watchdog = threading.Event()
 
     @classmethod
-    def for_nodes(cls, network: canopen.Network, nodes: Iterable[int], timeout: float) -> "HeartbeatConsumer":
+    def for_nodes(cls, network: canopen.Network, nodes: Iterable[int], timeout: float,
+                  clock: Clock = WALL) -> "HeartbeatConsumer":
         """A consumer with the same consumer time ``timeout`` (s) for all ``nodes``."""
-        return cls(network, {n: timeout for n in nodes})
+        return cls(network, {n: timeout for n in nodes}, clock)
 
     @property
     def nodes(self) -> list[int]:
@@ -173,7 +219,7 @@ class HeartbeatConsumer:
             self._subscribed = False
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        now = time.monotonic()
+        now = self.clock.now()
         peer = self._peers.get(can_id - HEARTBEAT_BASE)
         if peer is None:
             return
@@ -189,14 +235,14 @@ class HeartbeatConsumer:
             peer.last, peer.bus_time = now, timestamp
             if peer.expired:
                 peer.expired = False
-                events.append(HeartbeatEvent(node, "resumed", state, prev, now, peer.monitored))
+                events.append(HeartbeatEvent(node, HeartbeatEventKind.RESUMED, state, prev, now, peer.monitored))
             if state == NmtState.BOOTUP:
                 peer.bootups += 1
-                events.append(HeartbeatEvent(node, "bootup", state, prev, now, peer.monitored))
+                events.append(HeartbeatEvent(node, HeartbeatEventKind.BOOTUP, state, prev, now, peer.monitored))
                 if peer.monitored:
                     self.alarm.set()
             elif prev is not None and state != prev:
-                events.append(HeartbeatEvent(node, "state", state, prev, now, peer.monitored))
+                events.append(HeartbeatEvent(node, HeartbeatEventKind.STATE, state, prev, now, peer.monitored))
             peer.state = state
             self.events.extend(events)
         for ev in events:
@@ -219,7 +265,7 @@ class HeartbeatConsumer:
         return self._peers[node].state
 
     def last_time(self, node: int) -> float | None:
-        """``time.monotonic()`` of the last heartbeat from ``node`` (s), ``None`` if none."""
+        """Time of the last heartbeat from ``node`` on the consumer's clock (s), ``None`` if none."""
         return self._peers[node].last
 
     def bootups(self, node: int) -> int:
@@ -232,7 +278,7 @@ class HeartbeatConsumer:
 
     def monitor(self, nodes: Iterable[int] | None = None, now: float | None = None) -> None:
         """Start supervising ``nodes`` (default all): expiry counts from ``now`` or their last heartbeat."""
-        now = time.monotonic() if now is None else now
+        now = self.clock.now() if now is None else now
         with self._lock:
             for n in (self._peers if nodes is None else nodes):
                 p = self._peers[n]
@@ -246,25 +292,25 @@ class HeartbeatConsumer:
 
     def expired(self, now: float | None = None) -> list[int]:
         """Monitored nodes whose last heartbeat (or the start of supervision) is older than their consumer time."""
-        now = time.monotonic() if now is None else now
+        now = self.clock.now() if now is None else now
         out = []
         for n, p in self._peers.items():
             if p.monitored:
                 ref = p.since if p.last is None or p.last < p.since else p.last
-                if now - ref > p.timeout:
+                if now - ref > p.timeout + CLOCK_EPS:
                     out.append(n)
         return out
 
     def poll(self, now: float | None = None) -> list[HeartbeatEvent]:
         """Report nodes that expired since the last poll (fires callbacks, sets :attr:`alarm`)."""
-        now = time.monotonic() if now is None else now
+        now = self.clock.now() if now is None else now
         events = []
         with self._lock:
             for n in self.expired(now):
                 p = self._peers[n]
                 if not p.expired:
                     p.expired = True
-                    events.append(HeartbeatEvent(n, "expired", p.state, p.state, now, True))
+                    events.append(HeartbeatEvent(n, HeartbeatEventKind.EXPIRED, p.state, p.state, now, True))
             self.events.extend(events)
         if events:
             self.alarm.set()

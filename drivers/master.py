@@ -20,6 +20,13 @@ device reset or leaving OPERATIONAL (monitored devices), every EMCY other
 than an error reset, and the bus itself (:class:`BusErrorMonitor`: error
 frames as python-can delivers them, bus-off).
 
+Clocks (:mod:`drivers.clock`): every timer of the master -- heartbeat
+consumer times, CiA 402 transition timeouts, the power sequence's limit, the
+error-frame window -- reads :attr:`Master.clock`: the wall clock, or with
+``lockstep=True`` the SYNC clock (SYNCs sent times the period), on which the
+master heartbeat is also produced (every n-th SYNC from the first SYNC on), so
+that a lockstep run against the plant stops at the same SYNC every time.
+
 Safe stop (:meth:`Master.safe_stop`): quick stop (controlword 0x0002) with zero
 torque to every drive at once, one cycle per period until each drive reports
 a state without torque, then disable voltage (0x0000) until it confirms
@@ -33,6 +40,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any, Sequence
 
 import can
@@ -40,18 +48,20 @@ import canopen
 import numpy as np
 
 from .cia402 import Cia402Drive, DriveSetup, PowerControl
+from .clock import CLOCK_EPS, WALL, Clock, SyncClock
 from .cia402_states import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, State, decode_statusword
 from .cyclic_io import CyclicIO, Feedback
 from .device import CanopenDevice, DeviceReport, StartupOptions
 from .emcy import EmcyMonitor, EmcyRecord
 from .errors import StateTimeout
 from .gauge import GaugeSetup, StrainGauge
-from .heartbeat import HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer
+from .heartbeat import HeartbeatConsumer, HeartbeatEvent, HeartbeatEventKind, HeartbeatProducer
 from .network import bus_of
 from .objects import NmtState
 from .sync import SyncProducer
 
-__all__ = ["Master", "MasterSetup", "CyclicIO", "Feedback", "BusAlert", "BusErrorMonitor", "SafeStopReport"]
+__all__ = ["Master", "MasterSetup", "CyclicIO", "Feedback", "BusAlert", "BusAlertKind", "BusErrorMonitor",
+           "SafeStopReport"]
 
 #: SocketCAN error class bit "bus off" in an error frame's identifier (linux/can/error.h)
 CAN_ERR_BUSOFF = 0x00000040
@@ -62,18 +72,24 @@ NO_TORQUE_STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, Stat
 _STOPPED_STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.FAULT)
 
 
+class BusAlertKind(StrEnum):
+    """What a :class:`BusAlert` reports (the values are the names in JSON and logs)."""
+
+    ERROR_FRAMES = "error-frames"    #: ``count`` error frames within ``window`` s
+    BUS_OFF = "bus-off"              #: the interface reports bus-off
+
+
 @dataclass(frozen=True)
 class BusAlert:
-    """Trouble of the bus itself: ``kind`` ``"error-frames"`` (``count`` error frames within ``window`` s)
-    or ``"bus-off"`` (the interface reports bus-off); ``time`` on :func:`time.monotonic` (s)."""
+    """Trouble of the bus itself: ``kind`` a :class:`BusAlertKind`; ``time`` on the monitor's clock (s)."""
 
-    kind: str
+    kind: BusAlertKind
     count: int
     window: float
     time: float
 
     def __str__(self) -> str:
-        if self.kind == "bus-off":
+        if self.kind is BusAlertKind.BUS_OFF:
             return "bus: bus-off (the CAN controller stopped taking part in bus traffic)"
         return f"bus: {self.count} error frames within {self.window:g} s"
 
@@ -88,13 +104,17 @@ class BusErrorMonitor(can.Listener):
     ``ERROR`` (interfaces that report their controller state; read at most every
     ``state_poll`` s) give a :class:`BusAlert` from :meth:`check`.  A healthy bus
     carries no error frames at all; a few can come from a connector being
-    plugged, so a single one is counted, not acted on.
+    plugged, so a single one is counted, not acted on.  Times on ``clock``
+    (:mod:`drivers.clock`; in a lockstep run the SYNC clock: the window is
+    counted in periods).
     """
 
-    def __init__(self, bus: can.BusABC, limit: int = 10, window: float = 1.0, state_poll: float = 0.1):
+    def __init__(self, bus: can.BusABC, limit: int = 10, window: float = 1.0, state_poll: float = 0.1,
+                 clock: Clock = WALL):
         if limit < 1 or not window > 0:
             raise ValueError(f"error-frame limit {limit} within {window} s: need limit >= 1 and window > 0")
         self.bus = bus
+        self.clock = clock
         self.limit = limit
         self.window = window
         self.state_poll = state_poll
@@ -108,7 +128,7 @@ class BusErrorMonitor(can.Listener):
     def on_message_received(self, msg: can.Message) -> None:
         if not msg.is_error_frame:
             return
-        now = time.monotonic()
+        now = self.clock.now()
         with self._lock:
             self.count += 1
             self._times.append(now)
@@ -123,15 +143,15 @@ class BusErrorMonitor(can.Listener):
 
     def check(self, now: float | None = None) -> BusAlert | None:
         """A :class:`BusAlert` if the bus is in trouble (each episode reported once), else ``None``."""
-        now = time.monotonic() if now is None else now
+        now = self.clock.now() if now is None else now
         with self._lock:
             if self._busoff:
                 self._busoff = False
                 self._times.clear()
-                return BusAlert("bus-off", self.count, self.window, now)
-            if len(self._times) >= self.limit and now - self._times[0] <= self.window:
+                return BusAlert(BusAlertKind.BUS_OFF, self.count, self.window, now)
+            if len(self._times) >= self.limit and now - self._times[0] <= self.window + CLOCK_EPS:
                 self._times.clear()
-                return BusAlert("error-frames", self.limit, self.window, now)
+                return BusAlert(BusAlertKind.ERROR_FRAMES, self.limit, self.window, now)
         if now >= self._next_state_poll:
             self._next_state_poll = now + self.state_poll
             try:
@@ -139,7 +159,7 @@ class BusErrorMonitor(can.Listener):
             except (NotImplementedError, can.CanError, OSError):
                 return None
             if state is can.BusState.ERROR:
-                return BusAlert("bus-off", self.count, self.window, now)
+                return BusAlert(BusAlertKind.BUS_OFF, self.count, self.window, now)
         return None
 
 
@@ -204,11 +224,14 @@ class Master:
     """All devices of ``setup`` (a :class:`MasterSetup`) on ``network``.
 
     ``transition_timeout`` (s) per CiA 402 transition; ``sync_counter`` the
-    SYNC counter overflow (0: no counter).
+    SYNC counter overflow (0: no counter).  ``lockstep``: the devices advance one
+    period per SYNC (the embedded plant): every timer counts SYNC periods
+    (:attr:`clock` is a :class:`~drivers.clock.SyncClock`) and the master heartbeat
+    goes out on the SYNC count once SYNCs flow.
     """
 
     def __init__(self, network: canopen.Network, setup: MasterSetup, options: StartupOptions = StartupOptions(), *,
-                 transition_timeout: float = 0.5, sync_counter: int = 0):
+                 transition_timeout: float = 0.5, sync_counter: int = 0, lockstep: bool = False):
         if not isinstance(setup, MasterSetup):
             raise TypeError(f"Master needs a MasterSetup, not {type(setup).__name__}")
         self.network = network
@@ -218,19 +241,25 @@ class Master:
         self.gauge = StrainGauge(network, setup.gauge, options) if setup.gauge is not None else None
         self.devices: list[CanopenDevice] = [*self.drives, *([self.gauge] if self.gauge else [])]
         bus = bus_of(network)
-        self.heartbeat = HeartbeatProducer(bus, setup.master_node_id, setup.heartbeat_ms / 1000.0)
-        self.peers = HeartbeatConsumer.for_nodes(network, [d.node_id for d in self.devices],
-                                                 setup.heartbeat_consumer_ms / 1000.0)
-        self.emcy = EmcyMonitor(network, [d.node_id for d in self.devices])
+        self.period = setup.period_s
+        self.lockstep = lockstep
         self.sync = SyncProducer(bus, counter_overflow=sync_counter)
+        #: what every timer of the master reads (the SYNC clock in lockstep)
+        self.clock: Clock = SyncClock(self.sync, self.period) if lockstep else WALL
+        self.heartbeat = HeartbeatProducer(bus, setup.master_node_id, setup.heartbeat_ms / 1000.0)
+        if lockstep:
+            self.heartbeat.beat_on_syncs(self.period)
+            self.sync.before_send.append(self.heartbeat.before_sync)
+        self.peers = HeartbeatConsumer.for_nodes(network, [d.node_id for d in self.devices],
+                                                 setup.heartbeat_consumer_ms / 1000.0, self.clock)
+        self.emcy = EmcyMonitor(network, [d.node_id for d in self.devices])
         self.power = [PowerControl(d.node_id, transition_timeout) for d in self.drives]
         self._alerts: deque[Any] = deque(maxlen=256)
         self.peers.add_callback(self._alert)
         self.emcy.add_callback(self._alert)
-        self.bus_errors = BusErrorMonitor(bus)
+        self.bus_errors = BusErrorMonitor(bus, clock=self.clock)
         self._bus_listening = False
         self.io: CyclicIO | None = None
-        self.period = setup.period_s
 
     @property
     def n_joints(self) -> int:
@@ -263,13 +292,13 @@ class Master:
     # ------------------------------------------------------------ cycles
     def request_power(self, target: State) -> None:
         """Set every drive's power-state target (see :class:`~drivers.cia402.PowerControl`)."""
-        now = time.monotonic()
+        now = self.clock.now()
         for p in self.power:
             p.request(target, now)
 
     def controlwords(self, fb: Feedback) -> list[int]:
         """This cycle's controlwords from the feedback's statuswords (one power-state step per cycle)."""
-        now = time.monotonic()
+        now = self.clock.now()
         return [p.update(fb.statusword_of(j), now) for j, p in enumerate(self.power)]
 
     def cycle(self, torque_nm: np.ndarray | Sequence[float], feedback_budget: float | None = None) -> Feedback:
@@ -293,19 +322,19 @@ class Master:
         an arm whose brake releases at enable does not drop before the loop takes over.
 
         Raises :class:`~drivers.errors.StateTimeout` (from a drive's transition
-        timeout, or after ``timeout`` s overall).
+        timeout, or after ``timeout`` s overall; both on :attr:`clock`).
         """
         self.request_power(target)
         zero = np.zeros(self.n_joints)
         t_next = time.monotonic()
-        end = t_next + timeout
+        end = self.clock.now() + timeout
         fb = None
         while True:
             tau = zero if torque_fn is None or fb is None else torque_fn(fb)
             fb = self.cycle(tau, feedback_budget)
             if all(p.reached for p in self.power):
                 return fb
-            if time.monotonic() > end:
+            if self.clock.now() > end + CLOCK_EPS:
                 lagging = [p for p in self.power if not p.reached][0]
                 raise StateTimeout(lagging.node_id, f"CiA 402: not {target.value} within {timeout:g} s "
                                                     f"(state {lagging.state.value if lagging.state else 'unknown'})")
@@ -318,8 +347,9 @@ class Master:
 
     def _alert(self, event: Any) -> None:
         if isinstance(event, HeartbeatEvent):
-            leaving = event.kind == "state" and event.previous == NmtState.OPERATIONAL
-            if not (event.monitored and (event.kind in ("bootup", "expired") or leaving)):
+            leaving = event.kind is HeartbeatEventKind.STATE and event.previous == NmtState.OPERATIONAL
+            if not (event.monitored and (event.kind in (HeartbeatEventKind.BOOTUP, HeartbeatEventKind.EXPIRED)
+                                         or leaving)):
                 return
         if isinstance(event, EmcyRecord) and event.is_reset:
             return

@@ -5,6 +5,7 @@ All harness timestamps use :func:`time.monotonic` (seconds).
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 import can
 
@@ -32,6 +33,8 @@ class SyncProducer:
         self._next = 0
         #: number of SYNCs sent
         self.count = 0
+        #: called with the number (1-based) of each SYNC just before it goes out (the lockstep heartbeat)
+        self.before_send: list[Callable[[int], None]] = []
 
     @property
     def counter(self) -> int | None:
@@ -43,6 +46,8 @@ class SyncProducer:
     def send(self) -> float:
         """Send one SYNC; returns ``time.monotonic()`` taken just after ``bus.send`` returned (s)."""
         msg = self._msgs[self._next]
+        for hook in self.before_send:
+            hook(self.count + 1)
         self.bus.send(msg)
         t = time.monotonic()
         self._next = (self._next + 1) % len(self._msgs)

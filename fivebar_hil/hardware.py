@@ -20,6 +20,7 @@ import math
 import time
 from typing import Any
 from dataclasses import dataclass
+from enum import StrEnum
 
 import can
 import numpy as np
@@ -27,34 +28,55 @@ import numpy as np
 from drivers.cia402_states import State, decode_statusword
 from drivers.cyclic_io import Feedback
 from drivers.emcy import EmcyRecord
-from drivers.heartbeat import HeartbeatEvent
+from drivers.heartbeat import HeartbeatEvent, HeartbeatEventKind
 from drivers.master import BusAlert, Master, SafeStopReport
+
+
+class FaultKind(StrEnum):
+    """Why the master stopped the robot (the values are the names in ``summary.json`` and ``--json``)."""
+
+    HEARTBEAT = "heartbeat"          #: a device's heartbeat lost
+    RESET = "reset"                  #: a device's boot-up message (it reset)
+    NMT = "nmt"                      #: a device left NMT OPERATIONAL
+    EMCY = "emcy"                    #: an EMCY other than an error reset
+    STATUSWORD = "statusword"        #: a drive in FAULT or out of OPERATION ENABLED
+    FEEDBACK = "feedback"            #: feedback unusable (TPDOs missing, gauge saturated, encoder glitch)
+    BUS = "bus"                      #: error frames, bus-off, a frame the bus refused
+    ESTIMATE = "estimate"            #: the estimate not finite or diverged
+    COMMAND = "command"              #: a measurement or torque not finite (the control law's checks)
+    LIMIT = "limit"                  #: a joint position or speed out of bounds
+    SATURATION = "saturation"        #: torque at a drive's limit too long
+    SIGNAL = "signal"                #: SIGINT, SIGTERM
+    DEVICE = "device"                #: a drive's CiA 402 transition timed out
+    EXCEPTION = "exception"          #: an error in the loop
+    STARTUP = "start-up"             #: the start-up failed
+    SAFE_STOP = "safe-stop"          #: the safe stop could not confirm a drive
+    SUPERVISION = "supervision"      #: any other supervision event
 
 
 @dataclass(frozen=True)
 class Fault:
     """A reason to stop the robot, as the master saw it.
 
-    ``kind``: ``heartbeat`` (lost), ``reset`` (a device's boot-up message), ``nmt``
-    (a device left OPERATIONAL), ``emcy``, ``statusword`` (FAULT or OPERATION ENABLED
-    left), ``feedback`` (TPDOs missing), ``bus`` (error frames, bus-off, send
-    failure), ``estimate`` (NaN or divergence), ``limit`` (joint position or
-    velocity), ``saturation`` (torque at the limit too long), ``signal`` (SIGINT,
-    SIGTERM), ``device`` (a drive's CiA 402 transition timed out), ``exception`` (an
-    error in the loop), ``start-up``, ``safe-stop``.
+    ``kind``: a :class:`FaultKind` (its value given as a string is taken too;
+    an unknown one is a ``ValueError``).
     ``detail``: one line naming the node (and for an EMCY the code and its CiA
     301/402 meaning).  ``t``: the run clock (s) of the cycle it was acted on.
     """
 
-    kind: str
+    kind: FaultKind
     detail: str
     node: int | None = None
     code: int | None = None
     meaning: str | None = None
     t: float | None = None
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.kind, FaultKind):
+            object.__setattr__(self, "kind", FaultKind(self.kind))
+
     def as_dict(self) -> dict:
-        d = {"source": "master", "kind": self.kind, "node": self.node, "t": self.t, "detail": self.detail}
+        d = {"source": "master", "kind": self.kind.value, "node": self.node, "t": self.t, "detail": self.detail}
         if self.code is not None:
             d["code"] = f"0x{self.code:04X}"
             d["meaning"] = self.meaning
@@ -72,13 +94,14 @@ class HardwareFault(Exception):
 def fault_of(event) -> Fault:
     """The :class:`Fault` of a supervision event of :meth:`drivers.master.Master.poll_alerts`."""
     if isinstance(event, EmcyRecord):
-        return Fault("emcy", str(event), event.node, event.code, event.meaning)
+        return Fault(FaultKind.EMCY, str(event), event.node, event.code, event.meaning)
     if isinstance(event, HeartbeatEvent):
-        kind = {"expired": "heartbeat", "bootup": "reset"}.get(event.kind, "nmt")
+        kind = {HeartbeatEventKind.EXPIRED: FaultKind.HEARTBEAT,
+                HeartbeatEventKind.BOOTUP: FaultKind.RESET}.get(event.kind, FaultKind.NMT)
         return Fault(kind, str(event), event.node)
     if isinstance(event, BusAlert):
-        return Fault("bus", str(event))
-    return Fault("supervision", str(event))
+        return Fault(FaultKind.BUS, str(event))
+    return Fault(FaultKind.SUPERVISION, str(event))
 
 
 @dataclass
@@ -151,7 +174,7 @@ class CanopenHardware:
         try:
             return self.master.io.send_sync()
         except can.CanError as e:
-            raise HardwareFault(Fault("bus", f"bus: SYNC not sent ({_one_line(e)})")) from e
+            raise HardwareFault(Fault(FaultKind.BUS, f"bus: SYNC not sent ({_one_line(e)})")) from e
 
     def read(self, deadline: float) -> CycleFeedback:
         fb = self.master.io.wait_feedback(deadline)
@@ -169,7 +192,7 @@ class CanopenHardware:
         try:
             return self.master.io.send_commands(tau if powered else self._zero, cws)
         except can.CanError as e:
-            raise HardwareFault(Fault("bus", f"bus: RPDO not sent ({_one_line(e)})")) from e
+            raise HardwareFault(Fault(FaultKind.BUS, f"bus: RPDO not sent ({_one_line(e)})")) from e
 
     def check_faults(self, fb: CycleFeedback) -> Fault | None:
         """A reason to stop, or None: supervision alerts (heartbeat, NMT, EMCY, bus) and this cycle's statuswords.
@@ -189,8 +212,8 @@ class CanopenHardware:
             if state is State.OPERATION_ENABLED:
                 continue
             if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
-                return Fault("statusword", f"node {node}: drive in FAULT (statusword 0x{sw:04X})", node)
-            return Fault("statusword", f"node {node}: drive left OPERATION ENABLED ({state.value}, "
+                return Fault(FaultKind.STATUSWORD, f"node {node}: drive in FAULT (statusword 0x{sw:04X})", node)
+            return Fault(FaultKind.STATUSWORD, f"node {node}: drive left OPERATION ENABLED ({state.value}, "
                                        f"statusword 0x{sw:04X})", node)
         return None
 

@@ -68,7 +68,7 @@ import numpy as np
 from drivers.errors import DeviceError
 
 from .control import ControllerHost, UnsafeCommand
-from .hardware import Fault, HardwareFault
+from .hardware import Fault, FaultKind, HardwareFault
 from .realtime import Pacer, RealtimeConditions, enter_realtime, leave_realtime
 from .runlog import CycleLog
 
@@ -135,7 +135,7 @@ class SafetyLimits:
         for j in range(len(self.velocity_max)):
             w = qd[j]
             if abs(w) > self.velocity_max[j]:
-                return Fault("limit", f"joint {j + 1} (node {self.node(j)}): speed {w:.3f} rad/s over "
+                return Fault(FaultKind.LIMIT, f"joint {j + 1} (node {self.node(j)}): speed {w:.3f} rad/s over "
                                       f"{self.velocity_max[j]:.3f} rad/s ({VELOCITY_FACTOR:g} x velocity_max)",
                              self.node(j))
         return None
@@ -145,7 +145,7 @@ class SafetyLimits:
         for j in range(len(self.position_min)):
             v = q[j]
             if v < self.position_min[j] or v > self.position_max[j]:
-                return Fault("limit", f"joint {j + 1} (node {self.node(j)}): position {v:.4f} rad outside "
+                return Fault(FaultKind.LIMIT, f"joint {j + 1} (node {self.node(j)}): position {v:.4f} rad outside "
                                       f"[{self.position_min[j]:.4f}, {self.position_max[j]:.4f}] (limits "
                                       f"+/- {POSITION_MARGIN:g} rad)", self.node(j))
         return None
@@ -275,7 +275,7 @@ class ControlLoop:
             for k in range(n_cycles):
                 t_run = round((s0 + k) * P, 9)
                 if self.stop_request:
-                    res.stop(Fault("signal", self.stop_request, t=t_run))
+                    res.stop(Fault(FaultKind.SIGNAL, self.stop_request, t=t_run))
                     break
                 t = k * P
                 lateness = pacer.wait(k) if pacer else 0.0
@@ -310,14 +310,15 @@ class ControlLoop:
                 if bad is not None:
                     bad_run += 1
                     if bad_run >= lim.max_missing_cycles:
-                        res.stop(Fault("feedback", f"feedback unusable for {bad_run} cycle(s) in a row: {bad}",
+                        res.stop(Fault(FaultKind.FEEDBACK,
+                                       f"feedback unusable for {bad_run} cycle(s) in a row: {bad}",
                                        bad_node, t=t_run))
                         break
                     try:
                         out = self.mgr.hold(k, last_tau)
                     except UnsafeCommand as e:
                         res.traceback = e.traceback
-                        res.stop(Fault("command", e.reason, t=t_run))
+                        res.stop(Fault(FaultKind.COMMAND, e.reason, t=t_run))
                         break
                     res.held_cycles += 1
                 else:
@@ -330,7 +331,7 @@ class ControlLoop:
                     try:
                         out = self.mgr.update(k, fb.q, fb.qd, fb.strain)
                     except UnsafeCommand as e:
-                        kind = "estimate" if e.reason.startswith("estimate") else "command"
+                        kind = FaultKind.ESTIMATE if e.reason.startswith("estimate") else FaultKind.COMMAND
                         res.traceback = e.traceback
                         res.stop(Fault(kind, e.reason, t=t_run))
                         break
@@ -339,7 +340,7 @@ class ControlLoop:
                         if abs(tl[j]) >= tau_lim[j]:
                             sat_run[j] += 1
                             if sat_run[j] >= lim.saturation_cycles:
-                                fault = Fault("saturation", f"joint {j + 1} (node {lim.node(j)}): torque at the "
+                                fault = Fault(FaultKind.SATURATION, f"joint {j + 1} (node {lim.node(j)}): torque at the "
                                                             f"drive's limit {lim.torque_max[j]:g} N*m for "
                                                             f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
                                               lim.node(j), t=t_run)
@@ -392,14 +393,14 @@ class ControlLoop:
         except HardwareFault as e:
             res.stop(_at(e.fault, round((s0 + k) * P, 9)))
         except DeviceError as e:          # a drive's power state machine timed out (no statusword, no transition)
-            res.stop(Fault("device", str(e), e.node_id, t=round((s0 + k) * P, 9)))
+            res.stop(Fault(FaultKind.DEVICE, str(e), e.node_id, t=round((s0 + k) * P, 9)))
         except KeyboardInterrupt:
-            res.stop(Fault("signal", "SIGINT", t=round((s0 + k) * P, 9)))
+            res.stop(Fault(FaultKind.SIGNAL, "SIGINT", t=round((s0 + k) * P, 9)))
         except Exception as e:  # noqa: BLE001 - any error: stop safely, report it in one line
             res.exception = e
             res.traceback = traceback.format_exc()
             text = " ".join(str(e).split())
-            res.stop(Fault("exception", f"error in cycle {k}: {type(e).__name__}" + (f": {text}" if text else ""),
+            res.stop(Fault(FaultKind.EXCEPTION, f"error in cycle {k}: {type(e).__name__}" + (f": {text}" if text else ""),
                            t=round((s0 + k) * P, 9)))
         finally:
             if res.conditions is not None:

@@ -43,6 +43,7 @@ from .config import RobotConfig, load_config
 from .errors import UserError
 from .devices import joint_scaling, master_setup
 from .rundir import RunDir, check_log_dir, claim
+from .hardware import FaultKind
 
 #: environment variable naming the embedded plant's virtual CAN channel (tests put a second handle on it)
 EMBEDDED_CHANNEL_ENV = "FIVEBAR_HIL_EMBEDDED_CHANNEL"
@@ -366,7 +367,8 @@ class Session:
             late = 0
         kw = {} if late is None else {"late_rpdo_limit": late}
         self.plant = PlantSimulator(self._plant_bus, self.plant_cfg, seed=self.opts.seed,
-                                    tpdo_delay_us=self.opts.tpdo_delay_us, faults=self.faults, **kw)
+                                    tpdo_delay_us=self.opts.tpdo_delay_us, faults=self.faults,
+                                    lockstep=not self.opts.realtime, **kw)
         self.plant.start()
         # own frames come back so that the CAN trace holds both directions
         return can.Bus(interface="virtual", channel=channel, receive_own_messages=True, ignore_config=True)
@@ -395,17 +397,17 @@ class Session:
                 refused = e
             except StopRequested as e:
                 self.result = LoopResult()
-                self.result.stop(self._fault("signal", e.signame, hw))
+                self.result.stop(self._fault(FaultKind.SIGNAL, e.signame, hw))
             except DeviceError as e:
                 self.startup_error = f"start-up failed: {e}"
                 self.result = LoopResult()
-                self.result.stop(self._fault("start-up", self.startup_error, hw, getattr(e, "node_id", None)))
+                self.result.stop(self._fault(FaultKind.STARTUP, self.startup_error, hw, getattr(e, "node_id", None)))
             except Exception as e:  # noqa: BLE001 - stop safely, report in one line, keep the traceback
                 import traceback
 
                 self.result = LoopResult(exception=e, traceback=traceback.format_exc())
                 text = " ".join(str(e).split())
-                self.result.stop(self._fault("exception", f"error before the loop: {type(e).__name__}"
+                self.result.stop(self._fault(FaultKind.EXCEPTION, f"error before the loop: {type(e).__name__}"
                                              + (f": {text}" if text else ""), hw))
         finally:
             sig.mode = "hold"
@@ -435,7 +437,7 @@ class Session:
             raise _Refused(str(e)) from None
         self.log_dir = self.run_dir.path
 
-    def _fault(self, kind: str, detail: str, hw, node: int | None = None):
+    def _fault(self, kind: FaultKind, detail: str, hw, node: int | None = None):
         from .hardware import Fault
 
         hw = hw or self.hardware
@@ -470,7 +472,7 @@ class Session:
         realtime = opts.realtime or not opts.embedded
         # a CiA 402 transition may take a few cycles: at low rates, more than the 0.5 s default
         transition_timeout = max(0.5, 10.0 / self.rate)
-        master = Master(network, master_setup(cfg), transition_timeout=transition_timeout)
+        master = Master(network, master_setup(cfg), transition_timeout=transition_timeout, lockstep=not realtime)
         self.hardware = hw = CanopenHardware(master,
                                              self.plant if self.opts.truth else None,
                                              max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime)
@@ -517,7 +519,7 @@ class Session:
         hw = self.hardware
         if self.result is None:          # not an Exception (SystemExit, an interrupt outside the main thread)
             self.result = LoopResult()
-            self.result.stop(self._fault("exception", "interrupted", hw))
+            self.result.stop(self._fault(FaultKind.EXCEPTION, "interrupted", hw))
         res = self.result
         if hw is not None:
             try:
@@ -525,11 +527,11 @@ class Session:
                 self.stop_report = hw.stop_report
             except Exception as e:  # noqa: BLE001 - the bus may be gone; the summary says so
                 print(f"warning: safe stop incomplete: {e}", file=sys.stderr)
-                res.faults.append(self._fault("safe-stop", f"safe stop incomplete: {e}", hw).as_dict())
+                res.faults.append(self._fault(FaultKind.SAFE_STOP, f"safe stop incomplete: {e}", hw).as_dict())
             if self.stop_report is not None:
                 for line in self.stop_report.problems():
                     node = int(line.split()[1].rstrip(":")) if line.startswith("node ") else None
-                    res.faults.append(self._fault("safe-stop", line, hw, node).as_dict())
+                    res.faults.append(self._fault(FaultKind.SAFE_STOP, line, hw, node).as_dict())
             try:
                 hw.close()
             except Exception as e:  # noqa: BLE001

@@ -3,7 +3,8 @@
 By default every bus test runs on python-can's in-process ``virtual``
 interface.  ``--can-interface socketcan --can-channel vcan0`` runs the same
 tests against kernel SocketCAN, with the plant as its own process where a test
-needs one (``vcan_tests/vm/run`` does this inside a VM).
+needs one (``vcan_tests/vm/run`` does this inside a VM).  Those tests are the
+ones marked ``bus`` (:func:`pytest_collection_modifyitems`).
 
 The suite does not depend on the developer's python-can set-up: the
 ``CAN_INTERFACE``, ``CAN_CHANNEL``, ``CAN_BITRATE`` and ``CAN_CONFIG`` variables
@@ -39,6 +40,20 @@ def pytest_report_header(config):
     return lines
 
 _counter = itertools.count()
+
+#: the fixtures through which a test gets the bus under test: such a test is marked ``bus``
+BUS_FIXTURES = frozenset({"can_interface", "can_channel", "cross_process"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark ``bus`` every test that opens the bus under test (directly or through a fixture).
+
+    ``-m bus`` then selects exactly the tests that change with ``--can-interface``: the
+    VM stage runs those against kernel SocketCAN and leaves the pure-math tests out.
+    """
+    for item in items:
+        if BUS_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.bus)
 
 
 @pytest.fixture(scope="session")

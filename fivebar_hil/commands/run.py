@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import RobotConfig
+from ..hardware import FaultKind
 from ..session import Session, SessionOptions, StopRequested, StopSignals, exit_status
 from . import bus as cmdbus
 
@@ -182,7 +183,7 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     fault = res.fault
     if fault is None:
         return 0
-    if fault.kind == "signal":
+    if fault.kind is FaultKind.SIGNAL:
         return exit_status(fault.detail)
     print(f"fivebar-hil run: stopped: {fault.detail}", file=sys.stderr)
     return 1

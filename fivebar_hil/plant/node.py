@@ -38,6 +38,10 @@ What a device needs beyond that is here:
   with the first heartbeat received; a timeout sets the communication bit of 0x1001
   and calls :meth:`SimulatedNode.on_heartbeat_lost` once per loss (EMCY 0x8130 and
   the device's reaction); the next heartbeat re-arms the supervision.
+* **lockstep** (:attr:`SimulatedNode.run_clock` set, :meth:`SimulatedNode.sync_heartbeat`
+  called on every SYNC): heartbeats are produced and supervised on the plant's run
+  clock (SYNCs times the period) instead of the wall clock, so a lockstep run loses
+  and notices heartbeats at the same SYNC however loaded the machine is.
 
 All handlers run under the plant's lock (see :mod:`.guard`).  Device classes
 override :meth:`reset_application`, :meth:`check_value`, :meth:`on_value`,
@@ -63,6 +67,7 @@ from canopen.sdo import SdoAbortedError
 from canopen.sdo.constants import (ABORT_INVALID_VALUE, ABORT_PDO_CANNOT_MAP, ABORT_PDO_LENGTH_EXCEEDED,
                                    ABORT_UNSUPPORTED_ACCESS)
 
+from drivers.clock import CLOCK_EPS as _CLOCK_EPS
 from drivers.objects import HEARTBEAT_BASE, MapEntry, Nmt, NmtState, Obj, PdoSpec
 from drivers.pdo_codec import PdoCodec, PdoLayoutError, entry_from_word, is_dummy
 
@@ -148,22 +153,54 @@ class _Consumer:
 
     node: int
     time_ms: int
-    last: float | None = None       # time.monotonic() of the last heartbeat
+    last: float | None = None       # time of the last heartbeat (time.monotonic() or the run clock)
     lost: bool = False
 
 
 class MutableNmtSlave(NmtSlave):
     """canopen's NMT slave whose heartbeat producer can be held silent (``muted``): it then never starts,
-    whatever restarts it (a write of 0x1017, the boot into PRE-OPERATIONAL)."""
+    whatever restarts it (a write of 0x1017, the boot into PRE-OPERATIONAL).
+
+    In a lockstep plant the producer moves onto the SYNC count at the first SYNC
+    (:meth:`beat_on_sync`, ``on_syncs``): a heartbeat every ``round(0x1017 / period)``
+    SYNCs, the first at the SYNC it (re)started on, instead of canopen's wall-clock timer.
+    """
 
     muted = False
+    #: the heartbeat is produced on the SYNC count (lockstep), not by a timer
+    on_syncs = False
+    _beating = False
+    _beat_in = 0
 
     def start_heartbeat(self, heartbeat_time_ms: int) -> None:
         if self.muted:
             self._heartbeat_time_ms = heartbeat_time_ms
             self.stop_heartbeat()
             return
+        if self.on_syncs:
+            self._heartbeat_time_ms = heartbeat_time_ms
+            super().stop_heartbeat()
+            self._beating, self._beat_in = heartbeat_time_ms > 0, 0
+            return
         super().start_heartbeat(heartbeat_time_ms)
+
+    def stop_heartbeat(self) -> None:
+        self._beating = False
+        super().stop_heartbeat()
+
+    def beat_on_sync(self, period: float) -> None:
+        """A SYNC of a lockstep plant (``period`` s per SYNC): send the heartbeat if due."""
+        if not self.on_syncs:                 # the first SYNC: the SYNC count takes over from the timer
+            self.on_syncs = True
+            running = self._send_task is not None
+            super().stop_heartbeat()
+            self._beating, self._beat_in = running, 0
+        if not self._beating:
+            return
+        if self._beat_in <= 0:
+            self.network.send_message(HEARTBEAT_BASE + self.id, [self._state])
+            self._beat_in = max(1, round(self._heartbeat_time_ms / 1000.0 / period))
+        self._beat_in -= 1
 
 
 class DeviceNode(LocalNode):
@@ -215,6 +252,8 @@ class SimulatedNode:
         #: arrival of each synchronous RPDO after the SYNC before it (us, bus time stamps), for the timing suite
         self.rpdo_arrivals_us: collections.deque[float] = collections.deque(maxlen=1_000_000)
         self._consumers: list[_Consumer] = []
+        #: lockstep: the plant's run clock (s); heartbeats are timed on it (None: time.monotonic)
+        self.run_clock: Callable[[], float] | None = None
         self._subs: dict[str, list[tuple[int, Callback]]] = {}
         self.node.add_write_callback(self._check_write)
         self.node.add_read_callback(self._read_value)
@@ -447,16 +486,21 @@ class SimulatedNode:
             if len(data) != 1:
                 self.counters.bad_frames += 1
                 return
-            c.last = time.monotonic()
+            c.last = time.monotonic() if self.run_clock is None else self.run_clock()
             c.lost = False
         return on_heartbeat
 
+    def sync_heartbeat(self, period: float) -> None:
+        """Lockstep: a SYNC (``period`` s of run time each): produce the heartbeat on the SYNC count."""
+        self.node.nmt.beat_on_sync(period)
+
     def poll(self, now: float) -> None:
-        """Heartbeat supervision (called periodically, ``now`` from ``time.monotonic()``)."""
+        """Heartbeat supervision (called periodically, ``now`` from ``time.monotonic()``, or on every SYNC
+        with the run clock in lockstep)."""
         if self.crashed:
             return
         for c in self._consumers:
-            if c.last is not None and not c.lost and now - c.last > c.time_ms / 1000.0:
+            if c.last is not None and not c.lost and now - c.last > c.time_ms / 1000.0 + _CLOCK_EPS:
                 c.lost = True
                 self.counters.heartbeat_losses += 1
                 self.error_register |= ERR_COMMUNICATION

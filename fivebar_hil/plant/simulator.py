@@ -20,6 +20,13 @@ The harness (running the plant in its own process, on a ``virtual`` bus) reads t
 state with :meth:`PlantSimulator.truth`; :meth:`PlantSimulator.counters` gives the
 statistics.  A thread supervises the heartbeats the nodes consume (0x1016) every 5 ms.
 
+``lockstep=True`` (the embedded plant of a lockstep run, whose master counts SYNCs
+too): from the first SYNC on, the nodes produce their heartbeats on the SYNC count
+and supervise the ones they consume on the run clock, checked at every SYNC -- no
+wall-clock timer is left in the plant, so a busy machine changes no outcome.
+Before the first SYNC (the master's start-up) heartbeats are timed as usual, and
+nothing is supervised: the run clock stands still.
+
 Frames from one simulated node are not delivered to the other simulated nodes (they
 share one bus handle); the harness's devices only ever talk to the master.
 
@@ -124,12 +131,13 @@ class PlantSimulator:
     draws); ``tpdo_delay_us``: hold the TPDOs this long after each SYNC (us, >= 0);
     ``faults``: the run's faults (:func:`~.faults.parse_faults`; a node not in the robot is a
     :class:`~fivebar_hil.errors.UserError`); ``late_rpdo_limit``: late synchronous RPDOs in a
-    row after which an enabled drive faults with 0x8250 (0 = never).
+    row after which an enabled drive faults with 0x8250 (0 = never); ``lockstep``: heartbeats on the
+    SYNC count and the run clock (see the module docstring).
     """
 
     def __init__(self, bus: can.BusABC, cfg: RobotConfig, seed: int = 0, tpdo_delay_us: float = 0.0, *,
                  faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
-                 late_rpdo_limit: int = LATE_RPDO_LIMIT) -> None:
+                 late_rpdo_limit: int = LATE_RPDO_LIMIT, lockstep: bool = False) -> None:
         if not (isinstance(tpdo_delay_us, (int, float)) and math.isfinite(tpdo_delay_us) and tpdo_delay_us >= 0):
             raise ValueError(f"tpdo_delay_us must be a finite number >= 0 (us), got {tpdo_delay_us!r}")
         if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -165,6 +173,10 @@ class PlantSimulator:
             d.late_rpdo_limit = late_rpdo_limit
         self.late_rpdo_limit = late_rpdo_limit
         self.faults = faults
+        self.lockstep = bool(lockstep)
+        if self.lockstep:
+            for n in self.nodes:
+                n.run_clock = self._run_clock
         self.injector = FaultInjector(faults, {n.id: n for n in self.nodes}, self.gauge, self._send_raw,
                                       self.listener.on_message_received, seed)
         self.network.subscribe(SYNC_COB_ID, self._on_sync)
@@ -190,7 +202,8 @@ class PlantSimulator:
         with self.lock:
             for n in self.nodes:
                 n.power_on()
-        self._threads.append(threading.Thread(target=self._supervise, name="plant-heartbeat", daemon=True))
+        if not self.lockstep:       # lockstep: supervised at every SYNC on the run clock
+            self._threads.append(threading.Thread(target=self._supervise, name="plant-heartbeat", daemon=True))
         delays = {self.tpdo_delay} | {us * 1e-6 for us in self.injector.delays_us}
         for delay in sorted(d for d in delays if d > 0):
             q: queue.SimpleQueue = queue.SimpleQueue()
@@ -286,6 +299,11 @@ class PlantSimulator:
         self.injector.at_sync(self._clock)
         self._syncs += 1
         live = [n for n in self.nodes if not n.crashed]
+        if self.lockstep:
+            period = self.drives[0].period
+            for n in live:
+                n.sync_heartbeat(period)
+                n.poll(self._clock)
         for n in live:
             n.on_sync(timestamp)
         m = self.mechanics
@@ -312,6 +330,10 @@ class PlantSimulator:
         self._clock += self.drives[0].period
         if not self._diverged:
             self._step(tau)
+
+    def _run_clock(self) -> float:
+        """The run time (s) of the next SYNC to come (during a SYNC's handling: of that SYNC)."""
+        return self._clock
 
     def _step(self, tau: np.ndarray) -> None:
         m = self.mechanics

@@ -4,11 +4,11 @@ Faults start at ``at=`` on the run clock (SYNC n at (n - 1) * P, the start-up's 
 included); ``stop_time_s`` is on the same clock, so ``stop_time_s - at`` is the detection
 time and ``(stop_time_s - at) / P`` the detection bound in cycles.  The reactions' bounds:
 
-* EMCY, drive FAULT, node crash, error frames: stopped at the SYNC the fault happened at (0 cycles);
-* unusable feedback (TPDOs missing, gauge saturated): ``N - 1`` cycles holding the last
-  command, stopped at the N-th (``--max-missing-cycles N``);
-* heartbeat lost: after the consumer time (0.3 s, never earlier), at the first cycle after it (a few
-  SYNCs in lockstep, where a cycle is shorter than the receive latency of the last heartbeat);
+* EMCY, drive FAULT, error frames: stopped at the SYNC the fault happened at (0 cycles);
+* unusable feedback (TPDOs missing, gauge saturated, a crashed node's silence): ``N - 1``
+  cycles holding the last command, stopped at the N-th (``--max-missing-cycles N``);
+* heartbeat lost: lockstep counts the consumer time (0.3 s) in SYNC periods, so the stop comes
+  at exactly the first cycle more than the consumer time after the last heartbeat's SYNC;
 * torque at the drive's limit: stopped after exactly 0.2 s in a row (100 cycles at 500 Hz).
 """
 from __future__ import annotations
@@ -78,22 +78,25 @@ def test_heartbeat_lost_after_the_consumer_time(tmp_path):
     assert s["faults"][0]["kind"] == "heartbeat" and s["faults"][0]["node"] == 2
     msgs = read_trace(tmp_path / "r")
     st = check_safe_stop(msgs, s)
-    hb = [m for m in msgs[:st.first_qs] if rig.data_frame(m, rig.HEARTBEAT + 2)]
-    t_expiry = hb[-1].timestamp + CFG.bus.heartbeat_consumer_ms / 1000.0
-    assert msgs[st.first_qs].timestamp >= t_expiry                  # never before the consumer time
-    # polled every cycle: the first cycle after the expiry stops; the expiry counts from the heartbeat's
-    # reception in the master's receive thread, a little after its send time in the trace (lockstep cycles
-    # are 1-2 ms long here, so a few ms of receive latency are a few SYNCs)
-    late = [m for m in msgs[:st.first_qs] if rig.is_sync(m) and m.timestamp > t_expiry]
-    assert len(late) <= 5, len(late)
+    # the last heartbeat of node 2 answered a SYNC: the stop comes in the cycle of the first SYNC more than
+    # the consumer time of run time after that one (never earlier, never later: the timer counts periods)
+    i_hb = max(i for i, m in enumerate(msgs[:st.first_qs]) if rig.data_frame(m, rig.HEARTBEAT + 2))
+    syncs_after = sum(1 for m in msgs[i_hb:st.first_qs] if rig.is_sync(m))
+    consumer_syncs = round(CFG.bus.heartbeat_consumer_ms / 1000.0 / P)
+    assert syncs_after == consumer_syncs + 1, (syncs_after, consumer_syncs)
+    # the heartbeat went out on the SYNC count: the last one is at most one producer period before the fault
+    hb_period = CFG.bus.heartbeat_ms / 1000.0
+    t_last_hb = s["stop_time_s"] - (consumer_syncs + 1) * P
+    assert AT - hb_period - 1e-9 <= t_last_hb < AT, s["stop_time_s"]
 
 
 def test_node_crash_stops_and_the_safe_stop_does_not_wait_for_it(tmp_path):
     rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--fault", f"node-crash:node=2:at={AT}")
     assert rc == 1
-    # lockstep waits up to 1 s for the TPDOs: the heartbeat expires within that wait
-    assert s["stopped_by"] == "node 2: heartbeat lost (last state OPERATIONAL)"
-    assert s["stop_time_s"] == pytest.approx(AT, abs=1e-9)
+    # its TPDOs stop at the SYNC it crashed at: held twice, stopped at the third cycle (long before the
+    # consumer time of its heartbeat, counted in SYNC periods, is up)
+    assert s["stopped_by"] == "feedback unusable for 3 cycle(s) in a row: node2.tpdo1, node2.tpdo2 missing"
+    assert s["stop_time_s"] == pytest.approx(AT + 2 * P, abs=1e-9)
     msgs = read_trace(tmp_path / "r")
     st = check_safe_stop(msgs, s, answering=(1, 3))
     ss = s["safe_stop"]
