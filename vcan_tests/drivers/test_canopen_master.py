@@ -132,7 +132,8 @@ def test_shared_rpdo_layout_end_to_end(rig):
     fb = m.cycle(tq, BUDGET)
     s = joint_scaling(CFG.drives[0])
     want = [s.torque_to_device(t) for t in tq]
-    assert bytes(rig.sniffer.wait(SHARED_RPDO_COB_ID)[-1].data) == struct.pack("<hhh", *want)
+    rig.sniffer.barrier()          # every frame sent so far is recorded: the last one is this cycle's
+    assert bytes(rig.sniffer.frames(SHARED_RPDO_COB_ID)[-1].data) == struct.pack("<hhh", *want)
     assert [f.get(0x6071) for f in fakes] == want
     np.testing.assert_allclose(fb.torque, np.array(want) * s.nm_per_permille, rtol=1e-12)
 
