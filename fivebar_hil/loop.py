@@ -340,9 +340,10 @@ class ControlLoop:
                         if abs(tl[j]) >= tau_lim[j]:
                             sat_run[j] += 1
                             if sat_run[j] >= lim.saturation_cycles:
-                                fault = Fault(FaultKind.SATURATION, f"joint {j + 1} (node {lim.node(j)}): torque at the "
-                                                            f"drive's limit {lim.torque_max[j]:g} N*m for "
-                                                            f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
+                                fault = Fault(FaultKind.SATURATION,
+                                              f"joint {j + 1} (node {lim.node(j)}): torque at the "
+                                              f"drive's limit {lim.torque_max[j]:g} N*m for "
+                                              f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
                                               lim.node(j), t=t_run)
                         else:
                             sat_run[j] = 0
@@ -400,7 +401,8 @@ class ControlLoop:
             res.exception = e
             res.traceback = traceback.format_exc()
             text = " ".join(str(e).split())
-            res.stop(Fault(FaultKind.EXCEPTION, f"error in cycle {k}: {type(e).__name__}" + (f": {text}" if text else ""),
+            res.stop(Fault(FaultKind.EXCEPTION,
+                           f"error in cycle {k}: {type(e).__name__}" + (f": {text}" if text else ""),
                            t=round((s0 + k) * P, 9)))
         finally:
             if res.conditions is not None:

@@ -228,7 +228,7 @@ class FaultSpec:
 
 # --------------------------------------------------------------------------- what each kind does
 def _node(inj: "FaultInjector", lv: "_Live") -> "SimulatedNode":
-    return inj._nodes[lv.spec.node]  # type: ignore[index]
+    return inj._nodes[lv.spec.node]
 
 
 def _heartbeat_stop(inj: "FaultInjector", lv: "_Live") -> str:

@@ -198,7 +198,7 @@ class MutableNmtSlave(NmtSlave):
         if not self._beating:
             return
         if self._beat_in <= 0:
-            self.network.send_message(HEARTBEAT_BASE + self.id, [self._state])
+            self.network.send_message(HEARTBEAT_BASE + self.id, bytes([self._state]))
             self._beat_in = max(1, round(self._heartbeat_time_ms / 1000.0 / period))
         self._beat_in -= 1
 
