@@ -1,8 +1,11 @@
 """Data safety of the run directory, and the stop signals, with `fivebar-hil run` as its own process.
 
-Each signal test starts ``fivebar-hil run --realtime --duration 5`` (embedded plant, paced by
-the wall clock), waits for its "loop started" line on stderr, and ~2 s later sends SIGINT,
-SIGTERM or SIGKILL.  The run is made tolerant of a busy machine (``--max-missing-cycles``,
+The SIGINT / SIGTERM tests start ``fivebar-hil run --duration 60`` in lockstep (embedded
+plant, every timer on the SYNC clock: nothing but the signal can end it early, however busy
+the machine), wait until it has recorded a few hundred cycles, and send the signal.  The
+SIGKILL test judges what is lost against the wall clock, so it starts ``--realtime
+--duration 5`` (paced by the wall clock), waits for its "loop started" line on stderr and
+~2 s later kills it; that run is made tolerant of a busy machine (``--max-missing-cycles``,
 ``--plant-late-rpdo-limit 0``) so that the signal, not the machine's load, ends it.
 
 * SIGINT / SIGTERM: exit status 130 / 143, the reason in the summary, every recorded row in
@@ -89,11 +92,25 @@ class Child:
         return "\n".join(line for _, line in self.lines)
 
 
-def _start(tmp_path: Path, name: str, *extra: str) -> tuple[Child, Path]:
+def _start(tmp_path: Path, name: str, *extra: str, realtime: bool = True) -> tuple[Child, Path]:
     d = tmp_path / name
-    child = Child(["--realtime", "--duration", "5", "--log-dir", str(d), "--json", "--no-plots", *TOLERANT, *extra],
-                  tmp_path)
+    pace = ["--realtime", "--duration", "5", *TOLERANT] if realtime else ["--duration", "60"]
+    child = Child([*pace, "--log-dir", str(d), "--json", "--no-plots", *extra], tmp_path)
     return child, d
+
+
+def _wait_rows(child: Child, d: Path, n: int, timeout: float = 120.0) -> None:
+    """Until cycles.csv holds more than ``n`` rows (it is flushed in whole lines while the run goes on)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and child.p.poll() is None:
+        try:
+            with open(d / "cycles.csv", "rb") as f:
+                if sum(1 for _ in f) > n + 1:
+                    return
+        except FileNotFoundError:
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"fewer than {n} cycles recorded: {child.stderr()[-2000:]}")
 
 
 def _rows(d: Path) -> list[dict]:
@@ -109,9 +126,9 @@ def _whole_lines(path: Path) -> list[str]:
 
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_stops_safely_and_nothing_is_lost(tmp_path, sig, status):
-    child, d = _start(tmp_path, sig.name)
+    child, d = _start(tmp_path, sig.name, realtime=False)
     child.wait_line("loop started")
-    time.sleep(2.0)
+    _wait_rows(child, d, 300)
     child.p.send_signal(sig)
     rc = child.finish()
     assert rc == status, child.stderr()[-2000:]

@@ -554,25 +554,47 @@ def test_master_heartbeat_loss_quick_stops_per_0x6007(rig):
 
 
 def _late_cycle(r: Rig, late: float, cw: int = CW_ENABLE_OPERATION) -> State:
-    """One cycle whose RPDO goes out ``late`` s after the SYNC; the state drive 1 showed at that SYNC."""
+    """One cycle whose RPDO goes out ``late`` s after the SYNC (0: right after it, before the feedback is
+    awaited); the state drive 1 showed at that SYNC."""
     io = r.master.io
     t = io.send_sync()
-    fb = io.wait_feedback(t + 0.05)
+    if not late:
+        io.send_commands(np.zeros(r.n), [cw] * r.n)
+    fb = io.wait_feedback(t + 1.0)
     assert fb.complete
-    time.sleep(late)
-    io.send_commands(np.zeros(r.n), [cw] * r.n)
+    if late:
+        time.sleep(late)
+        io.send_commands(np.zeros(r.n), [cw] * r.n)
     return state(int(fb.statusword[0]))
+
+
+def _states_by_the_rule(arrivals_us: list[float], window_us: float, limit: int) -> list[State]:
+    """What drive 1 must show at each cycle's SYNC given when its RPDOs arrived: FAULT from the SYNC after
+    the ``limit``-th late one in a row on (an independent statement of the sync-window rule)."""
+    out, run, faulted = [], 0, False
+    for a in arrivals_us:
+        out.append(State.FAULT if faulted else State.OPERATION_ENABLED)
+        run = run + 1 if a > window_us else 0
+        faulted = faulted or run >= limit
+    return out
 
 
 def test_late_rpdos_in_a_row_fault_the_drive_with_0x8250(rig):
     r = rig(config="single_link", late_rpdo_limit=10)
-    r.network[1].sdo.download(0x1007, 0, struct.pack("<I", 40_000))       # 40 ms: "in time" is robust here
+    r.network[1].sdo.download(0x1007, 0, struct.pack("<I", 40_000))       # 40 ms
     mark = len(r.log.snapshot())
+    n_before = len(r.sim.rpdo_arrivals_us())
     # 9 late (80 ms after their SYNC), one in time (the count starts again), 10 late: the SYNC after the
     # 10th in a row shows FAULT
     seen = ([_late_cycle(r, 0.08) for _ in range(9)] + [_late_cycle(r, 0.0)]
             + [_late_cycle(r, 0.08) for _ in range(10)] + [_late_cycle(r, 0.0)])
-    assert seen == [State.OPERATION_ENABLED] * 20 + [State.FAULT]
+    # judged against when the RPDOs really arrived (a busy machine can delay even the one sent right after
+    # its SYNC past the window): the rule applied to the drive's own arrival times
+    arrivals = r.sim.rpdo_arrivals_us()[n_before:]
+    assert len(arrivals) == len(seen)
+    assert sum(a > 80_000 for a in arrivals) >= 19               # the late ones are late whatever the load
+    assert seen == _states_by_the_rule(arrivals, 40_000, 10), arrivals
+    assert seen[-1] is State.FAULT
     assert [bytes(m.data) for m in data_frames(r.log.snapshot()[mark:], EMCY + 1)] == [
         b"\x50\x82\x11\x00\x00\x00\x00\x00"]                            # 0x8250, generic + communication
     assert r.sdo_int(1, 0x603F, fmt="<H") == 0x8250
