@@ -45,7 +45,7 @@ from drivers.units import GaugeScaling, JointScaling
 from .config import RobotConfig, load_config
 from .devices import gauge_scaling, joint_scaling
 from .errors import UserError
-from .hardware import Fault
+from .hardware import Fault, FaultKind
 from .loop import LoopResult, SafetyLimits, log_columns
 from .plant.physics import make_mechanics
 from .plant.sensors import Encoder, StrainGauge, TorqueStage
@@ -293,13 +293,14 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
             if fault is None and bad is not None:
                 bad_run += 1
                 if bad_run >= lim.max_missing_cycles:
-                    fault = Fault("feedback", f"feedback unusable for {bad_run} cycle(s) in a row: {bad}", bad_node)
+                    fault = Fault(FaultKind.FEEDBACK, f"feedback unusable for {bad_run} cycle(s) in a row: {bad}",
+                                  bad_node)
                 else:
                     try:
                         out = manager.hold(k, last_tau)
                         res.held_cycles += 1
                     except UnsafeCommand as e:
-                        fault = Fault("command", e.reason)
+                        fault = Fault(FaultKind.COMMAND, e.reason)
             elif fault is None:
                 bad_run = 0
                 last_q = ql
@@ -308,16 +309,18 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
                     try:
                         out = manager.update(k, fb.q, fb.qd, fb.strain)
                     except UnsafeCommand as e:
-                        fault = Fault("estimate" if e.reason.startswith("estimate") else "command", e.reason)
+                        fault = Fault(FaultKind.ESTIMATE if e.reason.startswith("estimate") else FaultKind.COMMAND,
+                                      e.reason)
                 if fault is None:
                     tl = out.tau.tolist()
                     for j in range(n):
                         if abs(tl[j]) >= tau_lim[j]:
                             sat_run[j] += 1
                             if sat_run[j] >= lim.saturation_cycles:
-                                fault = Fault("saturation", f"joint {j + 1} (node {lim.node(j)}): torque at the "
-                                                            f"drive's limit {lim.torque_max[j]:g} N*m for "
-                                                            f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
+                                fault = Fault(FaultKind.SATURATION,
+                                              f"joint {j + 1} (node {lim.node(j)}): torque at the "
+                                              f"drive's limit {lim.torque_max[j]:g} N*m for "
+                                              f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
                                               lim.node(j))
                         else:
                             sat_run[j] = 0
@@ -347,7 +350,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
         mech._x = xn
         mech._t += P
         if not math.isfinite(sum(xn)):
-            res.stop(Fault("exception", "the plant's mechanics diverged", t=round(sync * P, 9)))
+            res.stop(Fault(FaultKind.EXCEPTION, "the plant's mechanics diverged", t=round(sync * P, 9)))
             break
         if k == n_cycles - 1:
             break
