@@ -53,6 +53,7 @@ def test_enable_sequence_one_step_per_cycle(rig):
     fb = m.run_power_sequence(feedback_budget=BUDGET)
     assert all(f.state is State.OPERATION_ENABLED for f in fakes)
     assert fb.statusword.tolist() == [statusword_for(State.OPERATION_ENABLED, SW_REMOTE)] * 3
+    rig.sniffer.barrier()                   # every frame of the sequence recorded before counting
     n_sync = len(rig.sniffer.frames(0x080))
     for node in (1, 2, 3):
         cws = controlwords(rig, 0x200 + node, n_sync)

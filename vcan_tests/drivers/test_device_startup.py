@@ -47,6 +47,7 @@ def test_drive_startup_frames_and_resulting_od(rig):
     fake = rig.drive(2, mode_display_lag=3)
     drv = drive_for(rig, joint=1)
     report = drv.startup()
+    rig.sniffer.barrier()                   # every frame of the start-up recorded (the NMT start is the last)
     frames = rig.sniffer.frames()
     ids = [(m.arbitration_id, bytes(m.data)) for m in frames]
     # NMT reset node first, then the boot-up, then SDO; NMT start after the last SDO request

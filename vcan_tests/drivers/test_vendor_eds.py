@@ -82,6 +82,7 @@ def test_vendor_mapping_verified_and_used(rig):
     assert fb.qd[0] == pytest.approx(-0.2 * math.pi, rel=1e-12)
     assert fb.torque[0] == pytest.approx(0.6, rel=1e-12)  # torque actual = target torque of the previous cycle
     assert fb.strain == pytest.approx(-1200 * CFG.gauge.strain_per_count)
+    rig.sniffer.barrier()                                        # the last cycle's RPDO is recorded
     rpdo = [bytes(mm.data) for mm in rig.sniffer.frames(0x201)]
     assert rpdo[-1] == struct.pack("<HhB", 0x000F, 200, 10)   # controlword, target torque, modes of operation
 
