@@ -115,13 +115,11 @@ class _NodeCheck:
         if dt & 0xFFFF != profile:
             self.problem(f"device type 0x1000:00: expected CiA {profile} (0x{profile:04X} in the low 16 bits), "
                          f"found 0x{dt:08X} (CiA {dt & 0xFFFF})")
-        ident: dict[str, Any] = {}
-        for sub, key in ((1, "vendor_id"), (2, "product_code"), (3, "revision"), (4, "serial")):
-            v = self.read(Obj.IDENTITY, sub) if sub <= 2 else self.read_optional(Obj.IDENTITY, sub)
-            ident[key] = v if key == "serial" else _hex(v)
-        self.out["identity"] = ident
-        found_v, found_p = (self.dev.read(Obj.IDENTITY, s) if ident[k] is not None else None
-                            for s, k in ((1, "vendor_id"), (2, "product_code")))
+        raw = {sub: self.read(Obj.IDENTITY, sub) if sub <= 2 else self.read_optional(Obj.IDENTITY, sub)
+               for sub in (1, 2, 3, 4)}
+        self.out["identity"] = {"vendor_id": _hex(raw[1]), "product_code": _hex(raw[2]), "revision": _hex(raw[3]),
+                                "serial": raw[4]}
+        found_v, found_p = raw[1], raw[2]
         if vendor is not None and found_v is not None and found_v != vendor:
             self.problem(f"vendor ID 0x1018:01: expected 0x{vendor:08X}, found 0x{found_v:08X}")
         if product is not None and found_p is not None and found_p != product:

@@ -34,7 +34,6 @@ def _has_bus_options(command: str) -> bool:
 
 @pytest.mark.parametrize("command", [n for n, m in COMMANDS.items() if opens_a_bus(m)])
 def test_every_command_that_opens_a_bus_takes_i_c_b(command):
-    assert command in BUS_COMMANDS or _has_bus_options(command)
     assert _has_bus_options(command)
 
 
