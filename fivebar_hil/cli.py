@@ -25,6 +25,7 @@ COMMANDS = {
     "run": "fivebar_hil.commands.run",
     "timing": "fivebar_hil.commands.timing",
     "check": "fivebar_hil.commands.check",
+    "identify": "fivebar_hil.commands.identify",
 }
 
 

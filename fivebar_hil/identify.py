@@ -198,8 +198,8 @@ def identify(cycles: dict[str, np.ndarray], cfg: RobotConfig, rate_hz: float,
         std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     except np.linalg.LinAlgError:
         std = np.full(4, math.nan)
-    modes = [ModeEstimate(p[0] / (2 * math.pi), float(p[1]), std[0] / (2 * math.pi), float(std[1])),
-             ModeEstimate(p[2] / (2 * math.pi), float(p[3]), std[2] / (2 * math.pi), float(std[3]))]
+    modes = [ModeEstimate(float(p[0] / (2 * math.pi)), float(p[1]), float(std[0] / (2 * math.pi)), float(std[1])),
+             ModeEstimate(float(p[2] / (2 * math.pi)), float(p[3]), float(std[2] / (2 * math.pi)), float(std[3]))]
     ei_cfg = cfg.beam.ei
     ei_i = [ei_cfg * (m.hz / fc) ** 2 for m, fc in zip(modes, f_cfg)]
     rel_std = [2 * m.hz_std / m.hz if m.hz_std > 0 else math.inf for m in modes]

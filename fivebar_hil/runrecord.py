@@ -31,11 +31,23 @@ RUN_FILE = "run.json"
 
 def config_to_dict(cfg: RobotConfig) -> dict[str, Any]:
     """``cfg`` as the parsed-TOML dict :func:`~fivebar_hil.config.config_from_dict` takes (``source`` left out)."""
-    d = dataclasses.asdict(cfg)
+    d = _lists(dataclasses.asdict(cfg))
     d.pop("source", None)
-    for link in d.get("links", []):
-        link["inertia"] = list(link["inertia"])
+    ctl = d.pop("controller", None)
+    if ctl is not None:
+        table = {**({"name": ctl["name"]} if ctl.get("name") else {}), **(ctl.get("params") or {})}
+        if table:
+            d["controller"] = table
     return d
+
+
+def _lists(v: Any) -> Any:
+    """Tuples as lists, recursively (TOML arrays)."""
+    if isinstance(v, dict):
+        return {k: _lists(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_lists(x) for x in v]
+    return v
 
 
 def config_from_record(data: dict[str, Any], where: str) -> RobotConfig:

@@ -281,6 +281,7 @@ class Session:
                 except UserError as e:
                     raise UserError(f"--{e}") from None
         self.controller_name, params = self._controller_choice(opts, cfg)
+        self._controller_params = dict(params)
         self.design = design_loop(cfg, self.rate)
         self.manager = build_host(cfg, self.design, self.trajectory, self.controller_name, params,
                                   estimator_mode=opts.estimator)
@@ -498,7 +499,8 @@ class Session:
         from .runrecord import config_to_dict, default_layout, layout_of, write_record
 
         o = self.opts
-        rec = {"config": config_to_dict(self.cfg),
+        rec = {"config": config_to_dict(self.cfg), "config_source": self.cfg.source,
+               "controller": self.controller_name, "controller_params": self._controller_params,
                "plant_config": (config_to_dict(self.plant_cfg)
                                 if o.embedded and self.plant_cfg is not self.cfg else None),
                "trajectory": o.trajectory, "damping": o.damping, "estimator": o.estimator,

@@ -405,3 +405,27 @@ def _torque_rpdos(io: CyclicIO) -> list[tuple[int, PdoCodec, int]]:
         else:
             raise UserError(f"node {d.node_id}: no RPDO maps the target torque 0x6071")
     return out
+
+
+def write_run_dir(sim: SimResult, directory: Path, cfg: RobotConfig, plant: RobotConfig | None, *,
+                  trajectory: str, damping: bool, seed: int, estimator: str = "fast",
+                  controller: str | None = None, controller_params: dict | None = None) -> Path:
+    """A run directory of a bus-less run: ``cycles.csv``, ``summary.json`` and ``run.json`` (no ``can.log``).
+
+    ``identify`` reads it like the directory of a CAN run.
+    """
+    from .runlog import write_summary
+    from .runrecord import config_to_dict, default_layout, write_record
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    sim.write_cycles(directory / "cycles.csv")
+    write_summary(directory, {**sim.summary, "log_dir": str(directory)})
+    write_record(directory, {
+        "config": config_to_dict(cfg), "config_source": cfg.source,
+        "plant_config": None if plant is None else config_to_dict(plant),
+        "controller": controller, "controller_params": controller_params or {},
+        "trajectory": trajectory, "damping": damping, "estimator": estimator, "rate_hz": cfg.bus.rate_hz,
+        "seed": seed, "embedded": True, "n_cycles": sim.n, "loop_start_sync": START_SYNCS,
+        "layout": default_layout(cfg), "bus": False})
+    return directory
