@@ -26,6 +26,7 @@ COMMANDS = {
     "timing": "fivebar_hil.commands.timing",
     "check": "fivebar_hil.commands.check",
     "identify": "fivebar_hil.commands.identify",
+    "replay": "fivebar_hil.commands.replay",
 }
 
 

@@ -1,0 +1,125 @@
+"""Replay of recorded runs: the run's own controller reproduces the RPDO torques on every cycle; another differs.
+
+Logs: an embedded lockstep run, the same trace rewritten by python-can's own candump writer and as
+hand-written ``candump -l`` lines (no ``run.json``: start found from the statuswords), and a run
+against the plant as its own process (udp_multicast in a private network namespace).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import can
+import numpy as np
+import pytest
+
+from fivebar_hil.cli import main
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _robot(tmp_path) -> str:
+    """The default robot with long heartbeat consumer times (a loaded machine may starve the heartbeat threads)."""
+    p = tmp_path / "robot.toml"
+    p.write_text('base = "fivebar"\n[bus]\nheartbeat_consumer_ms = 10000\n')
+    return str(p)
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("replay")
+    run_dir = d / "run"
+    assert main(["run", "--config", _robot(d), "--seed", "4", "--duration", "1.5", "--log-dir", str(run_dir),
+                 "--no-plots", "--json"]) == 0
+    return run_dir, d
+
+
+def _replay(capsys, *args) -> tuple[int, dict]:
+    capsys.readouterr()
+    rc = main(["replay", *map(str, args), "--json"])
+    return rc, json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_same_controller_reproduces_every_cycle(lockstep_run, capsys) -> None:
+    run_dir, _ = lockstep_run
+    summary = json.loads((run_dir / "summary.json").read_text())
+    rc, out = _replay(capsys, run_dir)
+    assert rc == 0
+    assert out["cycles"] == summary["cycles"] == 750
+    assert out["max_abs_diff_nm"] <= 1e-9 and out["first_exceed_cycle"] is None
+    assert all(j["max_abs_diff_nm"] <= 1e-9 for j in out["joints"])
+    # the unquantised commands in cycles.csv agree to their 9 printed digits
+    assert out["csv_max_abs_diff_nm"] < 1e-8
+    assert (run_dir / "replay.png").stat().st_size > 0
+
+
+def test_another_controller_differs_per_joint(lockstep_run, capsys, tmp_path) -> None:
+    run_dir, _ = lockstep_run
+    plot = tmp_path / "pd.png"
+    rc, out = _replay(capsys, run_dir, "--controller", "pd-gravity", "--plot", plot, "--tolerance", "1e-3")
+    assert rc == 1
+    assert out["controller"] == "pd-gravity" and out["first_exceed_cycle"] is not None
+    j1 = out["joints"][0]
+    # joint 1: the rigid PD instead of the vibration damping, at once off by many per-mille steps
+    assert j1["first_exceed_cycle"] == out["first_exceed_cycle"] and j1["max_abs_diff_nm"] > 0.05
+    assert plot.stat().st_size > 0
+    # --no-damping changes the same joint only: joints 2-3 run the same rigid controller
+    rc, out = _replay(capsys, run_dir, "--no-damping", "--no-plot")
+    assert rc == 1
+    assert out["joints"][0]["first_exceed_cycle"] is not None
+    assert out["joints"][1]["max_abs_diff_nm"] == 0.0 and out["joints"][2]["max_abs_diff_nm"] == 0.0
+
+
+def test_a_candump_trace_from_another_writer(lockstep_run, capsys, tmp_path) -> None:
+    """python-can's own writer (can.Logger) and hand-written ``candump -l`` lines, without run.json."""
+    run_dir, d = lockstep_run
+    msgs = list(can.LogReader(str(run_dir / "can.log")))
+    other = tmp_path / "python-can"
+    other.mkdir()
+    with can.Logger(str(other / "can.log")) as w:
+        for m in msgs:
+            m.channel = "vcan0"
+            w.on_message_received(m)
+    rc, out = _replay(capsys, other, "--config", _robot(d), "--no-plot")
+    assert rc == 0 and out["max_abs_diff_nm"] == 0.0 and out["loop_start_sync"] == 4
+    # candump -l style: "(epoch) iface ID#DATA", no direction, written by hand
+    hand = tmp_path / "candump"
+    hand.mkdir()
+    lines = [f"({m.timestamp:.6f}) can0 {m.arbitration_id:03X}#{m.data.hex().upper()}" for m in msgs]
+    (hand / "can.log").write_text("\n".join(lines) + "\n")
+    rc, out2 = _replay(capsys, hand, "--config", _robot(d), "--no-plot")
+    assert rc == 0 and out2["max_abs_diff_nm"] == 0.0
+    # the loop's cycles end where the safe stop's controlwords begin: the same count as the run's
+    assert out["cycles"] == out2["cycles"] == 750
+
+
+def test_bad_inputs_are_one_line_errors(tmp_path, capsys) -> None:
+    assert main(["replay", str(tmp_path / "none")]) == 2
+    (tmp_path / "can.log").write_text("(1.0) can0 080#\n(1.1) can0 1\n")
+    assert main(["replay", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("fivebar-hil replay: error:") for line in err)
+
+
+def test_a_run_against_the_plant_process(tmp_path, capsys, can_interface, can_channel, cross_process) -> None:
+    """The trace of `run -i/-c` against `fivebar-hil plant` as its own process (real-time paced)."""
+    sys.path.insert(0, os.path.join(HERE, "..", "loop"))
+    from test_external_plant import _external_run
+
+    run_dir = tmp_path / "run"
+    out = _external_run(can_interface, can_channel, cross_process, "--rate", "50", "--duration", "2",
+                        "--trajectory", "hold", "--config", _robot(tmp_path), "--log-dir", str(run_dir),
+                        "--max-missing-cycles", "10")
+    s = out["summary"]
+    assert s is not None and s["cycles"] > 0, out
+    rc, res = _replay(capsys, run_dir, "--no-plot")
+    assert res["cycles"] == s["cycles"]
+    # exact up to the first cycle the trace cannot tell (the devices' answers logged after the next SYNC:
+    # a loaded machine; the replay says so); on a trace where every answer is in time, on every cycle
+    first = res["first_ambiguous_cycle"]
+    if first is None:
+        assert rc == 0 and res["max_abs_diff_nm"] <= 1e-9, res
+    else:
+        assert res["first_exceed_cycle"] is None or res["first_exceed_cycle"] >= first, res
+    assert np.isfinite(res["csv_max_abs_diff_nm"])
