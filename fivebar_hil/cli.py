@@ -27,6 +27,7 @@ COMMANDS = {
     "check": "fivebar_hil.commands.check",
     "identify": "fivebar_hil.commands.identify",
     "replay": "fivebar_hil.commands.replay",
+    "sweep": "fivebar_hil.commands.sweep",
 }
 
 

@@ -1,0 +1,393 @@
+"""Parameter sweeps of the closed loop: the plant varies, the controller keeps the description it was designed for.
+
+A point is a set of plant parameters (:data:`PARAMETERS`) and a seed; it is run by
+:func:`run_point` on the bus-less lockstep path (:func:`fivebar_hil.sim.simulate`, the same
+records and summary as ``fivebar-hil run --plant-config ... --json``: ``vcan_tests/sim``), once
+with the damping controller and, for the reduction, once with ``--no-damping`` on the same plant
+and seed.  Points run in a local process pool (:mod:`concurrent.futures`) or on a Dask
+distributed cluster (:mod:`dask.distributed`); a point's result depends only on its parameters and
+seed, so both give the same numbers.
+
+Parameters (``--param NAME=LO:HI[:N]``): with ``:N`` a grid of N values from LO to HI (the grids
+of all such parameters are crossed); without, a uniform draw per run from ``--runs N`` Monte Carlo
+draws (seeded by ``--seed``).  Point ``i`` (in order) runs with plant seed ``seed + i``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .config import RobotConfig, load_config
+from .errors import UserError
+
+#: sweepable parameters: name -> (unit, what it does to the plant's description)
+PARAMETERS = {
+    "payload_mass": ("kg", "tip payload [beam] payload_mass (absolute)"),
+    "ei_scale": ("-", "bending stiffness: [beam] youngs_modulus times this"),
+    "hub_inertia_scale": ("-", "every [[joints]] hub_inertia times this"),
+    "friction_scale": ("-", "every [[joints]] viscous and coulomb times this"),
+    "noise_scale": ("-", "[gauge] noise_std times this"),
+    "rate_hz": ("Hz", "loop = SYNC rate of controller and plant (the controller is designed at it)"),
+}
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """``NAME=LO:HI[:N]``: a grid of ``n`` values, or a uniform draw (``n`` None)."""
+
+    name: str
+    lo: float
+    hi: float
+    n: int | None
+
+    def values(self) -> np.ndarray:
+        assert self.n is not None
+        return np.linspace(self.lo, self.hi, self.n) if self.n > 1 else np.array([self.lo])
+
+
+def parse_param(text: str) -> ParamSpec:
+    """``NAME=LO:HI[:N]`` -> :class:`ParamSpec`; a :class:`UserError` naming what is wrong."""
+    if "=" not in text:
+        raise UserError(f"--param {text!r}: expected NAME=LO:HI[:N]")
+    name, rng = (s.strip() for s in text.split("=", 1))
+    if name not in PARAMETERS:
+        raise UserError(f"--param {text!r}: unknown parameter {name!r}; parameters: {', '.join(PARAMETERS)}")
+    parts = rng.split(":")
+    if len(parts) not in (2, 3):
+        raise UserError(f"--param {text!r}: expected NAME=LO:HI[:N]")
+    try:
+        lo, hi = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise UserError(f"--param {text!r}: LO and HI must be numbers") from None
+    n = None
+    if len(parts) == 3:
+        try:
+            n = int(parts[2])
+        except ValueError:
+            raise UserError(f"--param {text!r}: N must be a whole number") from None
+        if not 1 <= n <= 1000:
+            raise UserError(f"--param {text!r}: N must be in [1, 1000]")
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+        raise UserError(f"--param {text!r}: needs finite LO <= HI")
+    minimum = {"payload_mass": 0.0, "rate_hz": 1.0}.get(name)
+    if minimum is not None and lo < minimum:
+        raise UserError(f"--param {text!r}: {name} must be >= {minimum:g} {PARAMETERS[name][0]}")
+    if minimum is None and lo <= 0:
+        raise UserError(f"--param {text!r}: a scale must be > 0")
+    return ParamSpec(name, lo, hi, n)
+
+
+def points_of(specs: list[ParamSpec], runs: int | None, seed: int) -> list[dict[str, float]]:
+    """The sweep's points: the crossed grids, each with ``runs`` Monte Carlo draws of the other parameters."""
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise UserError("--param: a parameter is given twice")
+    grid = [s for s in specs if s.n is not None]
+    mc = [s for s in specs if s.n is None]
+    if runs is not None and runs < 1:
+        raise UserError(f"--runs {runs}: must be >= 1")
+    n_mc = runs if runs is not None else (20 if mc else 1)
+    rng = np.random.default_rng(seed)
+    out = []
+    for combo in itertools.product(*[s.values() for s in grid]) if grid else [()]:
+        for _ in range(n_mc):
+            p = {s.name: float(v) for s, v in zip(grid, combo)}
+            for s in mc:
+                p[s.name] = float(rng.uniform(s.lo, s.hi))
+            out.append(p)
+    return out
+
+
+def plant_for(base: RobotConfig, params: dict[str, float]) -> RobotConfig:
+    """The plant's description: ``base`` with the point's parameters applied (see :data:`PARAMETERS`)."""
+    beam, joints, gauge = base.beam, base.joints, base.gauge
+    if "payload_mass" in params:
+        beam = dataclasses.replace(beam, payload_mass=params["payload_mass"])
+    if "ei_scale" in params:
+        beam = dataclasses.replace(beam, youngs_modulus=beam.youngs_modulus * params["ei_scale"])
+    if "hub_inertia_scale" in params:
+        joints = tuple(dataclasses.replace(j, hub_inertia=j.hub_inertia * params["hub_inertia_scale"]) for j in joints)
+    if "friction_scale" in params:
+        f = params["friction_scale"]
+        joints = tuple(dataclasses.replace(j, viscous=j.viscous * f, coulomb=j.coulomb * f) for j in joints)
+    if "noise_scale" in params:
+        gauge = dataclasses.replace(gauge, noise_std=gauge.noise_std * params["noise_scale"])
+    return dataclasses.replace(base, beam=beam, joints=joints, gauge=gauge)
+
+
+def run_point(params: dict[str, float], seed: int, config: str | None = None, trajectory: str = "pick-and-place",
+              duration: float | None = None, baseline: bool = True) -> dict[str, Any]:
+    """One point: the summary with damping (as ``run --json``), the ``--no-damping`` baseline, the reduction."""
+    from .sim import simulate
+
+    cfg = load_config(config)
+    plant = plant_for(cfg, params)
+    rate = params.get("rate_hz")
+    t0 = time.process_time()
+    on = simulate(cfg, plant_config=plant, rate=rate, trajectory=trajectory, duration=duration, seed=seed)
+    out: dict[str, Any] = {"params": dict(params), "seed": int(seed), "summary": on.summary}
+    runs = 1
+    if baseline:
+        off = simulate(cfg, plant_config=plant, rate=rate, trajectory=trajectory, duration=duration, seed=seed,
+                       damping=False)
+        out["baseline"] = off.summary
+        a, b = on.summary.get("residual_vibration_rms_m"), off.summary.get("residual_vibration_rms_m")
+        out["reduction"] = (b / a) if a and b and on.summary["stopped_by"] == "completed" else None
+        runs = 2
+    out["runs"] = runs
+    out["cpu_s"] = time.process_time() - t0
+    out["pid"] = os.getpid()
+    return out
+
+
+def _point_task(args: tuple) -> dict[str, Any]:
+    return run_point(*args)
+
+
+@dataclass
+class SweepResult:
+    points: list[dict[str, Any]]
+    wall_s: float
+    runs: int
+    workers: int
+    where: str
+
+    @property
+    def runs_per_min(self) -> float:
+        return 60.0 * self.runs / self.wall_s if self.wall_s > 0 else math.nan
+
+
+class Progress:
+    """A progress bar on stderr (one line rewritten on a terminal, a line every 10 % otherwise)."""
+
+    def __init__(self, total: int, quiet: bool = False, label: str = "sweep"):
+        self.total, self.done, self.t0 = total, 0, time.monotonic()
+        self.tty = sys.stderr.isatty()
+        self.quiet = quiet and not self.tty
+        self.label = label
+        self.next_pct = 10
+
+    def step(self, n: int = 1) -> None:
+        self.done += n
+        if self.quiet:
+            return
+        el = time.monotonic() - self.t0
+        width = 30
+        fill = int(width * self.done / max(self.total, 1))
+        rate = self.done / el * 60 if el > 0 else 0.0
+        eta = (self.total - self.done) / (self.done / el) if self.done and el > 0 else math.nan
+        line = (f"{self.label}: [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.total} points  "
+                f"{rate:.0f} points/min  eta {eta:.0f} s")
+        if self.tty:
+            sys.stderr.write("\r" + line + ("\n" if self.done >= self.total else ""))
+            sys.stderr.flush()
+        elif 100 * self.done >= self.next_pct * self.total:
+            sys.stderr.write(line + "\n")
+            self.next_pct += 10
+
+
+def run_sweep(points: list[dict[str, float]], seed: int, *, config: str | None = None,
+              trajectory: str = "pick-and-place", duration: float | None = None, baseline: bool = True,
+              scheduler: str | None = None, workers: int | None = None,
+              progress: Callable[[int], None] | None = None) -> SweepResult:
+    """Run every point (plant seed ``seed + i``) in a local process pool, or on the Dask cluster at ``scheduler``."""
+    tasks = [(p, seed + i, config, trajectory, duration, baseline) for i, p in enumerate(points)]
+    results: list[dict[str, Any] | None] = [None] * len(tasks)
+    t0 = time.monotonic()
+    if scheduler is not None:
+        from dask.distributed import Client, as_completed
+
+        try:
+            client = Client(scheduler, timeout=30)
+        except (OSError, TimeoutError) as e:
+            raise UserError(f"--scheduler {scheduler}: cannot connect: {e}") from None
+        try:
+            n_workers = len(client.scheduler_info().get("workers", {}))
+            t0 = time.monotonic()
+            futs = client.map(_point_task, tasks, pure=False)
+            index = {f.key: i for i, f in enumerate(futs)}
+            for fut in as_completed(futs):
+                results[index[fut.key]] = fut.result()
+                if progress:
+                    progress(1)
+        finally:
+            client.close()
+        where = f"dask {scheduler}"
+    else:
+        from concurrent.futures import ProcessPoolExecutor, as_completed as cf_completed
+
+        n_workers = workers or os.cpu_count() or 1
+        if n_workers == 1:
+            for i, t in enumerate(tasks):
+                results[i] = _point_task(t)
+                if progress:
+                    progress(1)
+        else:
+            import multiprocessing
+
+            ctx = multiprocessing.get_context("spawn" if sys.platform == "darwin" else "fork")
+            with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+                pending = {pool.submit(_point_task, t): i for i, t in enumerate(tasks)}
+                for done_fut in cf_completed(pending):
+                    results[pending[done_fut]] = done_fut.result()
+                    if progress:
+                        progress(1)
+        where = f"local pool of {n_workers}"
+    wall = time.monotonic() - t0
+    done = [r for r in results if r is not None]
+    return SweepResult(done, wall, sum(int(r["runs"]) for r in done), n_workers, where)
+
+
+# ---------------------------------------------------------------------- outputs
+
+def table_rows(res: SweepResult, names: list[str]) -> tuple[list[str], list[list[Any]]]:
+    cols = ["point", "seed", *names, "stopped_by", "residual_vibration_rms_m", "peak_vibration_m",
+            "baseline_residual_vibration_rms_m", "reduction", "tracking_rms_q1_rad", "tracking_rms_q2_rad",
+            "tracking_rms_q3_rad", "estimation_rms_m", "cpu_s"]
+    rows = []
+    for i, p in enumerate(res.points):
+        s, b = p["summary"], p.get("baseline") or {}
+        tr = s.get("tracking_rms_rad") or [None] * 3
+        rows.append([i, p["seed"], *[p["params"].get(n) for n in names], s.get("stopped_by"),
+                     s.get("residual_vibration_rms_m"), s.get("peak_vibration_m"),
+                     b.get("residual_vibration_rms_m"), p.get("reduction"), *(list(tr) + [None] * 3)[:3],
+                     s.get("estimation_rms_m"), round(p.get("cpu_s", math.nan), 4)])
+    return cols, rows
+
+
+def write_table(res: SweepResult, names: list[str], directory: Path) -> Path:
+    """``points.parquet`` when pyarrow is installed, else ``points.csv``."""
+    cols, rows = table_rows(res, names)
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        path = directory / "points.parquet"
+        pq.write_table(pa.table({c: [r[i] for r in rows] for i, c in enumerate(cols)}), path)
+        return path
+    except ImportError:
+        import csv
+
+        path = directory / "points.csv"
+        with path.open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(cols)
+            for r in rows:
+                w.writerow(["" if v is None else v for v in r])
+        return path
+
+
+def plot_parameters(res: SweepResult, names: list[str], directory: Path) -> Path:
+    """Residual vibration (with and without damping) and its reduction against each parameter."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = names or ["point"]
+    fig, axes = plt.subplots(2, len(names), figsize=(4.2 * len(names), 6.5), squeeze=False)
+    for c, name in enumerate(names):
+        x = np.array([p["params"].get(name, i) if name != "point" else i for i, p in enumerate(res.points)], float)
+        on = np.array([_num(p["summary"].get("residual_vibration_rms_m")) for p in res.points])
+        off = np.array([_num((p.get("baseline") or {}).get("residual_vibration_rms_m")) for p in res.points])
+        red = np.array([_num(p.get("reduction")) for p in res.points])
+        ok = np.array([p["summary"].get("stopped_by") == "completed" for p in res.points])
+        ax = axes[0, c]
+        ax.semilogy(x[ok], 1e3 * on[ok], "o", ms=3, label="damping")
+        if np.any(np.isfinite(off)):
+            ax.semilogy(x, 1e3 * off, "x", ms=3, label="no damping")
+        if np.any(~ok):
+            ax.plot(x[~ok], np.full((~ok).sum(), np.nanmax(1e3 * np.concatenate([on, off])) if ok.any() else 1.0),
+                    "rv", ms=5, label="stopped by a check")
+        ax.set_xlabel(f"{name} ({PARAMETERS.get(name, ('-',))[0]})")
+        ax.set_ylabel("residual vibration RMS (mm)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+        ax = axes[1, c]
+        ax.semilogy(x[ok], red[ok], "o", ms=3)
+        ax.axhline(10.0, color="k", ls="--", lw=1, label="10x")
+        ax.set_xlabel(f"{name} ({PARAMETERS.get(name, ('-',))[0]})")
+        ax.set_ylabel("reduction (no damping / damping)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = directory / "vibration.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _num(v: Any) -> float:
+    return float(v) if isinstance(v, (int, float)) and v is not None else math.nan
+
+
+def stability_map(config: str | None, payloads: list[float], ei_scale: float = 1.0, n2: int = 7,
+                  n3: int = 7) -> dict[str, Any]:
+    """Spectral radius of the controller (designed on ``config``) closed around the linearised full model
+    of the plant with each payload (and ``ei_scale``), over the joint-limit box of (q2, q3)."""
+    from .control import build_host
+    from .design import design_loop
+    from .session import rigid_torque_check
+    from .stability import closed_loop_radius
+    from controllers.trajectory import trajectory_from_spec
+
+    cfg = load_config(config)
+    design = design_loop(cfg, cfg.bus.rate_hz)
+    torque_fn, limit = rigid_torque_check(cfg)
+    traj, _ = trajectory_from_spec("hold", cfg, torque_fn, limit)
+    host = build_host(cfg, design, traj)
+    j2, j3 = cfg.joints[1], cfg.joints[2]
+    q2s = np.linspace(j2.position_min, j2.position_max, n2)
+    q3s = np.linspace(j3.position_min, j3.position_max, n3)
+    radius = np.zeros((len(payloads), n2, n3))
+    for i, m in enumerate(payloads):
+        plant = plant_for(cfg, {"payload_mass": m, "ei_scale": ei_scale})
+        for a, q2 in enumerate(q2s):
+            for b, q3 in enumerate(q3s):
+                radius[i, a, b] = closed_loop_radius(plant, design, host, float(q2), float(q3)).radius
+    return {"payload_mass": [float(m) for m in payloads], "ei_scale": ei_scale, "q2": q2s.tolist(),
+            "q3": q3s.tolist(), "radius": radius.tolist(), "max_radius": radius.max(axis=(1, 2)).tolist()}
+
+
+def plot_stability(smap: dict[str, Any], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = np.array(smap["radius"])
+    n = r.shape[0]
+    fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.2), squeeze=False)
+    vmin, vmax = float(r.min()), max(1.0, float(r.max()))
+    q2, q3 = np.array(smap["q2"]), np.array(smap["q3"])
+    im = None
+    for i in range(n):
+        ax = axes[0, i]
+        im = ax.pcolormesh(q3, q2, r[i], vmin=vmin, vmax=vmax, shading="nearest", cmap="viridis")
+        ax.contour(q3, q2, r[i], levels=[1.0], colors="r")
+        ax.set_title(f"payload {smap['payload_mass'][i]:g} kg", fontsize=9)
+        ax.set_xlabel("q3 (rad)")
+        if i == 0:
+            ax.set_ylabel("q2 (rad)")
+    if im is not None:
+        fig.colorbar(im, ax=axes[0, n - 1], label="spectral radius")
+    ax = axes[0, n]
+    ax.plot(smap["payload_mass"], smap["max_radius"], "o-")
+    ax.axhline(1.0, color="r", ls="--", lw=1)
+    ax.set_xlabel("payload (kg)")
+    ax.set_ylabel("max radius over the workspace")
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"closed-loop spectral radius (EI x {smap['ei_scale']:g}; < 1 stable)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,31 @@
+"""Sweep throughput (benchmark marker): default-move simulations per minute, local pool and Dask 1/2 workers.
+
+Ratios only in assertions-free output: the machine is shared; the figures go to the report with its load.
+"""
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from fivebar_hil.sweep import parse_param, points_of, run_sweep
+
+
+@pytest.mark.benchmark
+def test_sweep_throughput() -> None:
+    distributed = pytest.importorskip("distributed")
+    pts = points_of([parse_param("payload_mass=0:0.5:6"), parse_param("ei_scale=0.7:1.3:5")], None, 0)
+    load = os.getloadavg()
+    one = run_sweep(pts[:4], 0, workers=1)
+    pool = run_sweep(pts, 0, workers=2)
+    out = [f"load average {load[0]:.1f}; {len(pts)} points x 2 simulations (damping, baseline)",
+           f"one process: {one.runs_per_min:.0f} simulations/min",
+           f"local pool of 2: {pool.runs_per_min:.0f} simulations/min ({pool.runs_per_min / one.runs_per_min:.2f}x)"]
+    for n in (1, 2):
+        with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                      dashboard_address=None) as cluster:
+            run_sweep(pts[:2 * n], 0, scheduler=cluster.scheduler_address)    # warm the workers' caches
+            d = run_sweep(pts, 0, scheduler=cluster.scheduler_address)
+        out.append(f"dask {n} worker(s): {d.runs_per_min:.0f} simulations/min "
+                   f"({d.runs_per_min / one.runs_per_min:.2f}x one process)")
+    print("\n" + "\n".join(out))
