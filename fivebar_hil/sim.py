@@ -94,8 +94,14 @@ class _Net:
         def remove_listener(self, listener) -> None:
             pass
 
+    class _NoBus:
+        """Stands for the bus: the codecs are used, nothing is ever sent."""
+
+        def send(self, msg, timeout=None) -> None:
+            raise RuntimeError("the bus-less path sends no frames")
+
     def __init__(self) -> None:
-        self.bus = None
+        self.bus = self._NoBus()
         self.notifier = self._Notifier()
 
 
