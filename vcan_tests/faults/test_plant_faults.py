@@ -568,10 +568,11 @@ def _late_cycle(r: Rig, late: float, cw: int = CW_ENABLE_OPERATION) -> State:
     return state(int(fb.statusword[0]))
 
 
-def _states_by_the_rule(arrivals_us: list[float], window_us: float, limit: int) -> list[State]:
+def _states_by_the_rule(arrivals_us: list[float], window_us: float, limit: int, run: int = 0) -> list[State]:
     """What drive 1 must show at each cycle's SYNC given when its RPDOs arrived: FAULT from the SYNC after
-    the ``limit``-th late one in a row on (an independent statement of the sync-window rule)."""
-    out, run, faulted = [], 0, False
+    the ``limit``-th late one in a row on (an independent statement of the sync-window rule); ``run``: late
+    ones in a row before the first."""
+    out, faulted = [], False
     for a in arrivals_us:
         out.append(State.FAULT if faulted else State.OPERATION_ENABLED)
         run = run + 1 if a > window_us else 0
@@ -584,6 +585,8 @@ def test_late_rpdos_in_a_row_fault_the_drive_with_0x8250(rig):
     r.network[1].sdo.download(0x1007, 0, struct.pack("<I", 40_000))       # 40 ms
     mark = len(r.log.snapshot())
     n_before = len(r.sim.rpdo_arrivals_us())
+    with r.sim.lock:            # the enable sequence's RPDOs may have been late too on a busy machine
+        run_before = r.sim.node(1).counters.late_in_row
     # 9 late (80 ms after their SYNC), one in time (the count starts again), 10 late: the SYNC after the
     # 10th in a row shows FAULT
     seen = ([_late_cycle(r, 0.08) for _ in range(9)] + [_late_cycle(r, 0.0)]
@@ -593,7 +596,7 @@ def test_late_rpdos_in_a_row_fault_the_drive_with_0x8250(rig):
     arrivals = r.sim.rpdo_arrivals_us()[n_before:]
     assert len(arrivals) == len(seen)
     assert sum(a > 80_000 for a in arrivals) >= 19               # the late ones are late whatever the load
-    assert seen == _states_by_the_rule(arrivals, 40_000, 10), arrivals
+    assert seen == _states_by_the_rule(arrivals, 40_000, 10, run_before), (run_before, arrivals)
     assert seen[-1] is State.FAULT
     assert [bytes(m.data) for m in data_frames(r.log.snapshot()[mark:], EMCY + 1)] == [
         b"\x50\x82\x11\x00\x00\x00\x00\x00"]                            # 0x8250, generic + communication
