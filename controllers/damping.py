@@ -53,13 +53,24 @@ class DampingWeights:
 
     q1_error: float = 0.01         # rad
     qd1_error: float = 0.2         # rad/s
-    tip_deflection: float = 2e-5   # m
+    tip_deflection: float = 1e-5   # m
     modal_velocity: float = 2e-4   # sqrt(kg)*m/s
     torque: float = 1.0            # N*m
+    q1_integral: float | None = 1e-3  # rad*s of integrated joint-1 error; None: no integral action (plain LQR)
 
 
 def lqr_gain(d: DiscreteModel, w: DampingWeights) -> np.ndarray:
     """The LQR gain K (1, dim) on the augmented discrete model (Bryson-style weights)."""
+    return lqi_gain(d, w)[0]
+
+
+def lqi_gain(d: DiscreteModel, w: DampingWeights) -> tuple[np.ndarray, float]:
+    """The gains (K (1, dim), ki) of the LQR on the discrete model, augmented with the integrated joint-1 error.
+
+    With ``w.q1_integral`` the state is extended by ``xi[k+1] = xi[k] + P q1[k]``
+    (the error's integral, rad*s) weighted like the other errors, and the law is
+    ``u = -K s - ki xi``; without it ``ki = 0`` and K is the plain LQR.
+    """
     n, dim = d.n, d.dim
     q = np.zeros((dim, dim))
     q[0, 0] = 1.0 / w.q1_error ** 2
@@ -70,8 +81,20 @@ def lqr_gain(d: DiscreteModel, w: DampingWeights) -> np.ndarray:
         q[n + i, n + i] += 1.0 / w.modal_velocity ** 2
     q[:2 * n, :2 * n] += 1e-9 * np.eye(2 * n)  # keep Q positive semi-definite numerically
     r = np.array([[1.0 / w.torque ** 2]])
-    k, _, _ = control.dlqr(d.ad, d.bd, q, r)
-    return np.asarray(k)
+    if w.q1_integral is None:
+        k, _, _ = control.dlqr(d.ad, d.bd, q, r)
+        return np.asarray(k), 0.0
+    a = np.zeros((dim + 1, dim + 1))
+    a[:dim, :dim] = d.ad
+    a[dim, 0] = d.period
+    a[dim, dim] = 1.0
+    b = np.vstack([d.bd, [[0.0]]])
+    qa = np.zeros((dim + 1, dim + 1))
+    qa[:dim, :dim] = q
+    qa[dim, dim] = 1.0 / w.q1_integral ** 2
+    k, _, _ = control.dlqr(a, b, qa, r)
+    k = np.asarray(k)
+    return k[:, :dim], float(k[0, dim])
 
 
 class DampingController:

@@ -168,6 +168,10 @@ class RobotModel(Protocol):
         """Joint-space inertia including the motor hubs (kg*m^2, (n_joints, n_joints)) at ``q``."""
         ...
 
+    def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Coriolis and centrifugal torques C(q, qd) qd (N*m, (n_joints,))."""
+        ...
+
     def friction(self, qd: np.ndarray) -> np.ndarray:
         """Joint friction torque (N*m) at velocities ``qd`` (rad/s): viscous plus smoothed Coulomb."""
         ...

@@ -5,8 +5,8 @@
   compensation, friction and acceleration feed-forward, PD); joint 1 runs the
   scheduled LQR of :mod:`controllers.damping` on the Kalman filter's joint-1 +
   modal estimate, which damps the flexible link while it tracks the reference.
-  With ``damping = false`` (``run --no-damping``) joint 1 gets the same kind of
-  rigid computed torque as the other joints instead.
+  With ``damping = false`` (``run --no-damping``) joint 1 gets rigid computed
+  torque (with integral action) instead.
 * ``pd-gravity`` (:class:`JointPDController`): PD with gravity compensation on
   every joint (:class:`controllers.rigid.PDGravityController`), gains from a
   bandwidth on the rigid inertia; no estimate, no damping.
@@ -23,7 +23,7 @@ import numpy as np
 
 from .damping import reference_state
 from .errors import InputError
-from .interface import ControllerBase, ControllerSetup, Cycle, Torques
+from .interface import ControllerBase, ControllerSetup, Cycle, StaleCycle, Torques
 from .rigid import PDGravityController, RigidJointController
 
 __all__ = ["DampedRigidController", "JointPDController"]
@@ -49,24 +49,49 @@ class DampedRigidController(ControllerBase):
     Parameters (the ``[controller]`` table): ``damping`` (bool, default true);
     ``bandwidth_hz`` of joints 2-3 (default 4 Hz, at most rate/25 so that the
     one-cycle delay stays small against the period), ``zeta`` (default 0.9);
-    ``joint1_bandwidth_hz`` (default 1 Hz, at most rate/25) and ``joint1_zeta``
-    (0.9) of joint 1's rigid law without damping.
+    ``joint1_bandwidth_hz`` (default 1 Hz, at most rate/25), ``joint1_zeta``
+    (0.9) and ``integral_ratio`` (0.5) of joint 1's rigid law without damping;
+    ``joint1_integral`` (true) integral action on joint 1, bounded by
+    ``integral_limit`` (1 N*m); ``modal_jerk_hz`` (30 Hz; 0 = none) the
+    filter of the jerk in the modal rate reference.
 
-    Joint 1 with damping: ``u = u_ff - K(q2, q3) (s_hat - s_ref)`` with the
-    rigid feed-forward ``u_ff = J1 qdd1_ref + friction(qd1_ref)`` and the
-    reference state ``s_ref`` of :func:`controllers.damping.reference_state`
-    (the quasi-static deflection of a rigid reference motion).
+    Joint 1 with damping (LQI on the design model, see :mod:`controllers.damping`)::
+
+        u = u_ff - K(q2, q3) (s_hat - s_ref) - ki(q2, q3) xi,   xi = sum P (q1 - q1_ref)
+
+    * ``u_ff``: joint 1 of the rigid inverse dynamics at the reference,
+      ``M11(q2, q3) qdd1 + C(q, qd)_1`` (the Coriolis torque of joints 2-3 moving
+      while joint 1 turns) plus friction at the reference speed;
+    * ``s_ref = [q1, eta_ref, qd1, etad_ref, u_ff]``: the quasi-static deflection
+      ``eta_ref = g qdd1`` of the rigid reference motion (``g = -c / omega^2``) and
+      its rate ``etad_ref = g j``, ``j`` the reference jerk through a critically
+      damped filter at ``modal_jerk_hz`` started at rest: a quintic's jerk steps
+      where it starts and stops, and the unfiltered rate reference would ask for an
+      impulse there (0.98 N*m at cycle 0 of the default move);
+    * ``xi``: the integrated joint-1 error (rad*s), bounded so that ``ki xi`` stays
+      within ``integral_limit`` and the total within the drive's limit; it takes out
+      the offset that Coulomb friction leaves against the soft (vibration-aware)
+      position gain.
+
+    Joint 1 without damping: computed torque with integral action,
+    ``tau1 = J1 (qdd_ref + kp e + kd ed + ki int e) + friction`` with the closed-loop
+    poles ``(s + a)(s^2 + 2 zeta wn s + wn^2)``, ``a = integral_ratio * wn``.
     """
 
     wants_estimate = True
 
     def __init__(self, damping: bool = True, bandwidth_hz: float | None = None, zeta: float = 0.9,
-                 joint1_bandwidth_hz: float | None = None, joint1_zeta: float = 0.9) -> None:
+                 joint1_bandwidth_hz: float | None = None, joint1_zeta: float = 0.9, integral_ratio: float = 0.5,
+                 joint1_integral: bool = True, integral_limit: float = 1.0, modal_jerk_hz: float = 30.0) -> None:
         self.damping = _flag("damping", damping)
         self.bandwidth_hz = _positive("bandwidth_hz", bandwidth_hz)
         self.zeta = _positive("zeta", zeta, allow_none=False)
         self.joint1_bandwidth_hz = _positive("joint1_bandwidth_hz", joint1_bandwidth_hz)
         self.joint1_zeta = _positive("joint1_zeta", joint1_zeta, allow_none=False)
+        self.integral_ratio = _positive("integral_ratio", integral_ratio, allow_none=False)
+        self.joint1_integral = _flag("joint1_integral", joint1_integral)
+        self.integral_limit = _positive("integral_limit", integral_limit, allow_none=False)
+        self.modal_jerk_hz = None if modal_jerk_hz == 0 else _positive("modal_jerk_hz", modal_jerk_hz)
 
     def prepare(self, setup: ControllerSetup) -> None:
         super().prepare(setup)
@@ -75,8 +100,7 @@ class DampedRigidController(ControllerBase):
         rate = 1.0 / setup.period
         bw = self.bandwidth_hz if self.bandwidth_hz is not None else min(4.0, rate / 25.0)
         bw1 = self.joint1_bandwidth_hz if self.joint1_bandwidth_hz is not None else min(1.0, rate / 25.0)
-        n = setup.n_joints
-        self.n = n
+        self.n = setup.n_joints
         q0 = setup.q_initial
         self.inertia = np.diag(setup.model.mass_matrix(q0)).astype(float).copy()
         self.fivebar = setup.kind == "fivebar"
@@ -89,7 +113,23 @@ class DampedRigidController(ControllerBase):
         self._inertia = [float(v) for v in self.inertia]
         self._tau_max = [float(v) for v in setup.torque_max]
         self._n_modes = setup.joint1.n_modes
-        self._xi = 0.0          # integrated joint-1 error (rad*s)
+        self._period = float(setup.period)
+        self._xi = 0.0                    # integrated joint-1 error (rad*s)
+        self._r1: float | None = None     # joint-1 reference at this cycle's SYNC (given one cycle before)
+        self._jf = [0.0, 0.0]             # filtered reference jerk (rad/s^3) and its rate: at rest at the start
+        if self.modal_jerk_hz is not None:
+            from scipy.linalg import expm
+
+            wf = 2 * math.pi * self.modal_jerk_hz
+            big = np.array([[0.0, 1.0, 0.0], [-wf * wf, -2 * wf, wf * wf], [0.0, 0.0, 0.0]])
+            e = expm(big * setup.period)               # zero-order hold of the jerk over one period
+            self._jf_a = [[float(v) for v in row] for row in e[:2, :2]]
+            self._jf_b = [float(e[0, 2]), float(e[1, 2])]
+        wn1 = 2 * math.pi * bw1
+        a = wn1 * self.integral_ratio if self.joint1_integral else 0.0
+        self._ki1 = a * wn1 ** 2                       # 1/s^3
+        self._kd1_extra = a                            # 1/s
+        self._kp1_extra = 2 * self.joint1_zeta * wn1 * a   # 1/s^2
 
     def step(self, c: Cycle) -> Torques:
         setup = self.setup
@@ -101,7 +141,14 @@ class DampedRigidController(ControllerBase):
         j1 = sched.inertia
         vis, cou = self._visc, self._coul
         ff = [vis[j] * r_qd[j] + cou[j] * math.tanh(r_qd[j] * 100.0) for j in range(self.n)]
-        u_ff = j1 * r_qdd[0] + ff[0]
+        if self.fivebar:
+            u_ff = (float(setup.model.mass_matrix(r.q)[0, 0]) * r_qdd[0] + float(setup.model.coriolis(r.q, r.qd)[0])
+                    + ff[0])
+        else:
+            u_ff = j1 * r_qdd[0] + ff[0]
+        p = self._period
+        e1 = ql[0] - self._r1 if self._r1 is not None else 0.0     # joint-1 error at this SYNC (rad)
+        self._r1 = r_q[0]
         tau = [0.0] * self.n
         if self.ctrl23 is not None:
             g = setup.model.gravity(c.q)
@@ -111,16 +158,47 @@ class DampedRigidController(ControllerBase):
         if self.damping:
             if c.estimate is None:
                 raise InputError("controller 'default' with damping needs the modal estimate")
-            s_ref = reference_state(self._n_modes + 1, r_q[0], r_qd[0], r_qdd[0], float(r.qddd[0]),
-                                    sched.modal_gain, u_ff)
-            tau[0] = u_ff - float(sched.gain @ (c.estimate.state - s_ref))
+            jerk = self._filtered_jerk(float(r.qddd[0]))
+            s_ref = reference_state(self._n_modes + 1, r_q[0], r_qd[0], r_qdd[0], jerk, sched.modal_gain, u_ff)
+            u = u_ff - float(sched.gain @ (c.estimate.state - s_ref))
+            ki = sched.integral_gain if self.joint1_integral else 0.0
+            tau[0] = u - ki * self._xi
+            if ki:
+                self._xi = self._bounded(self._xi + p * e1, ki, u)
         else:
-            tau[0] = self.ctrl1_pd.torque_of(0, ql[0], qdl[0], r_q[0], r_qd[0], r_qdd[0], 0.0, j1) + ff[0]
+            e1d = qdl[0] - r_qd[0]
+            tau[0] = (self.ctrl1_pd.torque_of(0, ql[0], qdl[0], r_q[0], r_qd[0], r_qdd[0], 0.0, j1) + ff[0]
+                      - j1 * (self._kp1_extra * e1 + self._kd1_extra * e1d + self._ki1 * self._xi))
+            if self._ki1:
+                self._xi = self._bounded(self._xi + p * e1, j1 * self._ki1, 0.0)
         lim = self._tau_max
         for j in range(self.n):
             t = tau[j]
             tau[j] = lim[j] if t > lim[j] else -lim[j] if t < -lim[j] else t
         return tau
+
+    def _filtered_jerk(self, qddd: float) -> float:
+        """The joint-1 reference jerk (rad/s^3) through the critically damped filter (one period on)."""
+        if self.modal_jerk_hz is None:
+            return qddd
+        (a00, a01), (a10, a11) = self._jf_a
+        y, yd = self._jf
+        self._jf = [a00 * y + a01 * yd + self._jf_b[0] * qddd, a10 * y + a11 * yd + self._jf_b[1] * qddd]
+        return self._jf[0]
+
+    def _bounded(self, xi: float, ki: float, u: float) -> float:
+        """``xi`` (rad*s) bounded so that ``ki xi`` stays within ``integral_limit`` N*m and the total torque
+        within the drive's limit (no wind-up)."""
+        room = max(self._tau_max[0] - abs(u), 0.0)
+        bound = min(self.integral_limit, room) / ki if ki > 0 else 0.0
+        return max(-bound, min(bound, xi))
+
+    def stale(self, cycle: StaleCycle) -> Torques:
+        """No feedback: repeat the last torque; the integral holds, the reference filter moves on."""
+        self._r1 = float(cycle.reference.q[0])
+        if self.damping:
+            self._filtered_jerk(float(cycle.reference.qddd[0]))
+        return cycle.last_torque
 
 
 class JointPDController(ControllerBase):

@@ -157,8 +157,9 @@ def load_controller(spec: str, params: Mapping[str, Any] | None = None) -> Any:
 class RigidModel:
     """The rigid-body model of :mod:`controllers.interface` (``RobotModel``) for a robot description.
 
-    5-bar: :class:`~fivebar_hil.model.rigid.RigidFiveBar` (gravity, Coriolis) plus the
-    hub inertias; single link: the hub + beam inertia at rest, no gravity (the hub axis is vertical).
+    5-bar: :class:`~fivebar_hil.model.rigid.RigidFiveBar` (gravity, Coriolis; the hub
+    inertias are in its mass matrix); single link: the hub + beam inertia at rest, no
+    gravity (the hub axis is vertical).
     """
 
     def __init__(self, cfg: RobotConfig, design: LoopDesign):
@@ -182,7 +183,13 @@ class RigidModel:
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         if self.rigid is None:
             return np.array([[self._j1]])
-        return self.rigid.mass_matrix(float(q[1]), float(q[2])) + np.diag(self.hubs)
+        return self.rigid.mass_matrix(float(q[1]), float(q[2]))      # hub inertias included
+
+    def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Coriolis and centrifugal torques C(q, qd) qd (N*m)."""
+        if self.rigid is None:
+            return np.zeros(self.n)
+        return self.rigid.coriolis(q, qd)
 
     def friction(self, qd: np.ndarray) -> np.ndarray:
         from .model.rigid import COULOMB_EPS
@@ -192,10 +199,7 @@ class RigidModel:
 
     def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
         q, qd, qdd = (np.asarray(a, dtype=float) for a in (q, qd, qdd))
-        tau = self.mass_matrix(q) @ qdd + self.friction(qd)
-        if self.rigid is not None:
-            tau = tau + self.rigid.coriolis(q, qd) + self.gravity(q)
-        return tau
+        return self.mass_matrix(q) @ qdd + self.coriolis(q, qd) + self.gravity(q) + self.friction(qd)
 
 
 class Joint1Tables:

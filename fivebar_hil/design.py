@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controllers.damping import DampingController, DampingWeights, lqr_gain
+from controllers.damping import DampingController, DampingWeights, lqi_gain
 
 from .config import RobotConfig
 from .estimator import EstimatorDesign, NoiseModel, steady_state_gain
@@ -80,13 +80,17 @@ class LoopDesign:
     joint1_inertia: Scheduled   # (1,) J1(q2, q3) = M11 + hub (kg*m^2), for feed-forward and the no-damping PD
     modal_gain: Scheduled       # (N,) -c / omega^2: quasi-static modal deflection per rad/s^2 of joint 1
     discrete: list              # DiscreteJoint1 per grid point, row-major (for analysis)
+    integral_gain: Scheduled | None = None  # (1,) ki: N*m per rad*s of integrated joint-1 error (LQI)
+    weights: DampingWeights | None = None   # the LQR weights of the damping design
     bank: ScheduleBank | None = None  # all cyclic tables, interpolated together once per cycle
 
     def __post_init__(self) -> None:
         if self.bank is None:
-            self.bank = ScheduleBank(self.grid, {"ad": self.estimator.ad, "bd": self.estimator.bd,
-                                                 "gain": self.estimator.gain, "k": self.damping.gains,
-                                                 "j1": self.joint1_inertia, "modal_gain": self.modal_gain})
+            tables = {"ad": self.estimator.ad, "bd": self.estimator.bd, "gain": self.estimator.gain,
+                      "k": self.damping.gains, "j1": self.joint1_inertia, "modal_gain": self.modal_gain}
+            if self.integral_gain is not None:
+                tables["ki"] = self.integral_gain
+            self.bank = ScheduleBank(self.grid, tables)
 
 
 def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: DampingWeights | None = None,
@@ -104,7 +108,7 @@ def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: Damping
     noise = noise or noise_model(cfg)
     r = noise.measurement_cov()
     shape = (len(grid.q2), len(grid.q3))
-    ad, bd, gain, qd, k, j1, mg = [], [], [], [], [], [], []
+    ad, bd, gain, qd, k, ki, j1, mg = [], [], [], [], [], [], [], []
     discrete: list[DiscreteJoint1] = []
     c = tip = None
     for a in grid.q2:
@@ -118,7 +122,9 @@ def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: Damping
             bd.append(d.bd)
             gain.append(g)
             qd.append(q)
-            k.append(lqr_gain(d, weights))
+            kk, kki = lqi_gain(d, weights)
+            k.append(kk)
+            ki.append(np.array([kki]))
             j1.append(np.array([m.mass[0, 0]]))
             mg.append(-m.mass[1:, 0] / modes.omega ** 2)
             discrete.append(d)
@@ -130,4 +136,4 @@ def design_loop(cfg: RobotConfig, rate_hz: float | None = None, weights: Damping
 
     est = EstimatorDesign(grid, tab(ad), tab(bd), tab(gain), tab(qd), c, r, tip, 1 + modes.n_modes)
     return LoopDesign(cfg, modes, period, grid, est, DampingController(tab(k), 1 + modes.n_modes), tab(j1),
-                      tab(mg), discrete)
+                      tab(mg), discrete, tab(ki), weights)

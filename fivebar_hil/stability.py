@@ -1,13 +1,13 @@
 """Closed-loop stability of the designed controller on the FULL model, over the workspace.
 
-The controller (scheduled Kalman filter + LQR on joint 1, computed torque with
+The controller (scheduled Kalman filter + LQI on joint 1, computed torque with
 gravity compensation on joints 2-3) is designed on the simplified model
 (eqs. 29-32).  Here it is closed around the full model of eq. 21, linearised
 at rest at (q2, q3), discretised at the loop period with the drives'
 one-cycle torque delay, and the spectral radius of the closed loop is
 computed.  The state of the closed loop is
 
-    z = [x (full model, 2n), s_prior (filter, 2 + 2N + 1), u_prev (3)].
+    z = [x (full model, 2n), s_prior (filter, 2 + 2N + 1), u_prev (3), xi (joint-1 integral)].
 
 Coulomb friction is left out of the linearisation (its smoothed sign would act
 as a large viscous damper at rest and flatter the result); modal damping and
@@ -90,6 +90,8 @@ def closed_loop_radius(cfg: RobotConfig, design: LoopDesign, manager: Any, q2: f
     est = design.estimator
     ad, bd, gain = est.ad.at(q2, q3), est.bd.at(q2, q3)[:, 0], est.gain.at(q2, q3)
     k1 = design.damping.gains.at(q2, q3)[0]
+    ki = float(design.integral_gain.at(q2, q3)[0]) if design.integral_gain is not None and ctl.joint1_integral \
+        else 0.0
     c = est.c
     dim = ad.shape[0]
     # measurement y = [q1, strain] from the full state
@@ -116,15 +118,24 @@ def closed_loop_radius(cfg: RobotConfig, design: LoopDesign, manager: Any, q2: f
         u_x[j, j] = -m[i] * kp[i]
         u_x[j, n + j] = -m[i] * kd[i]
         u_x[j, :3] += gq[j]
-    dz = 2 * n + dim + 3
+    # the joint-1 integrator: xi[k+1] = xi[k] + P q1[k] (the encoder), u1 -= ki xi[k]
+    u_i = np.zeros(3)
+    u_i[0] = -ki
+    dz = 2 * n + dim + 3 + 1
     acl = np.zeros((dz, dz))
-    ix, is_, iu = slice(0, 2 * n), slice(2 * n, 2 * n + dim), slice(2 * n + dim, dz)
+    ix, is_, iu, ixi = slice(0, 2 * n), slice(2 * n, 2 * n + dim), slice(2 * n + dim, dz - 1), dz - 1
     acl[ix, ix] = phi
     acl[ix, iu] = gam
     acl[is_, ix] = ad @ post_x + np.outer(bd, u_x[0])
     acl[is_, is_] = ad @ post_s + np.outer(bd, u_s[0])
+    acl[is_, ixi] = bd * u_i[0]
     acl[iu, ix] = u_x
     acl[iu, is_] = u_s
+    acl[iu, ixi] = u_i
+    acl[ixi, 0] = p
+    acl[ixi, ixi] = 1.0
+    if ki == 0.0:                            # no integral action: no integrator state
+        acl = acl[:-1, :-1]
     ev = np.linalg.eigvals(acl)
     i = int(np.argmax(np.abs(ev)))
     s = np.log(ev[i].astype(complex)) / p

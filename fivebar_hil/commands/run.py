@@ -73,6 +73,12 @@ def _rms(x: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(x * x))) if x.size else None
 
 
+def _last(x: np.ndarray) -> float | None:
+    """The last finite value (the error at the last cycle with feedback), or None."""
+    x = x[np.isfinite(x)]
+    return float(x[-1]) if x.size else None
+
+
 def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_dir: Path) -> dict:
     """The run's summary (the --json object); ``log`` None when the run stopped before the log was opened."""
     n = cfg.n_joints
@@ -82,6 +88,7 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
 
     t = column("t")
     track = [_rms(column(f"q{j}") - column(f"q{j}_ref")) for j in range(1, n + 1)]
+    final = [_last(column(f"q{j}") - column(f"q{j}_ref")) for j in range(1, n + 1)]
     tip_true = column("tip_true")
     tip_est = column("tip_est")
     have_truth = np.any(np.isfinite(tip_true))
@@ -91,6 +98,7 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
         "rate_hz": float(rate),
         "deadline_misses": int(res.deadline_misses),
         "tracking_rms_rad": track,
+        "final_error_rad": final,
         "damping": bool(damping),
         "log_dir": None if log_dir is None else str(log_dir),
         "stopped_by": res.stopped_by,
@@ -225,6 +233,8 @@ def _print_summary(s: dict) -> None:
           f"deadline misses {s['deadline_misses']}, stopped by: {s['stopped_by']}")
     print("tracking RMS: " + ", ".join(f"q{j + 1} {v * 1e3:.3f} mrad" if v is not None else f"q{j + 1} n/a"
                                        for j, v in enumerate(s["tracking_rms_rad"])))
+    print("final error (q - q_ref): " + ", ".join(f"q{j + 1} {v * 1e3:+.3f} mrad" if v is not None else
+                                                  f"q{j + 1} n/a" for j, v in enumerate(s["final_error_rad"])))
     if "residual_vibration_rms_m" in s:
         print(f"tip: peak {mm(s['peak_vibration_m'])}, residual RMS (1 s after the last move) "
               f"{mm(s['residual_vibration_rms_m'])}, estimation error RMS {mm(s['estimation_rms_m'])}")
