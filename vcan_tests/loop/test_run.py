@@ -39,6 +39,45 @@ def test_damping_reduces_residual_vibration_tenfold(acceptance):
     assert d["residual_vibration_rms_m"] * 10 <= u["residual_vibration_rms_m"], (d, u)
 
 
+def _cycles(summary):
+    with open(Path(summary["log_dir"]) / "cycles.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_joint1_tracks_while_the_link_stays_still(acceptance):
+    """Default move, seed 7: joint 1 ends within 2 mrad of its reference with and without damping, and stays
+    within 10 mrad RMS with damping on (the residual vibration stays 10x below: the test above)."""
+    d, u = acceptance["damped"], acceptance["undamped"]
+    assert abs(d["final_error_rad"][0]) <= 2e-3, d["final_error_rad"]
+    assert d["tracking_rms_rad"][0] <= 10e-3, d["tracking_rms_rad"]
+    assert abs(u["final_error_rad"][0]) <= 2e-3, u["final_error_rad"]
+
+
+def test_final_error_is_the_last_cycles_error(acceptance):
+    for r in acceptance.values():
+        last = _cycles(r)[-1]
+        want = [float(last[f"q{j}"]) - float(last[f"q{j}_ref"]) for j in (1, 2, 3)]
+        assert r["final_error_rad"] == pytest.approx(want, abs=1e-8)
+        assert len(r["final_error_rad"]) == len(r["tracking_rms_rad"]) == 3
+
+
+def test_no_torque_step_at_cycle_0_from_rest(acceptance):
+    """The robot starts at rest on a move whose jerk steps at t = 0: the first torques are those of the move's
+    start, not an impulse (before: 0.98 N*m on joint 1 at cycle 0, -0.05 at cycle 1)."""
+    from fivebar_hil.config import load_config
+    from fivebar_hil.model.rigid import RigidFiveBar
+
+    cfg = load_config()
+    g = RigidFiveBar(cfg).gravity(cfg.joints[1].initial_position, cfg.joints[2].initial_position)
+    for r in acceptance.values():
+        rows = _cycles(r)
+        tau1 = [float(x["tau1"]) for x in rows[:20]]
+        assert abs(tau1[0]) <= 0.2, tau1                                  # 2 % of the drive's 10 N*m
+        assert abs(tau1[0]) <= max(abs(t) for t in tau1[1:]), tau1        # not an outlier: no impulse
+        for j in (2, 3):                                                  # gravity holding, no kick
+            assert float(rows[0][f"tau{j}"]) == pytest.approx(g[j - 1], abs=0.01)
+
+
 def test_rigid_joints_track_within_5_mrad(acceptance):
     for r in acceptance.values():
         assert r["tracking_rms_rad"][1] < 5e-3 and r["tracking_rms_rad"][2] < 5e-3
