@@ -60,6 +60,10 @@ def k_of(t: float) -> int:
 
 
 # --------------------------------------------------------------------------- the rig
+#: 29-bit identifier of the rig's marker frames (CANopen uses 11-bit identifiers only: every node ignores it)
+MARKER_ID = 0x1F00_5E77
+
+
 class FrameLog(can.Listener):
     """Every frame the master's bus handle receives (its own too), in order."""
 
@@ -107,32 +111,49 @@ class Rig:
     log: FrameLog
     plant_bus: can.BusABC
     interface: str
+    marker_bus: can.BusABC
     closed: bool = False
     extra: list = field(default_factory=list)
+    _marker: int = 0
 
     @property
     def n(self) -> int:
         return self.cfg.n_joints
 
     def cycle(self, torque_permille: int | list[int] = 0, cw: int | list[int] = CW_ENABLE_OPERATION,
-              budget: float = 0.05, pace: float = 0.0, settle: bool = False):
+              budget: float = 0.05, pace: float = 0.0, settle: bool = True):
         """SYNC, the feedback (waiting at most ``budget`` s), RPDOs; then ``pace`` s of sleep.
 
-        ``settle``: first wait for the gauge's TPDO of this SYNC, the last frame the plant sends for it,
-        so every frame of the SYNC is in the log before the next SYNC whatever got dropped."""
+        ``settle`` (default): first wait until the plant has handled this SYNC and every frame it sent
+        for it at once is in the log (a marker frame sent after the plant's handler ran), so that the
+        frames of each SYNC lie between it and the next however slow the machine -- the budget then only
+        bounds frames the plant holds back (``tpdo-delay``) or never sends (dropped, crashed)."""
         io = self.master.io
         n = self.n
         tq = [torque_permille] * n if isinstance(torque_permille, int) else torque_permille
         cws = [cw] * n if isinstance(cw, int) else cw
-        mark = len(self.log.snapshot())
+        syncs = self.sim.counters().syncs
         t = io.send_sync()
         if settle:
-            self.log.wait(lambda fs: bool(data_frames(fs, TPDO1 + self.cfg.gauge.node_id)), mark)
+            self._settle(syncs + 1)
         fb = io.wait_feedback(t + budget)
         io.send_commands([joint_scaling(self.cfg.drives[j]).torque_to_si(tq[j]) for j in range(n)], cws)
         if pace:
             time.sleep(pace)
         return fb
+
+    def _settle(self, syncs: int, timeout: float = 10.0) -> None:
+        end = time.monotonic() + timeout
+        while self.sim.counters().syncs < syncs:          # counters() waits for the plant's SYNC handler
+            assert time.monotonic() < end, "the plant did not handle the SYNC"
+            time.sleep(0.0005)
+        self.sim.counters()                                # the handler of that SYNC has returned
+        self._marker += 1
+        data = self._marker.to_bytes(4, "little")
+        start = len(self.log.snapshot())
+        self.marker_bus.send(can.Message(arbitration_id=MARKER_ID, is_extended_id=True, data=data))
+        self.log.wait(lambda fs: any(m.is_extended_id and m.arbitration_id == MARKER_ID and bytes(m.data) == data
+                                     for m in fs), start, timeout=timeout)
 
     def cycles(self, k: int, **kw) -> None:
         for _ in range(k):
@@ -161,6 +182,7 @@ class Rig:
         self.network.disconnect()
         self.sim.stop()
         self.plant_bus.shutdown()
+        self.marker_bus.shutdown()
         for b in self.extra:
             b.shutdown()
 
@@ -181,7 +203,8 @@ def rig(can_interface: str, can_channel: str) -> Iterator[Callable[..., Rig]]:
         network = open_network(can.Bus(interface=can_interface, channel=can_channel, receive_own_messages=True))
         log = FrameLog()
         network.notifier.add_listener(log)
-        r = Rig(cfg, sim, Master(network, master_setup(cfg)), network, log, plant_bus, can_interface)
+        r = Rig(cfg, sim, Master(network, master_setup(cfg)), network, log, plant_bus, can_interface,
+                can.Bus(interface=can_interface, channel=can_channel))
         rigs.append(r)
         r.master.startup()
         if enable:
@@ -400,7 +423,7 @@ def test_tpdo_delay_holds_that_nodes_frames(rig):
     r = rig("tpdo-delay:node=3:us=800:at=0.02")
     r.wait_injected("tpdo-delay")
     mark = len(r.log.snapshot())
-    r.cycles(50, budget=0.05)
+    r.cycles(50, budget=5.0)                      # returns as soon as the held frames are in
     frames = r.log.snapshot()[mark:]
     syncs = sync_positions(frames)
     assert len(syncs) == 50
