@@ -18,7 +18,8 @@ from fivebar_hil.cli import main
 from fivebar_hil.config import load_config
 
 #: the columns of cycles.csv that time the machine (not the run): left out of the comparison
-MACHINE_COLUMNS = {"sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us"}
+#: (``t_epoch``: the SYNC's wall-clock time, the time base of can.log)
+MACHINE_COLUMNS = {"sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "t_epoch"}
 
 
 def _machine_column(name: str) -> bool:
