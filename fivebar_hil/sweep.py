@@ -330,16 +330,21 @@ def _num(v: Any) -> float:
     return float(v) if isinstance(v, (int, float)) and v is not None else math.nan
 
 
-def stability_map(config: str | None, payloads: list[float], ei_scale: float = 1.0, n2: int = 7,
+def stability_map(config: str | None, payloads: list[float], ei_scales: list[float] | None = None, n2: int = 7,
                   n3: int = 7) -> dict[str, Any]:
     """Spectral radius of the controller (designed on ``config``) closed around the linearised full model
-    of the plant with each payload (and ``ei_scale``), over the joint-limit box of (q2, q3)."""
+    of the plant with each EI scale and payload, over the joint-limit box of (q2, q3).
+
+    ``radius[e][p][a][b]``: EI scale ``e``, payload ``p``, ``q2[a]``, ``q3[b]``; < 1 is stable.
+    """
+    from controllers.trajectory import trajectory_from_spec
+
     from .control import build_host
     from .design import design_loop
     from .session import rigid_torque_check
     from .stability import closed_loop_radius
-    from controllers.trajectory import trajectory_from_spec
 
+    ei_scales = ei_scales or [1.0]
     cfg = load_config(config)
     design = design_loop(cfg, cfg.bus.rate_hz)
     torque_fn, limit = rigid_torque_check(cfg)
@@ -348,46 +353,51 @@ def stability_map(config: str | None, payloads: list[float], ei_scale: float = 1
     j2, j3 = cfg.joints[1], cfg.joints[2]
     q2s = np.linspace(j2.position_min, j2.position_max, n2)
     q3s = np.linspace(j3.position_min, j3.position_max, n3)
-    radius = np.zeros((len(payloads), n2, n3))
-    for i, m in enumerate(payloads):
-        plant = plant_for(cfg, {"payload_mass": m, "ei_scale": ei_scale})
-        for a, q2 in enumerate(q2s):
-            for b, q3 in enumerate(q3s):
-                radius[i, a, b] = closed_loop_radius(plant, design, host, float(q2), float(q3)).radius
-    return {"payload_mass": [float(m) for m in payloads], "ei_scale": ei_scale, "q2": q2s.tolist(),
-            "q3": q3s.tolist(), "radius": radius.tolist(), "max_radius": radius.max(axis=(1, 2)).tolist()}
+    radius = np.zeros((len(ei_scales), len(payloads), n2, n3))
+    for e, es in enumerate(ei_scales):
+        for i, m in enumerate(payloads):
+            plant = plant_for(cfg, {"payload_mass": m, "ei_scale": es})
+            for a, q2 in enumerate(q2s):
+                for b, q3 in enumerate(q3s):
+                    radius[e, i, a, b] = closed_loop_radius(plant, design, host, float(q2), float(q3)).radius
+    return {"payload_mass": [float(m) for m in payloads], "ei_scale": [float(v) for v in ei_scales],
+            "q2": q2s.tolist(), "q3": q3s.tolist(), "radius": radius.tolist(),
+            "max_radius": radius.max(axis=(2, 3)).tolist()}
 
 
 def plot_stability(smap: dict[str, Any], path: Path) -> Path:
+    """Per EI scale (rows) the radius over (q2, q3) for each payload, and the worst over the workspace."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     r = np.array(smap["radius"])
-    n = r.shape[0]
-    fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.2), squeeze=False)
+    ne, n = r.shape[0], r.shape[1]
+    fig, axes = plt.subplots(ne, n + 1, figsize=(2.8 * (n + 1), 2.7 * ne), squeeze=False)
     vmin, vmax = float(r.min()), max(1.0, float(r.max()))
     q2, q3 = np.array(smap["q2"]), np.array(smap["q3"])
-    im = None
-    for i in range(n):
-        ax = axes[0, i]
-        im = ax.pcolormesh(q3, q2, r[i], vmin=vmin, vmax=vmax, shading="nearest", cmap="viridis")
-        ax.contour(q3, q2, r[i], levels=[1.0], colors="r")
-        ax.set_title(f"payload {smap['payload_mass'][i]:g} kg", fontsize=9)
-        ax.set_xlabel("q3 (rad)")
-        if i == 0:
-            ax.set_ylabel("q2 (rad)")
-    if im is not None:
-        fig.colorbar(im, ax=axes[0, n - 1], label="spectral radius")
-    ax = axes[0, n]
-    ax.plot(smap["payload_mass"], smap["max_radius"], "o-")
-    ax.axhline(1.0, color="r", ls="--", lw=1)
-    ax.set_xlabel("payload (kg)")
-    ax.set_ylabel("max radius over the workspace")
-    ax.grid(alpha=0.3)
-    fig.suptitle(f"closed-loop spectral radius (EI x {smap['ei_scale']:g}; < 1 stable)", fontsize=10)
+    for e in range(ne):
+        im = None
+        for i in range(n):
+            ax = axes[e, i]
+            im = ax.pcolormesh(q3, q2, r[e, i], vmin=vmin, vmax=vmax, shading="nearest", cmap="viridis")
+            if r[e, i].min() < 1.0 < r[e, i].max():
+                ax.contour(q3, q2, r[e, i], levels=[1.0], colors="r")
+            ax.set_title(f"EI x {smap['ei_scale'][e]:g}, payload {smap['payload_mass'][i]:g} kg", fontsize=8)
+            ax.set_xlabel("q3 (rad)", fontsize=8)
+            if i == 0:
+                ax.set_ylabel("q2 (rad)", fontsize=8)
+        if im is not None:
+            fig.colorbar(im, ax=axes[e, n - 1], label="spectral radius")
+        ax = axes[e, n]
+        ax.plot(smap["payload_mass"], np.array(smap["max_radius"])[e], "o-")
+        ax.axhline(1.0, color="r", ls="--", lw=1)
+        ax.set_xlabel("payload (kg)", fontsize=8)
+        ax.set_ylabel("max over workspace", fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.suptitle("closed-loop spectral radius of the design on the linearised full model (< 1 stable)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path

@@ -87,7 +87,9 @@ def run(args: argparse.Namespace) -> int:
                     lo = min(pay) if pay else 0.0
                     hi = max(pay) if pay else 0.5
                     pay = [lo + (hi - lo) * i / 3 for i in range(4)] if hi > lo else [lo]
-                smap = stability_map(args.config, pay, n2=args.stability_grid, n3=args.stability_grid)
+                eis = sorted({p["params"]["ei_scale"] for p in res.points if "ei_scale" in p["params"]})
+                eis = sorted({min(eis), 1.0, max(eis)}) if eis else [1.0]
+                smap = stability_map(args.config, pay, eis, n2=args.stability_grid, n3=args.stability_grid)
                 doc["stability"] = smap
                 files["stability_plot"] = str(plot_stability(smap, out / "stability.png"))
         except Exception as e:  # noqa: BLE001 - the table is written; a plot is not worth a traceback

@@ -106,5 +106,5 @@ def test_sweep_command_writes_table_plots_and_json(tmp_path, capsys) -> None:
     assert {"params", "summary"} <= set(doc["points"][0])
     for f in ("table", "vibration_plot", "stability_plot"):
         assert (tmp_path / "sweep" / doc["files"][f].split("/")[-1]).stat().st_size > 0
-    r = doc["stability"]["radius"]
-    assert len(r) == 2 and all(0 < v < 10 for row in r for line in row for v in line)
+    r = doc["stability"]["radius"]            # [EI scale][payload][q2][q3]
+    assert len(r) == 1 and len(r[0]) == 2 and all(0 < v < 10 for p in r[0] for row in p for v in row)
