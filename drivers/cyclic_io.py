@@ -172,8 +172,9 @@ class CyclicIO:
     def __init__(self, network: canopen.Network, drives: Sequence[DriveLike], gauge: GaugeLike | None,
                  sync: SyncProducer | None = None):
         self.network = network
-        self.bus = bus_of(network)
-        self.sync = sync if sync is not None else SyncProducer(self.bus)
+        # no bus: the codecs alone (encode/decode), e.g. for a bus-less simulation with its own ``sync``
+        self.bus: can.BusABC | None = network.bus
+        self.sync = sync if sync is not None else SyncProducer(bus_of(network))
         self.drives = list(drives)
         self.gauge = gauge
         self.n_joints = n = len(self.drives)
@@ -414,6 +415,8 @@ class CyclicIO:
         Returns ``time.monotonic()`` after the last frame was handed to the bus.
         """
         payloads = self.encode(torque_nm, controlwords)
+        if self.bus is None:
+            raise RuntimeError("this CyclicIO has no bus to send on")
         send = self.bus.send
         for f, data in zip(self._tx, payloads):
             if f.event and data == f.last:
