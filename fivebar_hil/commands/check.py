@@ -64,7 +64,11 @@ GEAR_RATIO = 0x6091
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="read-only pre-flight of the bus: identity, modes, scaling, PDO mapping, "
                                      "heartbeat, sync window, bus load",
-                       description=__doc__.splitlines()[0])
+                       description="A read-only pre-flight of the bus (SDO uploads only: no NMT command, no SDO "
+                                   "download, no PDO): per node device type, identity, CST support, rated torque "
+                                   "and scaling, PDO mapping against the configured layout, heartbeat, sync "
+                                   "window; and the bus load. Exit status 0: everything matches; 1: something "
+                                   "does not (one line per problem); 2: bad input or no bus.")
     cmdbus.add_arguments(p)
     p.add_argument("--config", default=None, help="robot description (TOML file, or 'fivebar' / 'single_link')")
     p.add_argument("--rate", type=float, default=None, help="loop = SYNC rate in Hz (default: the config's)")
