@@ -49,6 +49,8 @@ ENTRY_POINT_GROUP = "fivebar_hil.controllers"
 DEFAULT_CONTROLLER = "default"
 #: torque beyond the drive's limit by this fraction (round-off) is still accepted
 TORQUE_SLACK = 1e-9
+#: references are precomputed this many cycles at a time (ahead of the loop, after a cycle's commands)
+REF_CHUNK = 512
 
 
 class UnsafeCommand(Exception):
@@ -288,6 +290,9 @@ class ControllerHost:
             except Exception as e:  # noqa: BLE001 - a controller that cannot prepare: one line, nothing moves
                 raise InputError(f"controller {name!r}: prepare failed: {_one_line(e)}") from None
         self._last: tuple[dict, float, float] | None = None
+        self._ref: tuple[np.ndarray, ...] | None = None
+        self._ref_base = 0
+        self._n_ref = 0
 
     # ------------------------------------------------------------------ checks
     def _checked(self, what: str, value: Any) -> np.ndarray:
@@ -329,19 +334,50 @@ class ControllerHost:
         return self._call("holding_torque", fn, np.asarray(q, dtype=float))
 
     def prepare(self, n_cycles: int) -> None:
-        """Sample the trajectory at every SYNC time k*P (k = 0..n_cycles+1) before the loop starts."""
-        ts = np.arange(n_cycles + 2) * self.period
+        """Sample the trajectory at the first SYNC times k*P before the loop starts (at most :data:`REF_CHUNK` x 2).
+
+        The references of later cycles are sampled ahead by :meth:`refill`, a chunk at a
+        time, so that their memory does not grow with the run's length.
+        """
+        self._n_ref = n_cycles + 2
+        self._ref_base = 0
+        self._ref = None
+        self._fill(0, min(self._n_ref, 2 * REF_CHUNK))
+
+    def _fill(self, start: int, end: int) -> None:
+        """Precomputed references for SYNCs ``start``..``end - 1``, dropping those before the current cycle."""
+        ts = np.arange(start, end) * self.period
         q, qd, qdd = self.trajectory.sample_many(ts)
-        self._ref = (np.ascontiguousarray(q), np.ascontiguousarray(qd), np.ascontiguousarray(qdd),
-                     np.ascontiguousarray(_jerk(self.trajectory, ts, qdd)))
-        for a in self._ref:
+        # the jerk at a chunk's first SYNC is exact for a piecewise polynomial (differenced otherwise)
+        new: tuple[np.ndarray, ...] = (np.asarray(q, dtype=float), np.asarray(qd, dtype=float),
+                                       np.asarray(qdd, dtype=float),
+                                       np.asarray(_jerk(self.trajectory, ts, qdd), dtype=float))
+        old = self._ref
+        if old is not None:
+            keep = max(0, start - REF_CHUNK - self._ref_base)       # the last chunk stays (k - 1 is still read)
+            new = tuple(np.concatenate([a[keep:], b]) for a, b in zip(old, new))
+            self._ref_base += keep
+        ref = tuple(np.ascontiguousarray(a) for a in new)
+        for a in ref:
             a.flags.writeable = False
+        self._ref = ref
+
+    def refill(self, k: int) -> None:
+        """After cycle ``k``'s commands: sample the next chunk of references when fewer than a chunk are left."""
+        ref = self._ref
+        if ref is None:
+            return
+        end = self._ref_base + len(ref[0])
+        if end - k <= REF_CHUNK and end < self._n_ref:
+            self._fill(end, min(self._n_ref, end + REF_CHUNK))
 
     def reference(self, k: int) -> Reference:
-        """The reference at SYNC k, t = k*P (precomputed by :meth:`prepare`, else sampled)."""
+        """The reference at SYNC k, t = k*P (precomputed by :meth:`prepare` / :meth:`refill`, else sampled)."""
         ref = getattr(self, "_ref", None)
-        if ref is not None and k < len(ref[0]):
-            return Reference(k * self.period, ref[0][k], ref[1][k], ref[2][k], ref[3][k])
+        if ref is not None:
+            i = k - self._ref_base
+            if 0 <= i < len(ref[0]):
+                return Reference(k * self.period, ref[0][i], ref[1][i], ref[2][i], ref[3][i])
         t = k * self.period
         q, qd, qdd = self.trajectory.sample(t)
         jerk = _jerk(self.trajectory, np.array([t]), np.atleast_2d(qdd))[0]
@@ -381,7 +417,8 @@ class ControllerHost:
             self.estimator.predict(float(tau[0]), q2, q3)
         self._last = (sched, q2, q3)
         ref = getattr(self, "_ref", None)
-        q_ref = ref[0][k] if ref is not None and k < len(ref[0]) else self.reference(k).q
+        i = k - self._ref_base if ref is not None else -1
+        q_ref = ref[0][i] if 0 <= i < len(ref[0]) else self.reference(k).q
         return StepResult(tau, q_ref, self.estimator.tip_deflection(), s_hat)
 
     def hold(self, k: int, tau: np.ndarray) -> StepResult:

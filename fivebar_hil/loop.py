@@ -87,7 +87,9 @@ STEP_TOLERANCE = 1e-3
 def log_columns(n_joints: int) -> list[str]:
     """The columns of cycles.csv.
 
-    ``held``: 1 when the cycle's feedback was incomplete and the last command was
+    ``t_epoch``: the SYNC's send time in seconds since 1970 (the time base of can.log's
+    candump timestamps; the monotonic send time plus the wall clock's offset taken when the
+    loop starts); ``held``: 1 when the cycle's feedback was incomplete and the last command was
     repeated (its stale measurements are left empty); ``tau{j}_plant``: the torque
     the embedded plant applied from this cycle's SYNC on (its truth, empty without
     one): the command of the cycle before, quantised by the drive.
@@ -96,7 +98,7 @@ def log_columns(n_joints: int) -> list[str]:
             "held"]
     for j in range(1, n_joints + 1):
         cols += [f"q{j}", f"qd{j}", f"q{j}_ref", f"tau{j}", f"tau{j}_actual", f"q{j}_true", f"tau{j}_plant"]
-    cols += ["strain", "tip_est", "tip_true"]
+    cols += ["strain", "tip_est", "tip_true", "t_epoch"]
     return cols
 
 
@@ -252,6 +254,8 @@ class ControlLoop:
         i_true = [cols[f"q{j}_true"] for j in range(1, n + 1)]
         i_plant = [cols[f"tau{j}_plant"] for j in range(1, n + 1)]
         i_held, i_strain = cols["held"], cols["strain"]
+        i_epoch = cols.get("t_epoch")
+        refill = getattr(self.mgr, "refill", None)
         tau_lim = [0.999999 * t for t in lim.torque_max]
         sat_run = [0] * n
         if getattr(self, "_prepared", None) != n_cycles:
@@ -267,6 +271,7 @@ class ControlLoop:
         last_q: list[float] | None = None        # positions of the last cycle with usable feedback
         bad_run = 0                               # consecutive cycles with unusable feedback
         wall0 = time.monotonic()
+        epoch = time.time() - time.monotonic()      # wall clock - monotonic: t_epoch of a SYNC
         timeout = P if self.realtime else max(1.0, 50 * P)
         k = 0
         try:
@@ -353,6 +358,8 @@ class ControlLoop:
                 t_cmp = time.monotonic()
                 t_cmd = self.hw.write(out.tau)
                 last_tau = out.tau
+                if refill is not None:
+                    refill(k)                      # references of later cycles, after the commands are out
                 if pacer and t_cmd > pacer.due(k + 1):
                     miss = 1
                     res.deadline_misses += 1
@@ -363,6 +370,8 @@ class ControlLoop:
                 row[4] = (t_cmp - t_fb) * 1e6
                 row[5] = (t_cmd - t_sync) * 1e6
                 row[6] = miss
+                if i_epoch is not None:
+                    row[i_epoch] = t_sync + epoch
                 row[i_ref] = out.q_ref
                 row[i_tau] = out.tau
                 row[cols["tip_est"]] = out.tip_estimate

@@ -1,7 +1,9 @@
-"""The run directory: per-cycle records in preallocated buffers, written incrementally.
+"""The run directory's records: per-cycle rows streamed to ``cycles.csv``, the CAN trace to ``can.log``.
 
-* ``cycles.csv``: one row per cycle, a ``t`` column (s, the run's clock: SYNC k at k*P)
-  and the measurements, estimates, commands and time stamps of that cycle;
+* ``cycles.csv``: one row per cycle, a ``t`` column (s, the run's clock: SYNC k at k*P),
+  ``t_epoch`` (s since 1970, the SYNC's wall-clock time: the time base of can.log)
+  and the measurements, estimates, commands and time stamps of that cycle (every
+  column and its unit: ``docs/run-files.md``);
 * ``can.log``: the CAN trace in candump format through python-can's
   ``CanutilsLogWriter`` (python-can's ``LogReader`` reads it back);
 * ``summary.json``: the run summary, written at the end (atomically: a temporary
@@ -10,30 +12,47 @@
 * PNG plots at the end (joint angles and references, tip deflection true vs
   estimated, torques).
 
-Data safety.  A writer thread (I/O only) drains the buffers every
-``flush_interval`` (default 50 ms): the rows recorded since the last drain, and
-the candump lines of the frames received since then.  Each drain goes to the
-file as whole lines with one ``os.write`` per file (unbuffered file
-descriptors; the loop repeats a short write), so the files only ever hold whole
-lines: python-can's ``CanutilsLogReader`` raises ``ValueError`` on a truncated
-line such as ``(1700000000.000100) can0 18`` and silently shortens the data of
-one cut inside its data field, so a partial line must never reach the file.
-:meth:`CycleLog.close` (after SIGINT, SIGTERM, an exception or the end of the
-run) writes everything still buffered and fsyncs both files; a process killed
-outright (SIGKILL) loses at most the frames and rows of the last flush interval.
+Bounded memory.  Nothing grows with the run's length: the loop stores a row in a
+ring of :data:`RING_ROWS` rows; the writer thread takes the new rows every
+``flush_interval``, writes them and feeds them to what the end of the run needs --
+the exact running statistics of the summary (:class:`RunStats`: sums of squares,
+counts, peaks), a decimated copy for the plots (:class:`Decimator`: at most
+``2 * plot_points`` rows, every ``stride``-th cycle, the stride doubling as the run
+grows), and only the columns a caller asks to ``keep`` in full (the timing suite's
+four latency columns).  A writer that falls :data:`RING_ROWS` rows behind (a disk
+stalled that long) drops the rows it cannot take rather than stall the loop, and
+says so (``dropped``).
+
+Data safety.  Each drain goes to the file as whole lines with one ``os.write``
+per file (unbuffered file descriptors; the loop repeats a short write), so the
+files only ever hold whole lines: python-can's ``CanutilsLogReader`` raises
+``ValueError`` on a truncated line such as ``(1700000000.000100) can0 18`` and
+silently shortens the data of one cut inside its data field, so a partial line
+must never reach the file.  :meth:`CycleLog.close` (after SIGINT, SIGTERM, an
+exception or the end of the run) writes everything still buffered and fsyncs
+both files; a process killed outright (SIGKILL) loses at most the frames and
+rows of the last flush interval.
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
 import os
 import sys
 import threading
 from pathlib import Path
-from typing import Sequence, TextIO, cast
+from typing import Iterable, Sequence, TextIO, cast
 
 import can
 import numpy as np
+
+#: rows the loop can record ahead of the writer (16384 rows: 33 s at 500 Hz, 4.3 MB at 33 columns)
+RING_ROWS = 16384
+#: the plots keep at most twice this many rows (every stride-th cycle)
+PLOT_POINTS = 10000
+#: columns written with a fixed number of decimals instead of 9 significant digits
+FIXED_FORMATS = {"t_epoch": "{:.6f}"}
 
 
 class _LineBuffer:
@@ -69,16 +88,155 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[n:]
 
 
-class CycleLog:
-    """Preallocated per-cycle table with incremental, line-atomic CSV and candump writers."""
+class RunStats:
+    """Exact running statistics of a run's rows, for its summary (fed block by block by the writer).
 
-    def __init__(self, directory: Path, columns: Sequence[str], capacity: int, flush_interval: float = 0.05):
+    Per joint: the sum of squares and count of the tracking error ``q{j} - q{j}_ref``
+    where both are recorded; tip: the peak of ``|tip_true|``, the sum of squares of the
+    estimation error ``tip_est - tip_true``, and the sum of squares of ``tip_true`` over
+    the residual window ``[window_start, window_start + window_s)`` (s, the ``t`` column);
+    for a run that ended before the window, the last ``window_s`` of ``tip_true``
+    (kept as the few blocks that cover it).
+    """
+
+    def __init__(self, index: dict, n_joints: int, window_start: float | None = None, window_s: float = 1.0):
+        self.n_joints = n_joints
+        self.window_start = window_start
+        self.window_s = window_s
+        self._t = index["t"]
+        self._q = [(index[f"q{j}"], index[f"q{j}_ref"]) for j in range(1, n_joints + 1)]
+        self._tip_true = index.get("tip_true")
+        self._tip_est = index.get("tip_est")
+        self.rows = 0
+        self.track_ss = [0.0] * n_joints
+        self.track_n = [0] * n_joints
+        self.track_last: list[float | None] = [None] * n_joints
+        self.truth_n = 0
+        self.peak_tip = 0.0
+        self.est_ss, self.est_n = 0.0, 0
+        self.win_ss, self.win_n = 0.0, 0
+        self.t_last = math.nan
+        self._tail: collections.deque = collections.deque()   # (t, tip_true) blocks covering the last window_s
+
+    def update(self, block: np.ndarray) -> None:
+        if not len(block):
+            return
+        self.rows += len(block)
+        t = block[:, self._t]
+        for j, (iq, ir) in enumerate(self._q):
+            e = block[:, iq] - block[:, ir]
+            e = e[np.isfinite(e)]
+            self.track_ss[j] += float(np.dot(e, e))
+            self.track_n[j] += int(e.size)
+        self.t_last = float(t[-1])
+        if self._tip_true is None:
+            return
+        tt = block[:, self._tip_true]
+        fin = np.isfinite(tt)
+        if fin.any():
+            self.truth_n += int(fin.sum())
+            self.peak_tip = max(self.peak_tip, float(np.max(np.abs(tt[fin]))))
+            if self._tip_est is not None:
+                e = block[:, self._tip_est] - tt
+                e = e[np.isfinite(e)]
+                self.est_ss += float(np.dot(e, e))
+                self.est_n += int(e.size)
+            if self.window_start is not None:
+                w = (t >= self.window_start) & (t < self.window_start + self.window_s) & fin
+                self.win_ss += float(np.dot(tt[w], tt[w]))
+                self.win_n += int(w.sum())
+        self._tail.append((t.copy(), tt.copy()))
+        while len(self._tail) > 1 and self._tail[1][0][0] <= self.t_last - self.window_s:
+            self._tail.popleft()
+
+    @staticmethod
+    def _rms(ss: float, n: int) -> float | None:
+        return math.sqrt(ss / n) if n else None
+
+    def tracking_rms(self) -> list[float | None]:
+        """RMS tracking error of each joint (rad; None without a recorded pair)."""
+        return [self._rms(ss, n) for ss, n in zip(self.track_ss, self.track_n)]
+
+    def final_errors(self) -> list[float | None]:
+        """Tracking error of each joint at the last cycle that recorded it (rad; None if none did)."""
+        return list(self.track_last)
+
+    @property
+    def have_truth(self) -> bool:
+        return self.truth_n > 0
+
+    def tip(self) -> dict:
+        """Peak, residual RMS and estimation-error RMS of the tip deflection (m); {} without the plant's truth."""
+        if not self.have_truth:
+            return {}
+        if self.win_n:
+            residual = self._rms(self.win_ss, self.win_n)
+        else:                                  # the run ended before the window: its last window_s
+            ts = np.concatenate([b[0] for b in self._tail]) if self._tail else np.empty(0)
+            xs = np.concatenate([b[1] for b in self._tail]) if self._tail else np.empty(0)
+            x = xs[(ts >= self.t_last - self.window_s) & np.isfinite(xs)]
+            residual = self._rms(float(np.dot(x, x)), int(x.size))
+        return {"residual_vibration_rms_m": residual, "peak_vibration_m": self.peak_tip,
+                "estimation_rms_m": self._rms(self.est_ss, self.est_n)}
+
+
+class Decimator:
+    """A bounded copy of some columns for plots: every ``stride``-th row, the stride doubling when full."""
+
+    def __init__(self, index: dict, columns: Iterable[str], points: int = PLOT_POINTS):
+        self.names = [c for c in columns if c in index]
+        self._idx = [index[c] for c in self.names]
+        self.points = points
+        self.stride = 1
+        self._blocks: list[np.ndarray] = []
+        self._count = 0
+        self._seen = 0
+
+    def update(self, block: np.ndarray) -> None:
+        g = self._seen + np.arange(len(block))
+        self._seen += len(block)
+        take = block[g % self.stride == 0][:, self._idx]
+        if len(take):
+            self._blocks.append(take)
+            self._count += len(take)
+        if self._count >= 2 * self.points:
+            data = np.concatenate(self._blocks)[::2]
+            self._blocks, self._count = [data], len(data)
+            self.stride *= 2
+
+    def data(self) -> dict[str, np.ndarray]:
+        """The kept rows by column name."""
+        d = np.concatenate(self._blocks) if self._blocks else np.empty((0, len(self.names)))
+        if len(self._blocks) > 1:
+            self._blocks = [d]
+        return {c: d[:, i] for i, c in enumerate(self.names)}
+
+
+class CycleLog:
+    """Per-cycle rows streamed to cycles.csv, frames to can.log, with line-atomic writes (bounded memory).
+
+    ``keep``: columns kept in full for :meth:`column` (their memory grows with the run);
+    ``stats``: a :class:`RunStats` fed with every row; ``plot_columns``: columns of the
+    decimated copy for plots (:meth:`plot_data`).
+    """
+
+    def __init__(self, directory: Path, columns: Sequence[str], capacity: int | None = None,
+                 flush_interval: float = 0.05, *, keep: Sequence[str] = (), stats: RunStats | None = None,
+                 plot_columns: Iterable[str] = (), plot_points: int = PLOT_POINTS, ring_rows: int = RING_ROWS):
         self.dir = Path(directory)
         self.columns = list(columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
-        self.data = np.full((capacity, len(self.columns)), np.nan)
+        self._ring = ring_rows
+        self.data = np.full((ring_rows, len(self.columns)), np.nan)
         self.n = 0
+        #: rows the writer could not take in time (the ring was full): not in cycles.csv
+        self.dropped = 0
         self._written = 0
+        self._taken = 0
+        self.stats = stats
+        self.decimator = Decimator(self.index, plot_columns, plot_points) if plot_columns else None
+        self._keep: dict[str, list[np.ndarray]] = {c: [] for c in keep if c in self.index}
+        self._fmts = [FIXED_FORMATS.get(c) for c in self.columns]
         flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0)
         self._csv = os.open(self.dir / "cycles.csv", flags, 0o644)
         _write_all(self._csv, (",".join(self.columns) + "\n").encode())
@@ -97,10 +255,12 @@ class CycleLog:
 
     # ---------------------------------------------------------------- hot path
     def record(self, row: np.ndarray) -> None:
-        """Store one cycle's row (a float array in column order). Drops rows past capacity."""
-        if self.n < self.data.shape[0]:
-            self.data[self.n] = row
-            self.n += 1
+        """Store one cycle's row (a float array in column order); dropped if the writer is a whole ring behind."""
+        if self.n - self._taken >= self._ring:
+            self.dropped += 1
+            return
+        self.data[self.n % self._ring] = row
+        self.n += 1
 
     def on_message(self, msg: can.Message) -> None:
         """CAN trace listener (called from the bus notifier thread)."""
@@ -109,27 +269,52 @@ class CycleLog:
                 self.can_writer.on_message_received(msg)
 
     # ---------------------------------------------------------------- writer
+    def _take(self) -> np.ndarray:
+        """A copy of the rows recorded since the last take (frees their ring slots)."""
+        end = self.n
+        a, b = self._taken % self._ring, end % self._ring
+        if end - self._taken == 0:
+            return self.data[:0].copy()
+        if a < b:
+            block = self.data[a:b].copy()
+        else:
+            block = np.concatenate([self.data[a:], self.data[:b]])
+        self._taken = end
+        return block
+
     def _drain(self) -> None:
         with self._io_lock:
             if self._closed:
                 return
-            end = self.n
-            if end > self._written:
-                rows = self.data[self._written:end]
-                lines = "".join(",".join(_fmt(v) for v in r) + "\n" for r in rows)
-                _write_all(self._csv, lines.encode())
-                self._written = end
+            block = self._take()
+            if len(block):
+                _write_all(self._csv, self._csv_lines(block).encode())
+                self._written += len(block)
+                if self.stats is not None:
+                    self.stats.update(block)
+                if self.decimator is not None:
+                    self.decimator.update(block)
+                for c, parts in self._keep.items():
+                    parts.append(block[:, self.index[c]].copy())
             with self._lock:
                 frames = self._lines.take()
             if frames:
                 _write_all(self._can, "".join(frames).encode())
                 self.frames += len(frames)
 
+    def _csv_lines(self, block: np.ndarray) -> str:
+        fmts = self._fmts
+        out = []
+        for r in block.tolist():
+            out.append(",".join(_fmt(v) if f is None else ("" if v != v else f.format(v))
+                                for v, f in zip(r, fmts)))
+        return "\n".join(out) + "\n"
+
     def _writer(self) -> None:
         while not self._stop.wait(self.flush_interval):
             try:
                 self._drain()
-            except OSError as e:  # a full disk: say so once, keep the records in memory
+            except OSError as e:  # a full disk: say so once
                 print(f"warning: run log not written: {e.strerror}", file=sys.stderr)
                 return
 
@@ -153,6 +338,9 @@ class CycleLog:
                 except OSError:
                     pass
                 os.close(fd)
+        if self.dropped:
+            print(f"warning: {self.dropped} cycle row(s) not in cycles.csv: the writer fell "
+                  f"{self._ring} rows behind", file=sys.stderr)
 
     @property
     def written(self) -> int:
@@ -160,7 +348,38 @@ class CycleLog:
         return self._written
 
     def column(self, name: str) -> np.ndarray:
-        return self.data[: self.n, self.index[name]]
+        """A column over the whole run: kept in memory (``keep``), else read back from cycles.csv."""
+        parts = self._keep.get(name)
+        if parts is not None:
+            with self._io_lock:
+                arr = np.concatenate(parts) if parts else np.empty(0)
+                self._keep[name] = [arr]
+            return arr
+        return read_column(self.dir / "cycles.csv", name)
+
+    def plot_data(self) -> tuple[dict[str, np.ndarray], int]:
+        """The decimated columns for plots and their stride (every stride-th cycle)."""
+        if self.decimator is None:
+            return {}, 1
+        with self._io_lock:
+            return self.decimator.data(), self.decimator.stride
+
+
+def read_column(path: Path, name: str, chunk_rows: int = 65536) -> np.ndarray:
+    """One column of a cycles.csv (NaN where empty), read in chunks of lines."""
+    out: list[np.ndarray] = []
+    with open(path, newline="") as f:
+        header = f.readline().rstrip("\n").split(",")
+        i = header.index(name)
+        buf: list[float] = []
+        for line in f:
+            cell = line.rstrip("\n").split(",")[i]
+            buf.append(float(cell) if cell else math.nan)
+            if len(buf) >= chunk_rows:
+                out.append(np.array(buf))
+                buf = []
+        out.append(np.array(buf))
+    return np.concatenate(out)
 
 
 def _fmt(v: float) -> str:
@@ -175,25 +394,39 @@ def write_summary(directory: Path, summary: dict) -> None:
     tmp.replace(Path(directory) / "summary.json")
 
 
+def plot_columns(n_joints: int) -> list[str]:
+    """The columns :func:`plot_run` draws (what a log keeps, decimated, for the plots)."""
+    cols = ["t"]
+    for j in range(1, n_joints + 1):
+        cols += [f"q{j}", f"q{j}_ref", f"tau{j}"]
+    return cols + ["tip_true", "tip_est"]
+
+
 def plot_run(log: CycleLog, n_joints: int, directory: Path) -> list[Path]:
-    """Joint angles vs references, tip deflection true vs estimated, torques: PNG files."""
+    """Joint angles vs references, tip deflection true vs estimated, torques: PNG files.
+
+    Drawn from the log's decimated copy (:meth:`CycleLog.plot_data`): every cycle of a
+    short run, every stride-th of a long one (the titles say so).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = log.column("t")
+    d, stride = log.plot_data()
+    every = "" if stride == 1 else f" (every {stride}th cycle)"
+    t = d["t"]
     out = []
     fig, axes = plt.subplots(n_joints, 1, figsize=(8, 2.4 * n_joints), sharex=True, squeeze=False)
     for j in range(n_joints):
         ax = axes[j, 0]
-        ax.plot(t, log.column(f"q{j + 1}"), label=f"q{j + 1} measured")
-        ax.plot(t, log.column(f"q{j + 1}_ref"), "--", label=f"q{j + 1} reference")
+        ax.plot(t, d[f"q{j + 1}"], label=f"q{j + 1} measured")
+        ax.plot(t, d[f"q{j + 1}_ref"], "--", label=f"q{j + 1} reference")
         ax.set_ylabel("rad")
         ax.legend(loc="best", fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("t (s)")
-    fig.suptitle("Joint angles")
+    fig.suptitle("Joint angles" + every)
     fig.tight_layout()
     p = Path(directory) / "joints.png"
     fig.savefig(p, dpi=110)
@@ -201,14 +434,16 @@ def plot_run(log: CycleLog, n_joints: int, directory: Path) -> list[Path]:
     out.append(p)
 
     fig, ax = plt.subplots(figsize=(8, 3))
-    if "tip_true" in log.index and not np.all(np.isnan(log.column("tip_true"))):
-        ax.plot(t, 1e3 * log.column("tip_true"), label="true (plant)")
-    ax.plot(t, 1e3 * log.column("tip_est"), "--", label="estimated (Kalman filter)")
+    if "tip_true" in d and not np.all(np.isnan(d["tip_true"])):
+        ax.plot(t, 1e3 * d["tip_true"], label="true (plant)")
+    ax.plot(t, 1e3 * d["tip_est"], "--", label="estimated (Kalman filter)")
+    ax.set_title("Tip deflection" + every, fontsize=9)
     out.append(_save_time_plot(plt, fig, ax, "tip deflection (mm)", Path(directory) / "tip.png"))
 
     fig, ax = plt.subplots(figsize=(8, 3))
     for j in range(n_joints):
-        ax.plot(t, log.column(f"tau{j + 1}"), label=f"tau{j + 1}")
+        ax.plot(t, d[f"tau{j + 1}"], label=f"tau{j + 1}")
+    ax.set_title("Commanded torques" + every, fontsize=9)
     out.append(_save_time_plot(plt, fig, ax, "commanded torque (N*m)", Path(directory) / "torques.png"))
     return out
 

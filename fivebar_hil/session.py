@@ -140,6 +140,8 @@ class SessionOptions:
     #: the default); ``controller_params`` replace the config's parameters when given
     controller: str | None = None
     controller_params: dict | None = None
+    #: cycles.csv columns kept in memory over the whole run (``session.log.column``; the others are streamed)
+    keep_columns: tuple = ()
     #: take a ``log_dir`` that already holds a run (its run files are removed)
     overwrite: bool = False
     #: the option that named ``log_dir``, for messages (``--log-dir``, ``--report``)
@@ -450,7 +452,7 @@ class Session:
 
         from .hardware import CanopenHardware
         from .loop import ControlLoop, log_columns
-        from .runlog import CycleLog
+        from .runlog import CycleLog, RunStats, plot_columns
 
         cfg, opts = self.cfg, self.opts
         self._claim_log_dir()
@@ -468,7 +470,11 @@ class Session:
             except BusError as e:
                 raise _Refused(str(e).replace(", receive_own_messages=True", "")) from None
         self._network = network = open_network(bus)
-        self.log = log = CycleLog(self.log_dir, log_columns(cfg.n_joints), capacity=self.n_cycles + 2)
+        cols = log_columns(cfg.n_joints)
+        index = {c: i for i, c in enumerate(cols)}
+        stats = RunStats(index, cfg.n_joints, window_start=float(self.trajectory.t_end_of_last_move))
+        self.log = log = CycleLog(self.log_dir, cols, keep=opts.keep_columns, stats=stats,
+                                  plot_columns=plot_columns(cfg.n_joints))
         network.notifier.add_listener(_TraceListener(log))
         realtime = opts.realtime or not opts.embedded
         # a CiA 402 transition may take a few cycles: at low rates, more than the 0.5 s default

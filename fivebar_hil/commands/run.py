@@ -21,7 +21,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from ..config import RobotConfig
 from ..hardware import FaultKind
@@ -68,37 +67,21 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
-def _rms(x: np.ndarray) -> float | None:
-    x = x[np.isfinite(x)]
-    return float(np.sqrt(np.mean(x * x))) if x.size else None
+def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_dir: Path | None) -> dict:
+    """The run's summary (the --json object); ``log`` None when the run stopped before the log was opened.
 
-
-def _last(x: np.ndarray) -> float | None:
-    """The last finite value (the error at the last cycle with feedback), or None."""
-    x = x[np.isfinite(x)]
-    return float(x[-1]) if x.size else None
-
-
-def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_dir: Path) -> dict:
-    """The run's summary (the --json object); ``log`` None when the run stopped before the log was opened."""
+    The statistics are the log's running ones (:class:`~fivebar_hil.runlog.RunStats`), exact over
+    every recorded cycle however long the run.
+    """
     n = cfg.n_joints
-
-    def column(name: str) -> np.ndarray:
-        return log.column(name) if log is not None else np.empty(0)
-
-    t = column("t")
-    track = [_rms(column(f"q{j}") - column(f"q{j}_ref")) for j in range(1, n + 1)]
-    final = [_last(column(f"q{j}") - column(f"q{j}_ref")) for j in range(1, n + 1)]
-    tip_true = column("tip_true")
-    tip_est = column("tip_est")
-    have_truth = np.any(np.isfinite(tip_true))
+    stats = getattr(log, "stats", None)
     out = {
         "cycles": int(res.cycles),
         "duration_s": float(res.cycles / rate),
         "rate_hz": float(rate),
         "deadline_misses": int(res.deadline_misses),
-        "tracking_rms_rad": track,
-        "final_error_rad": final,
+        "tracking_rms_rad": stats.tracking_rms() if stats is not None else [None] * n,
+        "final_error_rad": stats.final_errors() if stats is not None else [None] * n,
         "damping": bool(damping),
         "log_dir": None if log_dir is None else str(log_dir),
         "stopped_by": res.stopped_by,
@@ -109,14 +92,8 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
         "malformed_frames": int(res.malformed_frames),
         "faults": res.faults,
     }
-    if have_truth:
-        t_end = traj.t_end_of_last_move
-        win = (t >= t_end) & (t < t_end + 1.0)
-        if not np.any(win):
-            win = t >= (t[-1] - 1.0) if t.size else win
-        out["residual_vibration_rms_m"] = _rms(tip_true[win])
-        out["peak_vibration_m"] = float(np.nanmax(np.abs(tip_true)))
-        out["estimation_rms_m"] = _rms(tip_est - tip_true)
+    if stats is not None:
+        out.update(stats.tip())
     return out
 
 

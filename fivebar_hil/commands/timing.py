@@ -20,6 +20,10 @@ from ..timing import default_budget, evaluate, format_table, load_budget, plot_h
 from . import bus as cmdbus
 
 
+#: the cycles.csv columns the report measures (kept in memory over the run: the percentiles need all of them)
+METRICS = ("sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us")
+
+
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("timing", help="measure loop timing against its deadlines",
                        description=__doc__.splitlines()[0])
@@ -54,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
                           tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles,
                           # the embedded drives count late RPDOs (reported) instead of faulting on them
                           plant_late_rpdo_limit=0 if bus.embedded else None,
-                          truth=False, controller=args.controller)
+                          truth=False, controller=args.controller, keep_columns=METRICS)
     where = bus.describe()
 
     def startup() -> None:              # once the bus is open (a bus that does not open: one error line only)
@@ -75,8 +79,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"fivebar-hil timing: error: {session.startup_error}", file=sys.stderr)
         return 2
     log = session.log
-    cols = {m: log.column(m) for m in ("sync_lateness_us", "feedback_latency_us", "compute_us",
-                                       "command_latency_us")}
+    cols = {m: log.column(m) for m in METRICS}
     if session.plant is not None:
         cols["rpdo_arrival_us"] = np.asarray(session.plant.rpdo_arrivals_us(), dtype=float)
     rc = res.conditions
