@@ -26,7 +26,7 @@ from pathlib import Path
 from .errors import UserError
 
 #: the files a run (``run``, ``timing``) writes into its directory
-RUN_FILES = ("cycles.csv", "can.log", "summary.json", "error.txt", "joints.png", "tip.png", "torques.png",
+RUN_FILES = ("cycles.csv", "can.log", "summary.json", "run.json", "error.txt", "joints.png", "tip.png", "torques.png",
              "timing.json", "timing.png")
 #: created exclusively to claim a directory (the cycle log then writes into it)
 CLAIM_FILE = "cycles.csv"

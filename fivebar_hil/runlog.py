@@ -88,6 +88,38 @@ def _write_all(fd: int, data: bytes) -> None:
         view = view[n:]
 
 
+class ExactSum:
+    """A sum of floats kept exactly (Shewchuk's partials, as :func:`math.fsum`), whatever the blocks it comes in.
+
+    The value is the correctly rounded sum of everything added, so a run's statistics do not
+    depend on how the writer thread happened to cut its rows into blocks.
+    """
+
+    __slots__ = ("partials",)
+
+    def __init__(self) -> None:
+        self.partials: list[float] = []
+
+    def add_many(self, values: Iterable[float]) -> None:
+        partials = self.partials
+        for x in values:
+            i = 0
+            for y in partials:
+                if abs(x) < abs(y):
+                    x, y = y, x
+                hi = x + y
+                lo = y - (hi - x)
+                if lo:
+                    partials[i] = lo
+                    i += 1
+                x = hi
+            partials[i:] = [x]
+
+    @property
+    def value(self) -> float:
+        return math.fsum(self.partials)
+
+
 class RunStats:
     """Exact running statistics of a run's rows, for its summary (fed block by block by the writer).
 
@@ -108,13 +140,13 @@ class RunStats:
         self._tip_true = index.get("tip_true")
         self._tip_est = index.get("tip_est")
         self.rows = 0
-        self.track_ss = [0.0] * n_joints
+        self.track_ss = [ExactSum() for _ in range(n_joints)]
         self.track_n = [0] * n_joints
         self.track_last: list[float | None] = [None] * n_joints
         self.truth_n = 0
         self.peak_tip = 0.0
-        self.est_ss, self.est_n = 0.0, 0
-        self.win_ss, self.win_n = 0.0, 0
+        self.est_ss, self.est_n = ExactSum(), 0
+        self.win_ss, self.win_n = ExactSum(), 0
         self.t_last = math.nan
         self._tail: collections.deque = collections.deque()   # (t, tip_true) blocks covering the last window_s
 
@@ -126,7 +158,7 @@ class RunStats:
         for j, (iq, ir) in enumerate(self._q):
             e = block[:, iq] - block[:, ir]
             e = e[np.isfinite(e)]
-            self.track_ss[j] += float(np.dot(e, e))
+            self.track_ss[j].add_many((e * e).tolist())
             self.track_n[j] += int(e.size)
         self.t_last = float(t[-1])
         if self._tip_true is None:
@@ -139,19 +171,19 @@ class RunStats:
             if self._tip_est is not None:
                 e = block[:, self._tip_est] - tt
                 e = e[np.isfinite(e)]
-                self.est_ss += float(np.dot(e, e))
+                self.est_ss.add_many((e * e).tolist())
                 self.est_n += int(e.size)
             if self.window_start is not None:
                 w = (t >= self.window_start) & (t < self.window_start + self.window_s) & fin
-                self.win_ss += float(np.dot(tt[w], tt[w]))
+                self.win_ss.add_many((tt[w] * tt[w]).tolist())
                 self.win_n += int(w.sum())
         self._tail.append((t.copy(), tt.copy()))
         while len(self._tail) > 1 and self._tail[1][0][0] <= self.t_last - self.window_s:
             self._tail.popleft()
 
     @staticmethod
-    def _rms(ss: float, n: int) -> float | None:
-        return math.sqrt(ss / n) if n else None
+    def _rms(ss: ExactSum, n: int) -> float | None:
+        return math.sqrt(ss.value / n) if n else None
 
     def tracking_rms(self) -> list[float | None]:
         """RMS tracking error of each joint (rad; None without a recorded pair)."""
@@ -175,9 +207,18 @@ class RunStats:
             ts = np.concatenate([b[0] for b in self._tail]) if self._tail else np.empty(0)
             xs = np.concatenate([b[1] for b in self._tail]) if self._tail else np.empty(0)
             x = xs[(ts >= self.t_last - self.window_s) & np.isfinite(xs)]
-            residual = self._rms(float(np.dot(x, x)), int(x.size))
+            tail = ExactSum()
+            tail.add_many((x * x).tolist())
+            residual = self._rms(tail, int(x.size))
         return {"residual_vibration_rms_m": residual, "peak_vibration_m": self.peak_tip,
                 "estimation_rms_m": self._rms(self.est_ss, self.est_n)}
+
+
+def stats_of(columns: Sequence[str], data: np.ndarray, n_joints: int, window_start: float | None) -> RunStats:
+    """:class:`RunStats` of a whole table at once (the same numbers as streamed: the sums are exact)."""
+    st = RunStats({c: i for i, c in enumerate(columns)}, n_joints, window_start)
+    st.update(np.asarray(data, dtype=float).reshape(-1, len(columns)))
+    return st
 
 
 class Decimator:

@@ -339,7 +339,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
             qa, ra, ta, qt = fb.torque.tolist(), out.q_ref.tolist(), tl, x
             for j in range(n):
                 row += (ql[j], qdl[j], ra[j], ta[j], qa[j], qt[j], tau[j])
-            row += (fb.strain, out.tip_estimate, tip_true)
+            row += (fb.strain, out.tip_estimate, tip_true, nan)      # t_epoch: no SYNC was sent
             rows.append(row)
             res.cycles = k + 1
         # RPDO bytes -> the drives' latched targets

@@ -75,6 +75,10 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
     """
     n = cfg.n_joints
     stats = getattr(log, "stats", None)
+    if stats is None and log is not None:          # a table in memory (the bus-less path): the same sums
+        from ..runlog import stats_of
+
+        stats = stats_of(log.columns, log.data, n, float(traj.t_end_of_last_move))
     out = {
         "cycles": int(res.cycles),
         "duration_s": float(res.cycles / rate),

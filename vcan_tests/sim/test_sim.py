@@ -9,12 +9,13 @@ import pytest
 from fivebar_hil.commands.run import summarize
 from fivebar_hil.config import load_config
 from fivebar_hil.session import Session, SessionOptions
+from fivebar_hil.runlog import _fmt
 from fivebar_hil.sim import simulate
 
 #: what only the bus path has: the machine's timing and the safe stop's protocol
 BUS_ONLY = {"wall_s", "log_dir", "safe_stop_s", "safe_stop"}
-#: columns that time the machine (the bus-less path has no bus to time)
-TIMING = {"sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us"}
+#: columns that time the machine (the bus-less path has no bus to time, and sends no SYNC)
+TIMING = {"sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "t_epoch"}
 
 
 def _config(tmp_path) -> str:
@@ -41,7 +42,9 @@ def _compare(session, summary, sim) -> None:
     for name in log.columns:
         if name in TIMING:
             continue
-        np.testing.assert_array_equal(log.column(name), sim.column(name), err_msg=name)
+        # the CAN path's columns come back from cycles.csv: the bus-less values as written there
+        written = np.array([float(_fmt(v)) if _fmt(v) else np.nan for v in sim.column(name).tolist()])
+        np.testing.assert_array_equal(log.column(name), written, err_msg=name)
 
 
 def test_default_move_same_as_the_can_path(tmp_path) -> None:
