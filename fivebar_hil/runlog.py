@@ -263,11 +263,12 @@ class CycleLog:
 
     def __init__(self, directory: Path, columns: Sequence[str], capacity: int | None = None,
                  flush_interval: float = 0.05, *, keep: Sequence[str] = (), stats: RunStats | None = None,
-                 plot_columns: Iterable[str] = (), plot_points: int = PLOT_POINTS, ring_rows: int = RING_ROWS):
+                 plot_columns: Iterable[str] = (), plot_points: int | None = None, ring_rows: int | None = None):
         self.dir = Path(directory)
         self.columns = list(columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
-        self._ring = ring_rows
+        self._ring = ring_rows = RING_ROWS if ring_rows is None else ring_rows
+        plot_points = PLOT_POINTS if plot_points is None else plot_points
         self.data = np.full((ring_rows, len(self.columns)), np.nan)
         self.n = 0
         #: rows the writer could not take in time (the ring was full): not in cycles.csv
