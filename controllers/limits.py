@@ -20,6 +20,7 @@ knows nothing of the dynamics: the torque model is the callable passed in.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol, Sequence
 
@@ -97,18 +98,47 @@ def _where(traj: Any, t: float, j: int) -> str:
     return f"trajectory {getattr(traj, 'name', '?')!r}: joint q{j + 1} (t = {t:.6g} s)"
 
 
-def sample_times(traj: Any, dt: float) -> np.ndarray:
-    """Check times (s): a grid of step ``dt`` over ``[0, duration]`` plus the trajectory's critical times."""
+#: the check samples a trajectory every ``dt`` in chunks of this many times (bounded memory)
+CHECK_CHUNK = 100_000
+#: longest trajectory the check takes, in samples (24 h at the default 1 ms step): a longer one is refused
+MAX_CHECK_SAMPLES = 86_400_000
+
+
+def _grid_size(traj: Any, dt: float) -> int:
+    """Intervals of the dense grid over ``[0, duration]``; refuses (one line) a trajectory too long to check."""
     if not dt > 0:
         raise ValueError(f"dt = {dt!r}: must be > 0 s")
     T = float(traj.duration)
-    n = max(int(np.ceil(T / dt)), 1)
-    ts = [np.linspace(0.0, T, n + 1)]
+    if not T < MAX_CHECK_SAMPLES * dt:
+        what = getattr(traj, "path", None) or f"trajectory {getattr(traj, 'name', '?')!r}"
+        raise InputError(f"{what}: lasts {T:g} s; its limit check samples it every {dt * 1e3:g} ms and takes at "
+                         f"most {MAX_CHECK_SAMPLES * dt:g} s ({MAX_CHECK_SAMPLES * dt / 3600:g} h)")
+    return max(int(np.ceil(T / dt)), 1)
+
+
+def sample_chunks(traj: Any, dt: float, chunk: int | None = None):
+    """The check times (s) of :func:`sample_times` in increasing chunks of about ``chunk`` times each."""
+    T = float(traj.duration)
+    n = _grid_size(traj, dt)
+    step = T / n
     crit = getattr(traj, "critical_times", None)
-    if callable(crit):
-        ts.append(np.asarray(crit(), dtype=float))
-    t = np.unique(np.concatenate(ts))
-    return t[(t >= 0.0) & (t <= T)]
+    c = np.unique(np.asarray(crit(), dtype=float)) if callable(crit) else np.empty(0)
+    c = c[(c >= 0.0) & (c <= T)]
+    size = CHECK_CHUNK if chunk is None else chunk
+    for a in range(0, n + 1, size):
+        b = min(a + size, n + 1)
+        g = np.arange(a, b) * step
+        if b == n + 1:
+            g[-1] = T                                 # as numpy's linspace: the end exactly
+        lo = a * step
+        hi = b * step if b <= n else math.inf
+        cc = c[(c >= lo) & (c < hi)] if a else c[c < hi]
+        yield np.unique(np.concatenate([g, cc]))
+
+
+def sample_times(traj: Any, dt: float) -> np.ndarray:
+    """Check times (s): a grid of step ``dt`` over ``[0, duration]`` plus the trajectory's critical times."""
+    return np.unique(np.concatenate(list(sample_chunks(traj, dt))))
 
 
 def _first_bad(bad: np.ndarray, excess: np.ndarray) -> tuple[int, int] | None:
@@ -146,51 +176,66 @@ def check_limits(traj: Any, cfg: RobotLimits, torque_fn: TorqueFn | None = None,
     joints = cfg.joints[:n]
     qs = (np.array([j.initial_position for j in joints]) if q_start is None
           else np.broadcast_to(np.asarray(q_start, dtype=float), (n,)))
-    ts = sample_times(traj, dt)
-    q, qd, qdd = (np.asarray(a, dtype=float) for a in traj.sample_many(ts))
-
-    # 1. start
-    jump = np.abs(q[0] - qs)
-    bad = np.flatnonzero(jump > start_tolerance)
-    if bad.size:
-        j = int(bad[0])
-        raise InputError(f"{_where(traj, 0.0, j)}: starts at {q[0, j]:.6g} rad, {jump[j]:.4g} rad from the "
-                        f"robot's position {qs[j]:.6g} rad (allowed: {start_tolerance:g} rad)")
-
-    # 2. positions
     lo = np.array([j.position_min for j in joints])
     hi = np.array([j.position_max for j in joints])
-    over = np.maximum(lo - q, q - hi)
-    first = _first_bad(over > LIMIT_SLACK, over)
-    if first is not None:
-        k, j = first
-        side = f"below position_min = {lo[j]:g}" if q[k, j] < lo[j] else f"above position_max = {hi[j]:g}"
-        raise InputError(f"{_where(traj, ts[k], j)}: position {q[k, j]:.6g} rad is {side} rad")
-
-    # 3. speeds
     vmax = np.array([j.velocity_max for j in joints])
-    over = np.abs(qd) - vmax
-    first = _first_bad(over > LIMIT_SLACK, over)
-    if first is not None:
-        k, j = first
-        raise InputError(f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds "
-                        f"velocity_max = {vmax[j]:g} rad/s")
-
-    # 4. torques
-    tau_peak = None
+    lim = None
     if torque_fn is not None:
         if torque_limit is None:
             raise ValueError("torque_limit (N*m) is required with torque_fn")
         lim = np.broadcast_to(np.asarray(torque_limit, dtype=float), (n,))
-        tau = np.array([np.asarray(torque_fn(q[k], qd[k], qdd[k]), dtype=float).reshape(n)
-                        for k in range(ts.size)])
-        over = np.abs(tau) - lim
-        first = _first_bad(~np.isfinite(tau) | (over > 0), over)
+    q_min, q_max, qd_peak = np.full(n, np.inf), np.full(n, -np.inf), np.zeros(n)
+    tau_peak = np.zeros(n) if lim is not None else None
+    later: str | None = None            # the first speed or torque violation (a later position one comes first)
+    samples = 0
+    for ci, ts in enumerate(sample_chunks(traj, dt)):
+        q, qd, qdd = (np.asarray(a, dtype=float) for a in traj.sample_many(ts))
+        samples += int(ts.size)
+        q_min, q_max = np.minimum(q_min, q.min(axis=0)), np.maximum(q_max, q.max(axis=0))
+        qd_peak = np.maximum(qd_peak, np.abs(qd).max(axis=0))
+
+        # 1. start
+        if ci == 0:
+            jump = np.abs(q[0] - qs)
+            bad = np.flatnonzero(jump > start_tolerance)
+            if bad.size:
+                j = int(bad[0])
+                raise InputError(f"{_where(traj, 0.0, j)}: starts at {q[0, j]:.6g} rad, {jump[j]:.4g} rad from the "
+                                 f"robot's position {qs[j]:.6g} rad (allowed: {start_tolerance:g} rad)")
+
+        # 2. positions
+        over = np.maximum(lo - q, q - hi)
+        first = _first_bad(over > LIMIT_SLACK, over)
         if first is not None:
             k, j = first
-            raise InputError(f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
-                            f"limit {lim[j]:g} N*m (q = {np.array2string(q[k], precision=4)} rad, "
-                            f"qd = {np.array2string(qd[k], precision=3)} rad/s, "
-                            f"qdd = {np.array2string(qdd[k], precision=3)} rad/s^2)")
-        tau_peak = np.abs(tau).max(axis=0)
-    return LimitSummary(q.min(axis=0), q.max(axis=0), np.abs(qd).max(axis=0), tau_peak, int(ts.size))
+            side = f"below position_min = {lo[j]:g}" if q[k, j] < lo[j] else f"above position_max = {hi[j]:g}"
+            raise InputError(f"{_where(traj, ts[k], j)}: position {q[k, j]:.6g} rad is {side} rad")
+        if later is not None:
+            continue
+
+        # 3. speeds
+        over = np.abs(qd) - vmax
+        first = _first_bad(over > LIMIT_SLACK, over)
+        if first is not None:
+            k, j = first
+            later = (f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds "
+                     f"velocity_max = {vmax[j]:g} rad/s")
+            continue
+
+        # 4. torques
+        if lim is not None and torque_fn is not None and tau_peak is not None:
+            tau = np.array([np.asarray(torque_fn(q[k], qd[k], qdd[k]), dtype=float).reshape(n)
+                            for k in range(ts.size)])
+            over = np.abs(tau) - lim
+            first = _first_bad(~np.isfinite(tau) | (over > 0), over)
+            if first is not None:
+                k, j = first
+                later = (f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
+                         f"limit {lim[j]:g} N*m (q = {np.array2string(q[k], precision=4)} rad, "
+                         f"qd = {np.array2string(qd[k], precision=3)} rad/s, "
+                         f"qdd = {np.array2string(qdd[k], precision=3)} rad/s^2)")
+                continue
+            tau_peak = np.maximum(tau_peak, np.abs(tau).max(axis=0))
+    if later is not None:
+        raise InputError(later)
+    return LimitSummary(q_min, q_max, qd_peak, tau_peak, samples)

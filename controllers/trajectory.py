@@ -41,6 +41,7 @@ model, the drives' torque limits) by :func:`controllers.limits.check_limits`;
 from __future__ import annotations
 
 import math
+from array import array
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence, runtime_checkable
@@ -586,21 +587,29 @@ class CsvTrajectory(PPolyTrajectory):
 
 
 def _read_rows(path: Path, cfg: RobotLimits) -> tuple[list[str], np.ndarray, list[int]]:
-    """Parse and validate the rows of a trajectory file: (column names, values (rows, cols), line numbers)."""
+    """Parse and validate the rows of a trajectory file: (column names, values (rows, cols), line numbers).
+
+    The file is read line by line into flat arrays of floats (no copy of its text, no list per row).
+    """
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        with open(path, encoding="utf-8-sig") as f:
+            return _parse_rows(path, f, cfg)
     except FileNotFoundError:
         raise InputError(f"{path}: trajectory file not found") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot read trajectory file: {e}") from None
+
+
+def _parse_rows(path: Path, f: Any, cfg: RobotLimits) -> tuple[list[str], np.ndarray, list[int]]:
     n = cfg.n_joints
     pos_cols = ["t"] + [f"q{i + 1}" for i in range(n)]
     vel_cols = [f"qd{i + 1}" for i in range(n)]
     expected = f"'{', '.join(pos_cols)}' (optionally followed by '{', '.join(vel_cols)}')"
     header: list[str] | None = None
-    rows: list[list[float]] = []
-    lines: list[int] = []
-    for ln, raw in enumerate(text.splitlines(), start=1):
+    values = array("d")
+    lines = array("q")
+    t_last = 0.0
+    for ln, raw in enumerate(f, start=1):
         body = raw.split("#", 1)[0].strip()
         if not body:
             continue
@@ -611,12 +620,12 @@ def _read_rows(path: Path, cfg: RobotLimits) -> tuple[list[str], np.ndarray, lis
                 looks_numeric = all(_is_number(c) for c in cells)
                 what = "no header line" if looks_numeric else f"header {', '.join(cells)!r}"
                 raise InputError(f"{path}:{ln}: {what}; expected {expected} for a {cfg.kind} robot "
-                                f"with {n} joint{'s' if n > 1 else ''}")
+                                 f"with {n} joint{'s' if n > 1 else ''}")
             header = names
             continue
         if len(cells) != len(header):
             raise InputError(f"{path}:{ln}: {len(cells)} columns; the header has {len(header)} "
-                            f"({', '.join(header)})")
+                             f"({', '.join(header)})")
         row = []
         for name, cell in zip(header, cells):
             try:
@@ -626,18 +635,20 @@ def _read_rows(path: Path, cfg: RobotLimits) -> tuple[list[str], np.ndarray, lis
             if not math.isfinite(v):
                 raise InputError(f"{path}:{ln}: column {name} = {cell!r}: must be finite")
             row.append(v)
-        if not rows and row[0] != 0.0:
+        if not lines and row[0] != 0.0:
             raise InputError(f"{path}:{ln}: column t = {cells[0]}: the first point must be at t = 0")
-        if rows and not row[0] > rows[-1][0]:
+        if lines and not row[0] > t_last:
             raise InputError(f"{path}:{ln}: column t = {cells[0]}: time must increase (line {lines[-1]} "
-                            f"has t = {rows[-1][0]:g})")
-        rows.append(row)
+                             f"has t = {t_last:g})")
+        values.extend(row)
         lines.append(ln)
+        t_last = row[0]
     if header is None:
         raise InputError(f"{path}: empty trajectory file; expected a header line {expected} and rows")
-    if len(rows) < 2:
-        raise InputError(f"{path}: {len(rows)} data row(s); a trajectory needs at least two (t = 0 and an end)")
-    return header, np.array(rows), lines
+    if len(lines) < 2:
+        raise InputError(f"{path}: {len(lines)} data row(s); a trajectory needs at least two (t = 0 and an end)")
+    data = np.frombuffer(values, dtype=float).reshape(len(lines), len(header)).copy()
+    return header, data, lines.tolist()
 
 
 def _is_number(s: str) -> bool:
