@@ -53,6 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    #: the command line as given (for the run's summary)
+    args.argv = ["fivebar-hil", *(sys.argv[1:] if argv is None else argv)]
     try:
         return int(args._run(args) or 0)
     except INPUT_ERRORS as e:

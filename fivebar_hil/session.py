@@ -293,6 +293,8 @@ class Session:
         #: the run directory: ``--log-dir`` as given, else set when execute() claims a new one
         self.log_dir: Path | None = Path(opts.log_dir) if opts.log_dir else None
         self.run_dir: RunDir | None = None
+        #: when execute() began (UTC, ISO 8601)
+        self.started_utc: str | None = None
         self.status = status
         self.on_startup = on_startup
         self.on_loop_start = on_loop_start
@@ -393,6 +395,10 @@ class Session:
         self._plant_bus = None
         hw = None
         refused: _Refused | None = None
+        import datetime
+
+        self.started_utc = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="milliseconds") \
+            .replace("+00:00", "Z")
         try:
             try:
                 self.result = self._run(sig)
@@ -425,6 +431,44 @@ class Session:
         if refused is not None:
             raise UserError(str(refused))
         return self.result
+
+    def provenance(self, argv: list[str] | None = None) -> dict[str, Any]:
+        """What made the run, for its summary: version, start time, command line, config and its hash, bus,
+        rate, trajectory, controller (see docs/run-files.md)."""
+        import hashlib
+        import json as _json
+        import shlex
+
+        from . import __version__
+        from .runrecord import config_to_dict
+
+        opts, cfg = self.opts, self.cfg
+        resolved = _json.dumps(config_to_dict(cfg), sort_keys=True, separators=(",", ":"), default=str)
+        if opts.embedded:
+            bus = {"interface": "virtual", "channel": self.channel, "bitrate": None}
+        else:
+            from drivers.network import bus_kwargs
+
+            c: dict[str, Any] = bus_kwargs(opts.interface, opts.channel, opts.bitrate)
+            try:
+                c = dict(can.util.load_config(config=dict(c)))
+            except Exception:  # noqa: BLE001 - only for the record
+                pass
+            bus = {"interface": c.get("interface"), "channel": c.get("channel"), "bitrate": c.get("bitrate")}
+        traj: dict[str, Any] = {"trajectory": opts.trajectory}
+        path = Path(opts.trajectory)
+        if path.is_file():
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+            traj["trajectory_sha256"] = h.hexdigest()
+        return {"version": __version__, "started_utc": self.started_utc,
+                "command_line": shlex.join(argv) if argv else None,
+                "config": cfg.name, "config_source": str(cfg.source),
+                "config_sha256": hashlib.sha256(resolved.encode()).hexdigest(),
+                "seed": int(opts.seed), "embedded": opts.embedded, **bus, "config_bitrate": int(cfg.bus.bitrate),
+                "rate_hz": float(self.rate), **traj, "controller": getattr(self, "controller_name", None)}
 
     @property
     def log_dir_created(self) -> bool:

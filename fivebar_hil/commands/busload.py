@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     report = check_rate(cfg, rate_hz=args.rate, bitrate=args.bitrate, shared_rpdo=args.shared_rpdo,
                         budget=args.budget)
     if args.json:
-        print(json.dumps(report.as_dict(), indent=2))
+        print(json.dumps({**report.as_dict(), "files": {}}, indent=2))      # it writes no file
     else:
         print(format_report(report))
     return 0 if report.fits else 1

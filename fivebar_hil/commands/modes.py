@@ -279,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
     if path is not None:                 # written first, so that a failure prints nothing else
         _plot(beam, res, path, args.paper_form, progress)
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps({**res, "files": {} if path is None else {"plot": str(path)}}))
     else:
         print(_table(res))
         if path is not None:

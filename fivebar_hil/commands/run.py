@@ -101,6 +101,19 @@ def summarize(log, res, cfg: RobotConfig, traj, rate: float, damping: bool, log_
     return out
 
 
+#: what each file of a run directory is, by role (docs/run-files.md)
+RUN_FILE_ROLES = {"cycles": "cycles.csv", "can_log": "can.log", "summary": "summary.json", "record": "run.json",
+                  "error": "error.txt", "joints_plot": "joints.png", "tip_plot": "tip.png",
+                  "torques_plot": "torques.png"}
+
+
+def run_files(log_dir: Path) -> dict[str, str]:
+    """The files of the run directory by role (``summary`` included: it is written with this list)."""
+    d = Path(log_dir)
+    return {role: str(d / name) for role, name in RUN_FILE_ROLES.items()
+            if role == "summary" or (d / name).exists()}
+
+
 def options_from_args(args: argparse.Namespace, **overrides) -> SessionOptions:
     """Session options from the command line (shared with ``timing``); ``args.bus`` becomes the command's bus
     (:func:`fivebar_hil.commands.bus.command_bus`: the options given, else python-can's configuration, else
@@ -149,19 +162,26 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     finally:
         status.done()
     log = session.log
-    summary = summarize(log, res, session.cfg, session.trajectory, session.rate, opts.damping, session.log_dir)
+    summary = session.provenance(getattr(args, "argv", None))
+    summary.update(summarize(log, res, session.cfg, session.trajectory, session.rate, opts.damping,
+                             session.log_dir))
     summary["safe_stop_s"] = session.safe_stop_s
     rep = session.stop_report
     if rep is not None:
         summary["safe_stop"] = {"cycles": rep.cycles, "complete": rep.complete, "states": rep.states,
                                 "silent": rep.silent, "coasted": rep.coasted}
+    summary["files"] = {}
     if session.log_dir_created:
+        summary["files"] = run_files(session.log_dir)
         write_summary(session.log_dir, summary)
-    if not args.no_plots and log is not None and log.n:
-        try:
-            plot_run(log, session.cfg.n_joints, session.log_dir)
-        except Exception as e:  # noqa: BLE001 - the records are safe; a plot is not worth a traceback
-            print(f"warning: plots not written: {e}", file=sys.stderr)
+        if not args.no_plots and log is not None and log.n:
+            try:
+                plot_run(log, session.cfg.n_joints, session.log_dir)
+            except Exception as e:  # noqa: BLE001 - the records are safe; a plot is not worth a traceback
+                print(f"warning: plots not written: {e}", file=sys.stderr)
+            else:
+                summary["files"] = run_files(session.log_dir)
+                write_summary(session.log_dir, summary)
     if args.json:
         print(json.dumps(summary))
     else:

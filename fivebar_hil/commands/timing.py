@@ -103,7 +103,12 @@ def run(args: argparse.Namespace) -> int:
     if res.stopped_by != "completed":
         rep.violations.append(f"run stopped early: {res.stopped_by}")
     out = rep.as_dict()
+    out["run"] = session.provenance(getattr(args, "argv", None))
     plot_histograms(cols, rep, report_dir / "timing.png")
+    out["files"] = {role: str(report_dir / name) for role, name in
+                    (("report", "timing.json"), ("histograms", "timing.png"), ("cycles", "cycles.csv"),
+                     ("can_log", "can.log"), ("record", "run.json"))
+                    if role == "report" or (report_dir / name).exists()}
     (report_dir / "timing.json").write_text(json.dumps(out, indent=2) + "\n")
     if args.json:
         print(json.dumps(out))
