@@ -293,7 +293,7 @@ def run(args: argparse.Namespace) -> int:
         network.disconnect()
     ok = all(n["ok"] for n in nodes) and report.fits
     if args.json:
-        print(json.dumps({"ok": ok, "nodes": nodes, "busload": busload}))
+        print(json.dumps({"ok": ok, "nodes": nodes, "busload": busload, "files": {}}))   # it writes no file
     else:
         _print_table(cfg, bus_choice, nodes, report, time.monotonic() - t0)
     return 0 if ok else 1
