@@ -160,6 +160,8 @@ class RunStats:
             e = e[np.isfinite(e)]
             self.track_ss[j].add_many((e * e).tolist())
             self.track_n[j] += int(e.size)
+            if e.size:
+                self.track_last[j] = float(e[-1])
         self.t_last = float(t[-1])
         if self._tip_true is None:
             return
