@@ -64,7 +64,8 @@ def test_embedded_plant_matches_and_nothing_is_written(rig, plant, capsys):
     rc, out, err = check(capsys, "-i", rig.interface, "-c", rig.channel, "--json")
     assert rc == 0, out + err
     res = json.loads(out)
-    assert set(res) == {"ok", "nodes", "busload"} and res["ok"] is True
+    # the object, and (as every --json output) the files written: none
+    assert set(res) == {"ok", "nodes", "busload", "files"} and res["ok"] is True and res["files"] == {}
     assert [(n["node"], n["role"], n["ok"], n["problems"]) for n in res["nodes"]] == [
         (1, "drive 1", True, []), (2, "drive 2", True, []), (3, "drive 3", True, []), (4, "gauge", True, [])]
     # identities as the plant's EDS files state them (read here with canopen, independently of the drivers)
