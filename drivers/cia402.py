@@ -38,6 +38,10 @@ FEEDBACK_OBJECTS: dict[tuple[int, int], str] = {
     (Obj.VELOCITY_ACTUAL, 0): "velocity actual value",
     (Obj.TORQUE_ACTUAL, 0): "torque actual value",
 }
+#: feedback objects that may come in an event-driven TPDO (sent on a change, with an event timer)
+STATUS_OBJECTS = ((Obj.STATUSWORD, 0),)
+#: feedback objects only logged, not supervised: a layout may leave them out (the log's column is then empty)
+LOG_ONLY_OBJECTS = ((Obj.TORQUE_ACTUAL, 0),)
 #: RPDO objects the master writes each cycle
 COMMAND_OBJECTS: dict[tuple[int, int], str] = {
     (Obj.CONTROLWORD, 0): "controlword",
@@ -71,6 +75,9 @@ class DriveSetup:
     if the cyclic path can work with it).  ``tpdos`` / ``rpdos``: the PDOs to
     write, in place of :meth:`default_layout` (PDO number from the name,
     ``"tpdo3"`` -> TPDO3; empty: the default).
+    ``tpdo_layout``: ``"compact"`` (position + velocity every SYNC, statusword
+    event-driven with ``statusword_inhibit_us`` and ``statusword_event_ms``) or
+    ``"classic"`` (:func:`drivers.objects.drive_tpdos`).
     """
 
     node_id: int
@@ -82,6 +89,9 @@ class DriveSetup:
     master_heartbeat_timeout_ms: int = 300
     abort_connection_option: int = 3
     shared_rpdo: bool = False
+    tpdo_layout: str = "classic"
+    statusword_inhibit_us: int = 5000
+    statusword_event_ms: int = 100
     slot: int = 0
     n_drives: int = 1
     expected_vendor: int | None = None
@@ -100,7 +110,7 @@ class DriveSetup:
 
     def default_layout(self) -> tuple[tuple[PdoSpec, ...], tuple[PdoSpec, ...]]:
         """The harness's PDO layout for this drive on the predefined connection set: (TPDOs, RPDOs)."""
-        return (drive_tpdos(self.node_id),
+        return (drive_tpdos(self.node_id, self.tpdo_layout, self.statusword_inhibit_us, self.statusword_event_ms),
                 drive_rpdos(self.node_id, shared=self.shared_rpdo, slot=self.slot, n_drives=self.n_drives))
 
     def layout(self) -> tuple[tuple[PdoSpec, ...], tuple[PdoSpec, ...]]:
@@ -162,7 +172,7 @@ class Cia402Drive(CanopenDevice):
         else:
             want_t, want_r = s.layout()
             tp, rp = self.apply_layout("tpdo", want_t), self.apply_layout("rpdo", want_r)
-        self.tpdos = self.select_tpdos(tp, FEEDBACK_OBJECTS)
+        self.tpdos = self.select_tpdos(tp, FEEDBACK_OBJECTS, event_ok=STATUS_OBJECTS, optional=LOG_ONLY_OBJECTS)
         self.rpdos = self.select_rpdos(rp, COMMAND_OBJECTS, {k: "fixed" for k in FIXED_COMMAND_VALUES})
         self.report.tpdos, self.report.rpdos = self.tpdos, self.rpdos
         if verify:

@@ -16,7 +16,9 @@ One cycle (period ``setup.period_s``), in the order it crosses the bus:
    frame, received by every drive.
 
 Besides the cycle: ``event`` frames (the shared layout's per-drive controlword
-RPDO2, sent only when a controlword changes) and ``heartbeat`` frames (every
+RPDO2, sent only when a controlword changes), ``status`` frames (the compact TPDO
+layout's event-driven statusword TPDO of each drive: on a change, at most once
+per inhibit time, at least once per event timer) and ``heartbeat`` frames (every
 device and the master, each every ``setup.heartbeat_ms``).  SDO, NMT and
 EMCY traffic is not periodic and is not listed.
 """
@@ -31,7 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .master import MasterSetup
 
 #: Frame groups, in cycle order, then the traffic outside the cycle.
-GROUPS = ("sync", "tpdo", "rpdo", "event", "heartbeat")
+GROUPS = ("sync", "tpdo", "rpdo", "event", "status", "heartbeat")
 
 #: Data bytes of a heartbeat (the NMT state, CiA 301).
 HEARTBEAT_DLC = 1
@@ -44,7 +46,11 @@ class CycleFrame:
     """One CAN frame (11-bit identifier) on the bus.
 
     ``group`` is one of :data:`GROUPS`.  ``spec`` is the PDO it carries
-    (``None`` for SYNC and heartbeats).  ``period_s`` is the producer period
+    (``None`` for SYNC and heartbeats).  ``nominal_period_s``: the interval in
+    steady state (a ``status`` frame's event timer, a heartbeat's period; ``None``
+    when never sent without a change).  ``period_s`` is the producer period, for
+    ``status`` frames the inhibit time (their shortest spacing; ``None`` for none:
+    one per cycle at most)
     in seconds for heartbeats, ``None`` for frames sent once per cycle or on
     events only.
     """
@@ -56,6 +62,7 @@ class CycleFrame:
     group: str
     spec: PdoSpec | None = None
     period_s: float | None = None
+    nominal_period_s: float | None = None
 
 
 def _drive_label(i: int, node_id: int) -> str:
@@ -122,4 +129,21 @@ def heartbeat_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
         nodes.append(("gauge", setup.gauge.node_id, setup.gauge.heartbeat_ms))
     nodes.append(("master", setup.master_node_id, setup.heartbeat_ms))
     return tuple(CycleFrame(f"heartbeat {who}", HEARTBEAT_BASE + node, HEARTBEAT_DLC, f"{who} (node {node})",
-                            "heartbeat", None, ms / 1000.0) for who, node, ms in nodes)
+                            "heartbeat", None, ms / 1000.0, ms / 1000.0) for who, node, ms in nodes)
+
+
+def status_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
+    """The drives' event-driven TPDOs (compact layout: the statusword), with their worst-case spacing.
+
+    ``period_s`` is the inhibit time (no two frames closer than that); ``None`` for
+    an inhibit time of 0: a frame can then follow every SYNC (one per cycle).
+    """
+    out = []
+    for i, d in enumerate(setup.drives):
+        for spec in d.layout()[0]:
+            if spec.synchronous:
+                continue
+            out.append(CycleFrame(f"drive {i + 1} {spec.name.upper()} (statusword)", spec.cob_id, spec.dlc,
+                                  _drive_label(i, d.node_id), "status", spec, spec.inhibit_100us * 1e-4 or None,
+                                  spec.event_timer_ms * 1e-3 or None))
+    return tuple(out)

@@ -1,15 +1,29 @@
 """The cyclic path: SYNC out, TPDOs in (decoded to SI), RPDOs out (encoded from SI), once per cycle.
 
-Receiving runs in the network's notifier thread: a listener looks the frame's
-identifier up in a dict and, for a cyclic TPDO, only stores the frame's bytes
-and receive time in this cycle's slot and counts it; when every expected
-TPDO of the cycle is in, it sets a :class:`threading.Event`.  It sees the
+Receiving: each cyclic TPDO's COB-ID has a handler that only stores the
+frame's bytes and receive time in this cycle's slot and counts it.  On a
+network received by a :class:`~drivers.network.BusReceiver` (``open_network``)
+the handler is the receiver's fast path: while the receiver is driven by the
+loop's thread (:meth:`~drivers.network.BusReceiver.drive`, for the cyclic run),
+:meth:`wait_feedback` reads the bus itself until every expected TPDO of the
+cycle is in, so the cycle's frames never cross a thread; otherwise (start-up,
+power sequence, safe stop) the receiver's thread stores them and wakes the
+waiting thread.  On a network with python-can's
+``Notifier`` the handler is a listener in the notifier thread, which sets a
+:class:`threading.Event` when the cycle is complete.  The handler sees the
 whole :class:`can.Message`, so a remote frame, a 29-bit frame with the same
-number or a wrong length on a TPDO COB-ID is counted as bad and its value
-left missing for the cycle (canopen's subscription interface would hide the
-RTR and 29-bit flags).  Decoding (``struct`` codecs precompiled from the
-mappings read back from the devices) and scaling to SI happen in the loop's
-thread, in :meth:`CyclicIO.wait_feedback`.
+number or a wrong length on a TPDO COB-ID is counted as bad and its value left
+missing for the cycle (canopen's subscription interface would hide the RTR and
+29-bit flags).  Decoding (``struct`` codecs precompiled from the mappings read
+back from the devices) and scaling to SI happen in the loop's thread, in
+:meth:`CyclicIO.wait_feedback`.
+
+Event-driven TPDOs (transmission type 254/255, e.g. the compact layout's
+statusword) are not waited for: the last one received counts until a newer one
+comes.  Its value is taken as current while the drive's cyclic TPDOs arrive and
+the frame is not older than its event timer allows (``period`` given: the event
+timer plus the inhibit time plus two cycles, counted in cycles); an older one
+is reported missing, like a cyclic TPDO.
 
 The loop, each cycle::
 
@@ -29,7 +43,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import can
 import canopen
@@ -37,7 +51,7 @@ import numpy as np
 
 from .cia402 import FIXED_COMMAND_VALUES
 from .errors import MappingError
-from .network import bus_of
+from .network import bus_of, receiver_of
 from .objects import Obj, PdoSpec
 from .pdo_codec import PdoCodec, is_dummy, struct_code
 from .sync import SyncProducer
@@ -124,18 +138,55 @@ class _TxFrame:
             self.pick = operator.itemgetter(*self.sources)
 
 
+@dataclass
+class _StatusFrame:
+    """An event-driven TPDO: the last one received and when (cycle number, monotonic s)."""
+
+    name: str
+    cob_id: int
+    unpack: Callable[[bytes], tuple]
+    slots: tuple
+    ops: tuple
+    joint: int
+    dlc: int
+    limit: int | None               # cycles after which the last one no longer counts (None: never)
+    data: bytes | None = None
+    rx: float = math.nan
+    cycle: int = -1
+    new: bool = False
+    have: bool = False
+    count: int = 0
+
+
 class _Listener(can.Listener):
-    """Stores cyclic TPDO frames into the current cycle's slots (runs in the notifier thread)."""
+    """Stores cyclic TPDO frames into the current cycle's slots (python-can Notifier networks)."""
 
     def __init__(self, io: "CyclicIO"):
         self.io = io
 
     def on_message_received(self, msg: can.Message) -> None:
         io = self.io
+        if not msg.is_error_frame and (msg.arbitration_id in io._index or msg.arbitration_id in io._status_index):
+            io._on_frame(msg, time.monotonic())
+
+    def on_error(self, exc: Exception) -> None:  # keep the notifier alive
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+def _store(io: "CyclicIO", msg: can.Message, now: float) -> None:
         k = io._index.get(msg.arbitration_id)
-        if k is None or msg.is_error_frame:
+        if k is None:
+            st = io._status[io._status_index[msg.arbitration_id]]
+            with io._lock:
+                if msg.is_extended_id or msg.is_remote_frame or len(msg.data) != st.dlc:
+                    io.bad_status_frames += 1
+                    return
+                st.data, st.rx, st.cycle, st.new = bytes(msg.data), now, io.cycle, True
+                st.count += 1
             return
-        now = time.monotonic()
         with io._lock:
             if msg.is_extended_id or msg.is_remote_frame or len(msg.data) != io._dlc[k]:
                 io.bad_frames[k] += 1
@@ -150,14 +201,8 @@ class _Listener(can.Listener):
                 io._count += 1
             io._data[k] = msg.data
             io._rx[k] = now
-            if io._count == io._expected:
+            if io._count == io._expected and not io._driven:
                 io._event.set()
-
-    def on_error(self, exc: Exception) -> None:  # keep the notifier alive
-        pass
-
-    def stop(self) -> None:
-        pass
 
 
 class CyclicIO:
@@ -170,8 +215,9 @@ class CyclicIO:
     """
 
     def __init__(self, network: canopen.Network, drives: Sequence[DriveLike], gauge: GaugeLike | None,
-                 sync: SyncProducer | None = None):
+                 sync: SyncProducer | None = None, period: float | None = None):
         self.network = network
+        self.period = period
         # no bus: the codecs alone (encode/decode), e.g. for a bus-less simulation with its own ``sync``
         self.bus: can.BusABC | None = network.bus
         self.sync = sync if sync is not None else SyncProducer(bus_of(network))
@@ -203,10 +249,20 @@ class CyclicIO:
         self.duplicate_frames = 0
         #: cycles whose feedback was incomplete
         self.incomplete_cycles = 0
-        self._listener = _Listener(self)
+        #: malformed frames on the event-driven TPDOs' COB-IDs
+        self.bad_status_frames = 0
+        self._driven = False
+        self._on_frame = lambda msg, now: _store(self, msg, now)
         if network.notifier is None:
             raise RuntimeError("the network is not connected (no notifier)")
-        network.notifier.add_listener(self._listener)
+        self.receiver = receiver_of(network)
+        self._listener: _Listener | None = None
+        if self.receiver is not None:
+            for cob in (*self.cob_ids, *(st.cob_id for st in self._status)):
+                self.receiver.set_fast(cob, self._on_frame)
+        else:
+            self._listener = _Listener(self)
+            network.notifier.add_listener(self._listener)
 
     # ------------------------------------------------------------ set-up
     def _build_rx(self) -> None:
@@ -217,6 +273,8 @@ class CyclicIO:
         owner: dict[int, str] = {}
         frame_joint: list[int] = []  # joint of each frame, -1 for the gauge
 
+        status: list[_StatusFrame] = []
+
         def add(node: int, spec: PdoSpec, codes: dict, joint: int) -> None:
             name = f"node{node}.{spec.name}"
             if spec.cob_id in owner:
@@ -224,6 +282,14 @@ class CyclicIO:
             owner[spec.cob_id] = name
             codec = PdoCodec.compile(spec)
             my = tuple((pos, codes[key], joint) for pos, key in enumerate(codec.keys) if key in codes)
+            if not spec.synchronous:
+                limit = None
+                if self.period and spec.event_timer_ms:
+                    limit = math.ceil((spec.event_timer_ms * 1e-3 + spec.inhibit_100us * 1e-4) / self.period
+                                      - 1e-9) + 2
+                status.append(_StatusFrame(name, spec.cob_id, codec.struct.unpack, codec.value_slots, my, joint,
+                                           codec.size, limit))
+                return
             frames.append(name)
             frame_joint.append(joint)
             cob_ids.append(spec.cob_id)
@@ -238,6 +304,8 @@ class CyclicIO:
                 add(self.gauge.node_id, spec, _GAUGE_CODES, -1)
         self.frames = tuple(frames)
         self.cob_ids = tuple(cob_ids)
+        self._status = status
+        self._status_index = {st.cob_id: i for i, st in enumerate(status)}
         self._codecs = codecs
         self._unpack = [c.struct.unpack for c in codecs]
         self._value_slots = [c.value_slots for c in codecs]
@@ -251,7 +319,10 @@ class CyclicIO:
         self._frame_has_sw = [any(c == _SW for (_, c, _) in op) for op in ops]
         self._gauge_frames = [k for k, jj in enumerate(frame_joint) if jj == -1]
         self._sw_missing = [not any(self._frame_has_sw[k] for k, jj in enumerate(frame_joint) if jj == j)
+                            and not any(st.joint == j and any(c == _SW for (_, c, _) in st.ops) for st in status)
                             for j in range(n)]
+        self._sw_by_status = [any(st.joint == j and any(c == _SW for (_, c, _) in st.ops) for st in status)
+                              for j in range(n)]
         self._scale = [[1.0] * n,  # statusword: raw
                        [d.scaling.rad_per_increment for d in self.drives],
                        [d.scaling.velocity_divisor * d.scaling.rad_per_increment for d in self.drives],
@@ -317,6 +388,8 @@ class CyclicIO:
 
     def send_sync(self) -> float:
         """Open a new cycle (clear the slots) and send SYNC; returns the send time (monotonic s)."""
+        rx = self.receiver
+        self._driven = rx is not None and rx.reads_here()
         m = len(self.frames)
         with self._lock:
             self._got = [False] * m
@@ -333,13 +406,20 @@ class CyclicIO:
 
     def wait_feedback(self, deadline: float) -> Feedback:
         """Wait until all expected TPDOs of this cycle arrived or ``deadline`` (monotonic s) passed; decode."""
-        left = deadline - time.monotonic()
-        if left > 0 and not self._event.is_set():
-            self._event.wait(left)
+        receiver = self.receiver
+        if receiver is not None and receiver.reads_here():
+            receiver.poll(deadline, self._complete)
+        else:
+            left = deadline - time.monotonic()
+            if left > 0 and not self._event.is_set():
+                self._event.wait(left)
         with self._lock:
             got, data, rx, bad = list(self._got), list(self._data), list(self._rx), self._bad_cycle
             self._snapped = True
         return self.decode(got, data, rx, bad)
+
+    def _complete(self) -> bool:
+        return self._count >= self._expected
 
     def decode(self, got: list[bool], data: list, rx: list[float], bad: int = 0) -> Feedback:
         """Decode one cycle's frames (``data[k]`` for frame k where ``got[k]``) into a :class:`Feedback`."""
@@ -372,6 +452,23 @@ class CyclicIO:
                     stale[j] = True
                     if self._frame_has_sw[k]:
                         sw_stale[j] = True
+        for st in self._status:
+            j = st.joint
+            if st.new:
+                with self._lock:
+                    raw, st.new = st.unpack(st.data if st.data is not None else b""), False
+                st.have = True
+                slots = st.slots
+                for pos, code, jj in st.ops:
+                    v = raw[slots[pos]]
+                    vals[code][jj] = v if code == _SW else v * scale[code][jj]
+            if not st.have:
+                sw_stale[j] = True
+            elif st.limit is not None and self.cycle - st.cycle > st.limit:
+                sw_stale[j] = True
+                missing.append(st.name)
+            elif stale[j]:
+                sw_stale[j] = True       # the drive's cyclic TPDOs are missing: its last statusword may be old
         gauge = self.gauge
         counts = self._strain_counts
         if gauge is not None:
@@ -433,8 +530,12 @@ class CyclicIO:
 
     def close(self) -> None:
         """Stop receiving (the network and bus stay open)."""
+        if self.receiver is not None:
+            for cob in (*self.cob_ids, *(st.cob_id for st in self._status)):
+                self.receiver.set_fast(cob, None)
+            return
         notifier = self.network.notifier
-        if notifier is not None:
+        if notifier is not None and self._listener is not None:
             try:
                 notifier.remove_listener(self._listener)
             except ValueError:

@@ -27,6 +27,7 @@ from canopen.objectdictionary import ODVariable, ObjectDictionary, datatypes
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from canopen.sdo.exceptions import SdoError as CanopenSdoError
 
+from .network import PollingQueue, receiver_of
 from .errors import BootupTimeout, DeviceError, IdentityError, MappingError, ReadbackError, SdoError, StateTimeout
 from .objects import (HEARTBEAT_BASE, MapEntry, Nmt, NmtState, Obj, PdoSpec, TRANS_SYNC_EVERY)
 from .pdo_codec import PdoCodec, PdoLayoutError, entry_from_word, is_dummy
@@ -158,13 +159,17 @@ class DevicePdo:
 
 
 def describe_layout(spec: PdoSpec) -> str:
-    """'COB-ID 0x181, type 1, [6041:00/16 6064:00/32]'."""
+    """'COB-ID 0x181, type 1, [6041:00/16 6064:00/32]' (event-driven: inhibit time and event timer too)."""
     ents = " ".join(f"{e.index:04X}:{e.subindex:02X}/{e.bits}" for e in spec.entries)
-    return f"COB-ID 0x{spec.cob_id:03X}, type {spec.transmission_type}, [{ents}]"
+    timing = ""
+    if not spec.synchronous and (spec.inhibit_100us or spec.event_timer_ms):
+        timing = f", inhibit {spec.inhibit_100us * 100} us, event timer {spec.event_timer_ms} ms"
+    return f"COB-ID 0x{spec.cob_id:03X}, type {spec.transmission_type}{timing}, [{ents}]"
 
 
 def _same_layout(a: PdoSpec, b: PdoSpec) -> bool:
     return (a.cob_id == b.cob_id and a.transmission_type == b.transmission_type
+            and a.inhibit_100us == b.inhibit_100us and a.event_timer_ms == b.event_timer_ms
             and [(e.index, e.subindex, e.bits) for e in a.entries]
             == [(e.index, e.subindex, e.bits) for e in b.entries])
 
@@ -216,6 +221,9 @@ class CanopenDevice:
             del network[self.node_id]
         self.node: canopen.RemoteNode = network.add_node(canopen.RemoteNode(self.node_id, od))
         self.node.sdo.RESPONSE_TIMEOUT = options.sdo_timeout
+        rx = receiver_of(network)
+        if rx is not None:      # SDO from the thread that drives the bus: it receives while it waits
+            self.node.sdo.responses = PollingQueue(rx)
         self.identity: Identity | None = None
         self.report = DeviceReport(self.node_id)
         self._hb = threading.Condition()
@@ -434,11 +442,15 @@ class CanopenDevice:
         ci, mi = comm + number - 1, mapping + number - 1
         word = self.read(ci, 1)
         trans = self.read(ci, 2)
+        inhibit = event = 0
+        if kind == "tpdo" and trans > 240:    # the timing of an event-driven TPDO (0x18xx:03, :05)
+            inhibit = self.read(ci, 3) if self.has(ci, 3) else 0
+            event = self.read(ci, 5) if self.has(ci, 5) else 0
         count = self.read(mi, 0)
         if count > 64:
             raise self.fail(f"{self.label(mi, 0)} = {count}: more than 64 entries", MappingError)
         entries = tuple(self._entry(self.read(mi, s)) for s in range(1, count + 1))
-        spec = PdoSpec(f"{kind}{number}", word & 0x1FFFFFFF, trans, entries)
+        spec = PdoSpec(f"{kind}{number}", word & 0x1FFFFFFF, trans, entries, inhibit, event)
         return DevicePdo(kind, number, not word & COB_INVALID, bool(word & COB_NO_RTR), spec)
 
     def read_pdos(self, kind: str) -> list[DevicePdo]:
@@ -463,6 +475,14 @@ class CanopenDevice:
             if cur & 0x1FFFFFFF != spec.cob_id:
                 self.write(ci, 1, spec.cob_id | rtr | COB_INVALID)
             self.write(ci, 2, spec.transmission_type)
+            if kind == "tpdo" and not spec.synchronous:
+                for sub, value, what in ((3, spec.inhibit_100us, "inhibit time"), (5, spec.event_timer_ms,
+                                                                                  "event timer")):
+                    if self.has(ci, sub):
+                        self.write(ci, sub, value)
+                    elif value:
+                        raise self.fail(f"{kind}{number}: the EDS has no {what} 0x{ci:04X}:{sub:02X} for "
+                                        f"{describe_layout(spec)}", MappingError)
             self.write(mi, 0, 0)
             for s, e in enumerate(spec.entries, start=1):
                 self.write(mi, s, e.word)
@@ -504,14 +524,26 @@ class CanopenDevice:
             raise self.fail(f"the EDS has no {kind}{n} for {describe_layout(s)}", MappingError)
         return out
 
-    def select_tpdos(self, pdos: Iterable[DevicePdo], needed: Mapping[tuple[int, int], str]) -> tuple[PdoSpec, ...]:
-        """The enabled every-SYNC TPDOs carrying ``needed`` objects ({(index, sub): name}), checked for the codec."""
+    def select_tpdos(self, pdos: Iterable[DevicePdo], needed: Mapping[tuple[int, int], str],
+                     event_ok: Iterable[tuple[int, int]] = (),
+                     optional: Iterable[tuple[int, int]] = ()) -> tuple[PdoSpec, ...]:
+        """The enabled TPDOs carrying ``needed`` objects ({(index, sub): name}), checked for the codec.
+
+        Each needed object must be in a TPDO sent on every SYNC, except those in
+        ``event_ok``, which may instead be in an event-driven TPDO (type 254/255:
+        sent on a change, with an event timer); those in ``optional`` may be absent.
+        """
         pdos = list(pdos)
+        event_ok, optional = set(event_ok), set(optional)
         chosen: dict[int, DevicePdo] = {}
         for key, name in needed.items():
             where = [p for p in pdos if p.enabled and any((e.index, e.subindex) == key for e in p.spec.entries)]
             sync = [p for p in where if p.spec.transmission_type == TRANS_SYNC_EVERY]
+            if not sync and key in event_ok:
+                sync = [p for p in where if p.spec.transmission_type in (254, 255)]
             obj = f"{name} 0x{key[0]:04X}:{key[1]:02X}"
+            if not where and key in optional:
+                continue
             if not where:
                 raise self.fail(f"{obj} is not mapped in any enabled TPDO; the cyclic path needs it", MappingError)
             if not sync:

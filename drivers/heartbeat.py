@@ -1,8 +1,13 @@
 """Heartbeats (CiA 301): the master's producer and a consumer supervising the devices.
 
 The producer sends ``0x700 + master node ID`` with the master's NMT state
-(0x05 operational) every ``period`` seconds through ``bus.send_periodic``
-(kernel broadcast manager on SocketCAN, a thread elsewhere).
+(0x05 operational) every ``period`` seconds where load cannot starve it: on
+SocketCAN through the kernel's broadcast manager (``bus.send_periodic``, timed
+by the kernel), elsewhere as a timer of the network's
+:class:`~drivers.network.BusReceiver`, i.e. from the thread that reads the bus
+(during the cyclic run: the loop's own thread, on its schedule, SCHED_FIFO when
+the loop has it).  Only without either does it fall back to python-can's
+sender thread.
 
 In a lockstep run (:meth:`HeartbeatProducer.beat_on_syncs`) the producer
 sends instead just before every n-th SYNC (n = period / cycle period): its
@@ -41,6 +46,20 @@ def nmt_state_name(state: int | None) -> str:
     return _STATE_NAMES.get(state, f"UNKNOWN STATE 0x{state:02X}")
 
 
+def heartbeat_times_problem(producer_ms: float, consumer_ms: float, period_s: float) -> str | None:
+    """Why a consumer time ``consumer_ms`` cannot supervise a producer every ``producer_ms``, or ``None``.
+
+    A producer timed by the loop's thread sends up to one cycle (``period_s``) late, and a consumer
+    that reads the bus between cycles sees it up to one cycle late again: the consumer time must
+    exceed the producer time by two cycles (CiA 301 only requires it to be longer).
+    """
+    margin_ms = 2e3 * period_s
+    if consumer_ms <= producer_ms + margin_ms:
+        return (f"heartbeat consumer time {consumer_ms:g} ms must exceed the producer time {producer_ms:g} ms by "
+                f"more than two cycles ({margin_ms:g} ms): a heartbeat a little late would count as lost")
+    return None
+
+
 class HeartbeatProducer:
     """The master's heartbeat: ``0x700 + node_id``, one byte NMT state, every ``period`` s."""
 
@@ -57,6 +76,13 @@ class HeartbeatProducer:
         self._sync_every: int | None = None  # set by beat_on_syncs: n, taking over at the next SYNC
         self._first = 1                     # the SYNC the count started at
         self._started = False
+        self._remove_timer = None
+        #: how the heartbeat is timed: "kernel" (SocketCAN broadcast manager), "receiver" (the thread reading
+        #: the bus), "thread" (python-can's sender thread), "syncs" (lockstep: every n-th SYNC), "" (stopped)
+        self.mode = ""
+        #: heartbeats sent by the receiver timer; frames the bus refused
+        self.sent = 0
+        self.send_errors = 0
 
     @property
     def running(self) -> bool:
@@ -66,11 +92,35 @@ class HeartbeatProducer:
     def state(self) -> int:
         return self._msg.data[0]
 
-    def start(self) -> None:
-        """Start sending every ``period`` s (on the wall clock until :meth:`before_sync` takes over)."""
+    def start(self, receiver=None) -> None:
+        """Start sending every ``period`` s (until :meth:`before_sync` takes over): kernel-timed on SocketCAN,
+        else a timer of ``receiver`` (a :class:`~drivers.network.BusReceiver`), else python-can's sender thread."""
         self._started = True
-        if self._task is None and self._every is None:
-            self._task = self.bus.send_periodic(self._msg, self.period)
+        if self._task is not None or self._remove_timer is not None or self._every is not None:
+            return
+        kernel = type(self.bus).__name__ == "SocketcanBus"
+        if receiver is not None and not kernel:
+            self._send(0.0)
+            self._remove_timer = receiver.add_timer(self.period, self._send)
+            self.mode = "receiver"
+            return
+        self._task = self.bus.send_periodic(self._msg, self.period)
+        self.mode = "kernel" if kernel else "thread"
+
+    def _send(self, now: float) -> None:
+        try:
+            self.bus.send(self._msg)
+            self.sent += 1
+        except (can.CanError, OSError):
+            self.send_errors += 1
+
+    def _stop_timers(self) -> None:
+        if self._task is not None:
+            self._task.stop()
+            self._task = None
+        if self._remove_timer is not None:
+            self._remove_timer()
+            self._remove_timer = None
 
     def beat_on_syncs(self, cycle_period: float) -> None:
         """Lockstep: from the first SYNC on, the heartbeat goes out just before every n-th SYNC,
@@ -87,9 +137,8 @@ class HeartbeatProducer:
         if self._every is None:             # first SYNC: the SYNC count takes over from the timer
             self._every = self._sync_every
             self._first = number
-            if self._task is not None:
-                self._task.stop()
-                self._task = None
+            self._stop_timers()
+            self.mode = "syncs"
         if (number - self._first) % self._every == 0:
             self.bus.send(self._msg)
 
@@ -106,9 +155,8 @@ class HeartbeatProducer:
     def stop(self) -> None:
         self._started = False
         self._every = None
-        if self._task is not None:
-            self._task.stop()
-            self._task = None
+        self._stop_timers()
+        self.mode = ""
 
 
 class HeartbeatEventKind(StrEnum):

@@ -13,7 +13,12 @@ Start-up order: master heartbeat on; all devices reset at once, then each
 boot-up awaited (``options.bootup_timeout`` for all together); each device
 configured (SDO, read back); the cyclic path built from the read-back
 mappings; NMT start of each device, confirmed by its heartbeat; heartbeat
-supervision on.
+supervision on.  For the cyclic run, :meth:`Master.begin_cycles` makes the
+calling thread read the bus itself (the network's
+:class:`~drivers.network.BusReceiver` is driven by it, see :mod:`drivers.network`):
+the cycles, their supervision and the master heartbeat (a timer of the receiver,
+or the kernel's broadcast manager on SocketCAN) all run in that thread, until
+:meth:`Master.end_cycles` hands reception back to the receiver's thread.
 
 Supervision (:meth:`Master.poll_alerts`, once a cycle): heartbeat lost or a
 device reset or leaving OPERATIONAL (monitored devices), every EMCY other
@@ -53,10 +58,11 @@ from .cia402_states import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, State, decode_stat
 from .cyclic_io import CyclicIO, Feedback
 from .device import CanopenDevice, DeviceReport, StartupOptions
 from .emcy import EmcyMonitor, EmcyRecord
-from .errors import StateTimeout
+from .errors import ConfigurationError, StateTimeout
 from .gauge import GaugeSetup, StrainGauge
-from .heartbeat import HeartbeatConsumer, HeartbeatEvent, HeartbeatEventKind, HeartbeatProducer
-from .network import bus_of
+from .heartbeat import (HeartbeatConsumer, HeartbeatEvent, HeartbeatEventKind, HeartbeatProducer,
+                        heartbeat_times_problem)
+from .network import bus_of, receiver_of
 from .objects import NmtState
 from .sync import SyncProducer
 
@@ -243,6 +249,9 @@ class Master:
         bus = bus_of(network)
         self.period = setup.period_s
         self.lockstep = lockstep
+        problem = heartbeat_times_problem(setup.heartbeat_ms, setup.heartbeat_consumer_ms, self.period)
+        if problem:        # both ways: the master consumes the devices' heartbeats, the drives the master's
+            raise ConfigurationError(setup.master_node_id, f"heartbeat times: {problem}")
         self.sync = SyncProducer(bus, counter_overflow=sync_counter)
         #: what every timer of the master reads (the SYNC clock in lockstep)
         self.clock: Clock = SyncClock(self.sync, self.period) if lockstep else WALL
@@ -267,8 +276,11 @@ class Master:
 
     # ------------------------------------------------------------ start-up
     def startup(self) -> list[DeviceReport]:
-        """Bring every device to OPERATIONAL with the cyclic path ready; returns the devices' reports."""
-        self.heartbeat.start()
+        """Bring every device to OPERATIONAL with the cyclic path ready; returns the devices' reports.
+
+        See :meth:`begin_cycles` for the receive path of the cyclic run."""
+        rx = receiver_of(self.network)
+        self.heartbeat.start(rx)
         self.peers.start()
         self.emcy.start()
         if not self._bus_listening and self.network.notifier is not None:
@@ -283,11 +295,41 @@ class Master:
             d.configure()
         if self.io is not None:
             self.io.close()
-        self.io = CyclicIO(self.network, self.drives, self.gauge, self.sync)
+        self.io = CyclicIO(self.network, self.drives, self.gauge, self.sync, period=self.period)
         for d in self.devices:
             d.nmt_start(self.setup.heartbeat_ms / 1000.0)
         self.peers.monitor()
         return [d.report for d in self.devices]
+
+    def begin_cycles(self) -> None:
+        """From now on the calling thread reads the bus (call :meth:`idle` instead of sleeping between cycles)."""
+        rx = self.receiver
+        if rx is not None:
+            rx.drive()
+
+    def end_cycles(self) -> None:
+        """Reception back to the receiver's thread (after the cyclic run)."""
+        rx = self.receiver
+        if rx is not None and rx.driven:
+            rx.flush()
+            rx.release()
+
+    @property
+    def receiver(self):
+        """The network's :class:`~drivers.network.BusReceiver` (``None`` on a python-can Notifier)."""
+        return receiver_of(self.network)
+
+    def idle(self, until: float) -> None:
+        """Between cycles (the loop's thread, driven receiver): hand the trace its frames, then serve the
+        bus (SDO, EMCY, heartbeats, the master heartbeat) until ``until`` (monotonic s); else sleep."""
+        rx = self.receiver
+        if rx is not None and rx.reads_here():
+            rx.flush()
+            rx.poll(until)
+        else:
+            delay = until - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
 
     # ------------------------------------------------------------ cycles
     def request_power(self, target: State) -> None:
@@ -339,9 +381,8 @@ class Master:
                 raise StateTimeout(lagging.node_id, f"CiA 402: not {target.value} within {timeout:g} s "
                                                     f"(state {lagging.state.value if lagging.state else 'unknown'})")
             t_next += self.period
-            delay = t_next - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            if t_next > time.monotonic():
+                self.idle(t_next)
             else:
                 t_next = time.monotonic()
 
@@ -360,6 +401,9 @@ class Master:
         (heartbeat lost, boot-up = device reset, NMT state leaving OPERATIONAL; monitored devices),
         :class:`~drivers.emcy.EmcyRecord` (every EMCY but error resets) and :class:`BusAlert`.
         Polls the heartbeat consumer for expiries and the bus monitor (call once a cycle)."""
+        rx = self.receiver
+        if rx is not None and rx.reads_here():
+            rx.drain()                 # what came in since this thread last read the bus
         self.peers.poll(now)
         bus = self.bus_errors.check(now)
         if bus is not None:
@@ -466,9 +510,10 @@ class Master:
                 break
             send(i)
             if pace:
-                delay = t_sync + self.period - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
+                self.idle(t_sync + self.period)
+        rx = self.receiver
+        if rx is not None:
+            rx.flush()
         rep.silent = [nodes[j] for j in range(n) if not done[j] and quiet[j] >= silent_cycles]
         rep.coasted = sorted(coasted)
         rep.controlwords = dict(zip(nodes, cw))
@@ -481,6 +526,10 @@ class Master:
         loses the master heartbeat reacts with its abort connection option)."""
         if self.io is not None:
             self.io.close()
+        rx = self.receiver
+        if rx is not None:
+            rx.flush()
+            rx.release()
         if self._bus_listening and self.network.notifier is not None:
             try:
                 self.network.notifier.remove_listener(self.bus_errors)

@@ -14,6 +14,25 @@ from where.  The command-line flags follow python-can's tools:
 11-bit identifiers only; the network's listener here drops 29-bit frames so
 an extended frame whose number equals a COB-ID (0x181, 0x701, ...) is never
 taken for that service.
+
+The network's receive path is a :class:`BusReceiver` (in the place of
+python-can's ``Notifier``, with the same listener interface).  It runs in one
+of two ways:
+
+* **threaded** (start-up, SDO configuration): a thread of its own reads the bus
+  and hands every frame to the listeners, as a ``Notifier`` does;
+* **driven** (the cyclic run): :meth:`BusReceiver.drive` stops that thread and
+  the thread that runs the loop reads the bus itself (:meth:`BusReceiver.poll`),
+  so the frames of a cycle never cross a thread: a cyclic frame goes to its
+  handler (:meth:`BusReceiver.set_fast`, the cyclic I/O's slot store) at once,
+  every other frame (SDO, EMCY, heartbeat, NMT, error frames) to the listeners
+  at once, and the *deferred* listeners (the run's CAN trace) get every frame, in
+  bus order, when the loop calls :meth:`BusReceiver.flush` (after the cycle's
+  commands are out, or while it waits for the next slot).
+
+Timers (:meth:`BusReceiver.add_timer`, e.g. the master heartbeat) are run by
+whichever thread reads the bus, on their own schedule: the receiver thread, or
+the loop's thread while it waits for frames or for its next slot.
 """
 from __future__ import annotations
 
@@ -21,8 +40,11 @@ import argparse
 import gc
 import logging
 import os
+import queue
+import threading
+import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import can
 import canopen
@@ -190,17 +212,262 @@ def bus_of(network: canopen.Network) -> can.BusABC:
     return network.bus
 
 
-def open_network(bus: can.BusABC, notifier_cycle: float = 0.1) -> canopen.Network:
-    """A connected :class:`canopen.Network` on ``bus`` (its notifier thread receives from the bus).
+class _Timer:
+    __slots__ = ("period", "callback", "due")
 
-    ``notifier_cycle`` (s) bounds how long ``network.disconnect()`` waits for
-    the notifier thread (it does not delay reception).  ``disconnect()``
-    stops the notifier and shuts the bus down.
+    def __init__(self, period: float, callback: Callable[[float], None], due: float):
+        self.period, self.callback, self.due = period, callback, due
+
+
+class BusReceiver:
+    """The receive path of a bus: threaded or driven by the loop's thread (see the module docstring).
+
+    Offers python-can ``Notifier``'s interface (``add_listener``, ``remove_listener``,
+    ``stop``, ``exception``), so canopen's ``Network`` uses it as its notifier.
+    ``timeout`` (s): longest wait of the receiver thread in one ``recv`` (bounds how
+    long :meth:`drive` and :meth:`stop` take).
+    """
+
+    def __init__(self, bus: can.BusABC, listeners: Sequence[can.Listener] | None = None, timeout: float = 0.1):
+        self.bus = bus
+        self.listeners: list[can.Listener] = list(listeners or [])
+        self.deferred: list[can.Listener] = []
+        #: listeners that also see the fast path's frames (all added with add_listener; not the network's own)
+        self._all_frames: list[can.Listener] = []
+        self.timeout = timeout
+        self.exception: BaseException | None = None
+        self._fast: dict[int, Callable[[can.Message, float], None]] = {}
+        self._backlog: list[can.Message] = []
+        self._timers: list[_Timer] = []
+        self._lock = threading.Lock()          # one reader at a time
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self.driven = False
+        #: the thread that reads the bus while driven
+        self.owner: threading.Thread | None = None
+        #: frames received (all kinds)
+        self.frames = 0
+
+    # ------------------------------------------------------------ Notifier interface
+    def add_listener(self, listener: can.Listener, deferred: bool = False) -> None:
+        """Hand every frame to ``listener``; ``deferred``: at :meth:`flush` (bus order kept), not at once.
+
+        (The listeners given to the constructor, canopen's own, do not see the fast path's frames.)"""
+        if deferred:
+            self.deferred.append(listener)
+        else:
+            self.listeners.append(listener)
+            self._all_frames.append(listener)
+
+    def remove_listener(self, listener: can.Listener) -> None:
+        if listener in self.deferred:
+            self.deferred.remove(listener)
+        else:
+            self.listeners.remove(listener)
+            if listener in self._all_frames:
+                self._all_frames.remove(listener)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop receiving (either way); the listeners' ``stop`` is called."""
+        self._stop_thread(timeout)
+        self.driven = False
+        self.flush()
+        for li in (*self.listeners, *self.deferred):
+            try:
+                li.stop()
+            except Exception:  # noqa: BLE001 - stopping must go on
+                pass
+
+    # ------------------------------------------------------------ fast path, timers
+    def set_fast(self, cob_id: int, handler: Callable[[can.Message, float], None] | None) -> None:
+        """Frames with identifier ``cob_id`` (11- or 29-bit: the handler tells them apart) go to
+        ``handler(msg, receive time)`` instead of the listeners (the deferred listeners still get them);
+        ``None`` removes it."""
+        if handler is None:
+            self._fast.pop(cob_id, None)
+        else:
+            self._fast[cob_id] = handler
+
+    def add_timer(self, period: float, callback: Callable[[float], None]) -> Callable[[], None]:
+        """Call ``callback(now)`` every ``period`` s (from the first reception on); returns a remover."""
+        t = _Timer(period, callback, time.monotonic())
+        self._timers.append(t)
+        return lambda: self._timers.remove(t) if t in self._timers else None
+
+    def run_timers(self, now: float) -> float:
+        """Run the timers that are due; returns the time the next one is due (inf without timers)."""
+        nxt = float("inf")
+        for t in list(self._timers):
+            if now >= t.due:
+                t.due += t.period
+                if t.due <= now:           # far behind (the process was stopped): no burst to catch up
+                    t.due = now + t.period
+                try:
+                    t.callback(now)
+                except Exception as e:  # noqa: BLE001 - a timer must not stop the reception
+                    self.exception = e
+            nxt = min(nxt, t.due)
+        return nxt
+
+    # ------------------------------------------------------------ receiving
+    def dispatch(self, msg: can.Message, now: float) -> None:
+        """One received frame: the fast handler or the listeners at once, the deferred listeners later."""
+        self.frames += 1
+        if self.deferred:
+            self._backlog.append(msg)
+        h = None if msg.is_error_frame else self._fast.get(msg.arbitration_id)
+        if h is not None:
+            h(msg, now)
+            targets = self._all_frames
+        else:
+            targets = self.listeners
+        for li in targets:
+            try:
+                li.on_message_received(msg)
+            except Exception as e:  # noqa: BLE001 - as python-can's Notifier: report, carry on
+                try:
+                    li.on_error(e)
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def flush(self) -> None:
+        """Hand the frames received since the last flush to the deferred listeners (bus order)."""
+        if not self._backlog:
+            return
+        backlog, self._backlog = self._backlog, []
+        for li in self.deferred:
+            for msg in backlog:
+                try:
+                    li.on_message_received(msg)
+                except Exception:  # noqa: BLE001 - the trace must not stop the loop
+                    pass
+
+    def poll(self, deadline: float, until: Callable[[], bool] | None = None) -> bool:
+        """Receive and dispatch frames until ``until()`` is true or ``deadline`` (monotonic s) passed.
+
+        Runs the timers on the way.  Returns ``until()`` (True without it when the deadline came).
+        """
+        recv = self.bus.recv
+        dispatch = self.dispatch
+        mono = time.monotonic
+        while True:
+            if until is not None and until():
+                return True
+            now = mono()
+            nxt = self.run_timers(now) if self._timers else float("inf")
+            left = min(deadline, nxt) - now
+            if left <= 0 and now >= deadline:
+                return until is None or until()
+            try:
+                msg = recv(max(0.0, left))
+            except (can.CanError, OSError, ValueError) as e:
+                self.exception = e
+                return until is None or until()
+            if msg is not None:
+                dispatch(msg, mono())
+
+    def drain(self) -> int:
+        """Dispatch whatever is waiting on the bus now, without waiting; returns how many frames."""
+        n0 = self.frames
+        recv = self.bus.recv
+        while True:
+            try:
+                msg = recv(0.0)
+            except (can.CanError, OSError, ValueError) as e:
+                self.exception = e
+                break
+            if msg is None:
+                break
+            self.dispatch(msg, time.monotonic())
+        return self.frames - n0
+
+    # ------------------------------------------------------------ threaded / driven
+    def start_thread(self) -> None:
+        """Receive in a thread of its own (the default after :func:`open_network`)."""
+        if self._thread is not None:
+            return
+        self.driven = False
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="can-receiver", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while self._running:
+            self.poll(time.monotonic() + self.timeout, None)
+            self.flush()
+
+    def _stop_thread(self, timeout: float = 5.0) -> None:
+        t = self._thread
+        if t is None:
+            return
+        self._running = False
+        if t is not threading.current_thread():
+            t.join(timeout)
+        self._thread = None
+
+    def drive(self) -> None:
+        """From now on the calling thread reads the bus (:meth:`poll`, :meth:`drain`): the thread stops."""
+        self._stop_thread()
+        self.flush()
+        self.owner = threading.current_thread()
+        self.driven = True
+
+    def reads_here(self) -> bool:
+        """True when the calling thread is the one that must read the bus (driven by it)."""
+        return self.driven and self.owner is threading.current_thread()
+
+    def release(self) -> None:
+        """Back to the receiver thread (after the cyclic run)."""
+        if self.driven:
+            self.driven = False
+            self.start_thread()
+
+
+class PollingQueue(queue.Queue):
+    """A queue whose ``get`` reads the bus itself when its caller is the thread driving the receiver.
+
+    canopen's SDO client waits for its responses on a queue filled by the receiving
+    thread; once the loop's thread reads the bus, an SDO transfer made from that
+    thread would wait for itself.  With this queue it receives while it waits.
+    """
+
+    def __init__(self, receiver: BusReceiver):
+        super().__init__()
+        self.receiver = receiver
+
+    def get(self, block: bool = True, timeout: float | None = None):
+        rx = self.receiver
+        if not (block and rx.reads_here()):
+            return super().get(block, timeout)
+        deadline = time.monotonic() + (timeout if timeout is not None else 1e9)
+        while True:
+            try:
+                return super().get(False)
+            except queue.Empty:
+                pass
+            if not rx.poll(deadline, lambda: not self.empty()):
+                raise queue.Empty
+
+
+def receiver_of(network: canopen.Network) -> BusReceiver | None:
+    """The network's :class:`BusReceiver` (``None`` for a network connected with python-can's Notifier)."""
+    n = network.notifier
+    return n if isinstance(n, BusReceiver) else None
+
+
+def open_network(bus: can.BusABC, notifier_cycle: float = 0.1) -> canopen.Network:
+    """A connected :class:`canopen.Network` on ``bus``, received by a threaded :class:`BusReceiver`.
+
+    ``notifier_cycle`` (s) bounds how long ``network.disconnect()`` and
+    :meth:`BusReceiver.drive` wait for the receiver thread (it does not delay
+    reception).  ``disconnect()`` stops the receiver and shuts the bus down.
     """
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = notifier_cycle
     network.listeners[0] = StandardFrameListener(network)
-    network.connect()
+    rx = BusReceiver(bus, network.listeners, notifier_cycle)
+    network.notifier = rx  # type: ignore[assignment]  # the Notifier interface canopen uses
+    rx.start_thread()
     return network
 
 

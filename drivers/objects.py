@@ -122,12 +122,25 @@ class MapEntry:
 
 @dataclass(frozen=True)
 class PdoSpec:
-    """A PDO: its communication parameters and its mapping."""
+    """A PDO: its communication parameters and its mapping.
+
+    ``inhibit_100us``: inhibit time (0x18xx:03, multiples of 100 us), the shortest
+    interval between two transmissions of an event-driven TPDO; ``event_timer_ms``
+    (0x18xx:05, ms): an event-driven TPDO is sent at least this often even without a
+    change (0 = only on changes).  Both are 0 for synchronous PDOs and RPDOs.
+    """
 
     name: str
     cob_id: int
     transmission_type: int
     entries: tuple[MapEntry, ...]
+    inhibit_100us: int = 0
+    event_timer_ms: int = 0
+
+    @property
+    def synchronous(self) -> bool:
+        """Sent on SYNC (CiA 301 transmission types 0-240)."""
+        return self.transmission_type <= 240
 
     @property
     def dlc(self) -> int:
@@ -162,8 +175,31 @@ def drive_rpdos(node_id: int, shared: bool = False, slot: int | None = None, n_d
             PdoSpec("rpdo2", rpdo_cob_id(node_id, 2), TRANS_EVENT, (CONTROLWORD,)))
 
 
-def drive_tpdos(node_id: int) -> tuple[PdoSpec, ...]:
-    """TPDOs of a drive: TPDO1 = statusword, position, torque (8 bytes); TPDO2 = velocity (4 bytes); both every SYNC."""
+#: TPDO layouts of a drive (config ``[bus] tpdo_layout``)
+TPDO_LAYOUTS = ("compact", "classic")
+#: default inhibit time (us) and event timer (ms) of the compact layout's statusword TPDO
+STATUSWORD_INHIBIT_US = 5000
+STATUSWORD_EVENT_MS = 100
+
+
+def drive_tpdos(node_id: int, layout: str = "classic", statusword_inhibit_us: int = STATUSWORD_INHIBIT_US,
+                statusword_event_ms: int = STATUSWORD_EVENT_MS) -> tuple[PdoSpec, ...]:
+    """TPDOs of a drive.
+
+    ``"classic"``: TPDO1 = statusword, position, torque actual (8 bytes); TPDO2 =
+    velocity (4 bytes); both every SYNC.  ``"compact"``: TPDO1 = statusword (2 bytes),
+    event-driven (type 255: sent when it changes, at most every ``statusword_inhibit_us``
+    us, at least every ``statusword_event_ms`` ms); TPDO2 = position, velocity (8 bytes),
+    every SYNC; no torque actual.
+    """
+    if layout == "compact":
+        if statusword_inhibit_us % 100:
+            raise ValueError(f"statusword inhibit time {statusword_inhibit_us} us: must be a multiple of 100 us")
+        return (PdoSpec("tpdo1", tpdo_cob_id(node_id, 1), TRANS_EVENT, (STATUSWORD,),
+                        statusword_inhibit_us // 100, statusword_event_ms),
+                PdoSpec("tpdo2", tpdo_cob_id(node_id, 2), TRANS_SYNC_EVERY, (POSITION_ACTUAL, VELOCITY_ACTUAL)))
+    if layout != "classic":
+        raise ValueError(f"TPDO layout {layout!r}: must be one of {', '.join(TPDO_LAYOUTS)}")
     return (PdoSpec("tpdo1", tpdo_cob_id(node_id, 1), TRANS_SYNC_EVERY, (STATUSWORD, POSITION_ACTUAL, TORQUE_ACTUAL)),
             PdoSpec("tpdo2", tpdo_cob_id(node_id, 2), TRANS_SYNC_EVERY, (VELOCITY_ACTUAL,)))
 

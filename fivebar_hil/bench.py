@@ -11,12 +11,21 @@
   freeze when permitted) against a plain ``time.sleep(P)`` loop, p99 period error;
 * ``sync``: the real-time loop's p99 SYNC-period error (|t_sync[k] - t_sync[k-1] - P|,
   the loop with the embedded plant, as ``fivebar-hil timing`` runs it) against a plain
-  ``time.sleep(P)`` loop at the same rate in the same run; ratio = loop / plain.
+  ``time.sleep(P)`` loop at the same rate in the same run; ratio = loop / plain;
+* ``floor`` (``--floor``: only this): the harness's feedback latency (SYNC to the
+  cycle's last TPDO) and command latency (SYNC to the last RPDO sent) at 1 kHz against
+  the floor on the same bus in the same run: a bare single-thread master (SYNC on the
+  same absolute schedule, ``bus.recv`` until the cycle's TPDOs are in, a 60 us spin for
+  the compute, the RPDO) and a bare responder answering each SYNC with the layout's
+  TPDOs; ratios harness / floor at p50 and p99, for the embedded plant (in-process
+  virtual bus) and for the plant as its own process (udp_multicast inside a private,
+  loopback-only network namespace, ``unshare -n``: skipped where that is not permitted).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 
 import numpy as np
@@ -138,9 +147,27 @@ def pacer_ratio(rate: float = 500.0, seconds: float = 4.0) -> dict:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m fivebar_hil.bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true")
+    p.add_argument("--floor", action="store_true", help="only the floor benchmark (harness vs bare master/responder)")
+    p.add_argument("--rate", type=float, default=1000.0, help="rate of the floor benchmark (Hz, default 1000)")
+    p.add_argument("--seconds", type=float, default=3.0, help="length of each floor measurement (s, default 3)")
+    p.add_argument("--in-namespace", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.in_namespace:          # the cross-process half, already inside the private namespace
+        print(json.dumps(floor_process(a.rate, a.seconds)))
+        return 0
+    if a.floor:
+        res = {"floor_embedded": floor_embedded(a.rate, a.seconds),
+               "floor_process": floor_process_in_namespace(a.rate, a.seconds)}
+        if a.json:
+            print(json.dumps(res))
+        else:
+            print(format_floor("embedded plant", res["floor_embedded"]))
+            print(format_floor("plant process", res["floor_process"]))
+        return 0
     res = {"compute": compute_ratio(), "model": model_speed(), "pacer": pacer_ratio(),
-           "sync": sync_period_ratio(), "sync_200hz": sync_period_ratio(rate=200.0)}
+           "sync": sync_period_ratio(), "sync_200hz": sync_period_ratio(rate=200.0),
+           "floor_embedded": floor_embedded(a.rate, a.seconds),
+           "floor_process": floor_process_in_namespace(a.rate, a.seconds)}
     if a.json:
         print(json.dumps(res))
     else:
@@ -157,7 +184,220 @@ def main(argv: list[str] | None = None) -> int:
             print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop with the embedded plant "
                   f"{y['loop_p99_us']:.1f} us "
                   f"vs plain time.sleep {y['plain_sleep_p99_us']:.1f} us: ratio {y['ratio']:.2f}")
+        print(format_floor("embedded plant", res["floor_embedded"]))
+        print(format_floor("plant process", res["floor_process"]))
     return 0
+
+
+
+
+# ------------------------------------------------------------------ the floor: a bare master and a bare responder
+#: multicast group of the cross-process measurements (only ever inside a private, loopback-only namespace)
+_NS_GROUP = "239.74.163.9"
+
+
+def _floor_frames(cfg) -> tuple[list, list]:
+    """The TPDOs one SYNC brings in ``cfg``'s layout (every-SYNC ones), as can.Message, and the torque RPDO."""
+    import can
+
+    from drivers.cycle import cycle_frames
+
+    frames = cycle_frames(cfg)
+    tpdos = [can.Message(arbitration_id=f.cob_id, is_extended_id=False, data=bytes(f.dlc))
+             for f in frames if f.group == "tpdo"]
+    rpdo = [can.Message(arbitration_id=f.cob_id, is_extended_id=False, data=bytes(f.dlc))
+            for f in frames if f.group == "rpdo"]
+    return tpdos, rpdo
+
+
+def floor_responder(bus, tpdos, stop) -> None:
+    """Answer every SYNC (0x080) on ``bus`` with ``tpdos``, in this thread, until ``stop()``."""
+    while not stop():
+        msg = bus.recv(0.05)
+        if msg is not None and msg.arbitration_id == 0x080 and not msg.is_extended_id:
+            for m in tpdos:
+                bus.send(m)
+
+
+def floor_master(bus, tpdos, rpdo, rate: float, seconds: float, compute_s: float = 60e-6) -> dict:
+    """One thread: SYNC on an absolute schedule, wait for the cycle's TPDOs with ``bus.recv``, spin
+    ``compute_s``, send the RPDO(s); feedback and command latency (us) per cycle."""
+    import can
+
+    from .realtime import Pacer, enter_realtime, leave_realtime
+
+    period = 1.0 / rate
+    n = int(seconds * rate)
+    want = {m.arbitration_id for m in tpdos}
+    sync = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
+    fb = np.full(n, np.nan)
+    cmd = np.full(n, np.nan)
+    misses = 0
+    rc = enter_realtime()
+    try:
+        pacer = Pacer(period)
+        for k in range(n):
+            pacer.wait(k)
+            bus.send(sync)
+            t_sync = time.monotonic()
+            got: set[int] = set()
+            deadline = t_sync + period
+            t_last = math.nan
+            while len(got) < len(want):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                m = bus.recv(left)
+                if m is not None and m.arbitration_id in want:
+                    got.add(m.arbitration_id)
+                    t_last = time.monotonic()
+            t_end = time.monotonic() + compute_s
+            while time.monotonic() < t_end:
+                pass
+            for m in rpdo:
+                bus.send(m)
+            t_cmd = time.monotonic()
+            if t_cmd > pacer.due(k + 1) or len(got) < len(want):
+                misses += 1
+            fb[k] = (t_last - t_sync) * 1e6
+            cmd[k] = (t_cmd - t_sync) * 1e6
+    finally:
+        leave_realtime(rc)
+    return {"feedback_latency_us": fb, "command_latency_us": cmd, "misses": misses, "cycles": n}
+
+
+def _pcts(x: np.ndarray) -> dict:
+    x = x[np.isfinite(x)]
+    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99))} if x.size else {}
+
+
+def _harness(rate: float, seconds: float, interface: str | None = None, channel: str | None = None) -> dict:
+    import tempfile
+
+    from .session import Session, SessionOptions
+
+    with tempfile.TemporaryDirectory() as d:
+        s = Session(SessionOptions(trajectory="hold", duration=seconds, realtime=True, rate=rate, log_dir=d,
+                                   interface=interface, channel=channel, truth=False, max_missing_cycles=1000,
+                                   plant_late_rpdo_limit=0 if interface is None else None, force=True))
+        res = s.execute()
+        cols = {m: s.log.column(m) for m in ("feedback_latency_us", "command_latency_us")}
+    return {**cols, "misses": res.deadline_misses, "cycles": res.cycles, "stopped_by": res.stopped_by}
+
+
+def _ratios(h: dict, f: dict) -> dict:
+    out: dict = {"harness_misses": h["misses"], "harness_cycles": h["cycles"], "floor_misses": f["misses"],
+                 "floor_cycles": f["cycles"]}
+    if "stopped_by" in h:
+        out["harness_stopped_by"] = h["stopped_by"]
+    for m in ("feedback_latency_us", "command_latency_us"):
+        hs, fs = _pcts(np.asarray(h[m], dtype=float)), _pcts(np.asarray(f[m], dtype=float))
+        out[m] = {"harness": hs, "floor": fs,
+                  "ratio": {p: hs[p] / fs[p] for p in ("p50", "p99") if p in hs and p in fs and fs[p] > 0}}
+    return out
+
+
+def floor_embedded(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+    """Harness (embedded plant, real time) vs the floor, both on python-can's in-process virtual bus."""
+    import threading
+    import uuid
+
+    import can
+
+    from .config import load_config
+
+    tpdos, rpdo = _floor_frames(load_config())
+    ch = f"floor-{uuid.uuid4().hex[:8]}"
+    mbus, rbus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    done = threading.Event()
+    t = threading.Thread(target=floor_responder, args=(rbus, tpdos, done.is_set), daemon=True)
+    t.start()
+    try:
+        f = floor_master(mbus, tpdos, rpdo, rate, seconds)
+    finally:
+        done.set()
+        t.join(2)
+        mbus.shutdown()
+        rbus.shutdown()
+    h = _harness(rate, seconds)
+    return {"rate_hz": rate, "bus": "virtual (in-process)", **_ratios(h, f)}
+
+
+def floor_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+    """Harness against ``fivebar-hil plant`` in its own process vs the floor with the bare responder in its own
+    process, both over udp_multicast.  Call only inside a private loopback-only network namespace."""
+    import subprocess
+    import sys
+
+    import can
+
+    from .config import load_config
+
+    tpdos, rpdo = _floor_frames(load_config())
+    code = ("import can,sys,time; from fivebar_hil.bench import floor_responder, _floor_frames;"
+            "from fivebar_hil.config import load_config; t,_=_floor_frames(load_config());"
+            f"b=can.Bus(interface='udp_multicast', channel='{_NS_GROUP}'); end=time.monotonic()+{seconds + 30};"
+            "from fivebar_hil.realtime import realtime_threads; realtime_threads();"
+            "print('ready', flush=True); floor_responder(b, t, lambda: time.monotonic() > end)")
+    resp = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        resp.stdout.readline()
+        mbus = can.Bus(interface="udp_multicast", channel=_NS_GROUP)
+        try:
+            f = floor_master(mbus, tpdos, rpdo, rate, seconds)
+        finally:
+            mbus.shutdown()
+    finally:
+        resp.kill()
+        resp.wait()
+    plant = subprocess.Popen([sys.executable, "-m", "fivebar_hil.cli", "plant", "-i", "udp_multicast", "-c",
+                              _NS_GROUP, "--late-rpdo-limit", "0", "--realtime"], stderr=subprocess.PIPE, text=True)
+    try:
+        for line in plant.stderr:
+            if ": ready:" in line:
+                break
+        h = _harness(rate, seconds, "udp_multicast", _NS_GROUP)
+    finally:
+        plant.terminate()
+        try:
+            plant.wait(20)
+        except subprocess.TimeoutExpired:
+            plant.kill()
+    return {"rate_hz": rate, "bus": "udp_multicast (plant process, private namespace)", **_ratios(h, f)}
+
+
+def floor_process_in_namespace(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+    """:func:`floor_process` in a private loopback-only network namespace (``unshare -n``): no frame leaves it."""
+    import shutil
+    import subprocess
+    import sys
+
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return {"skipped": "needs unshare and ip"}
+    inner = (f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} -m fivebar_hil.bench "
+             f"--in-namespace --rate {rate:g} --seconds {seconds:g}")
+    r = subprocess.run(["unshare", "-n", "sh", "-c", inner], capture_output=True, text=True, timeout=600)
+    if r.returncode != 0:
+        return {"skipped": f"namespace run failed: {r.stderr.strip().splitlines()[-1:] or r.returncode}"}
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def format_floor(name: str, r: dict) -> str:
+    if "skipped" in r:
+        return f"{name}: skipped ({r['skipped']})"
+    lines = [f"{name} at {r['rate_hz']:g} Hz on {r['bus']}: deadline misses harness {r['harness_misses']} of "
+             f"{r['harness_cycles']}, floor {r['floor_misses']} of {r['floor_cycles']}"
+             + (f" (harness run: {r['harness_stopped_by']})" if r.get("harness_stopped_by", "completed") != "completed"
+                else "")]
+    for m, label in (("feedback_latency_us", "feedback latency"), ("command_latency_us", "command latency")):
+        d = r[m]
+        h, f, q = d["harness"], d["floor"], d["ratio"]
+        if not q:
+            lines.append(f"  {label}: no samples")
+            continue
+        lines.append(f"  {label}: harness p50 {h['p50']:.0f} / p99 {h['p99']:.0f} us, floor p50 {f['p50']:.0f} / "
+                     f"p99 {f['p99']:.0f} us: ratio p50 {q['p50']:.2f}, p99 {q['p99']:.2f}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":  # pragma: no cover

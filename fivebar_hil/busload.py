@@ -2,8 +2,9 @@
 
 A virtual bus has no bandwidth limit, so a loop that keeps up there can still
 overrun a real bus.  This module counts the bits of every frame of one cycle
-(:func:`drivers.cycle.cycle_frames`), adds the heartbeats as an averaged
-background load, and says whether a rate fits a budget (a fraction of the
+(:func:`drivers.cycle.cycle_frames`), adds the heartbeats and the drives'
+event-driven statusword TPDOs (at the rate their inhibit time allows) as an
+averaged background load, and says whether a rate fits a budget (a fraction of the
 bitrate).  Derivation of the frame lengths: ``docs/busload.md``.
 
 Units: bits, bit/s, Hz, seconds; loads and budgets are fractions of the bitrate
@@ -16,7 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from drivers.cycle import CycleFrame, cycle_frames, event_frames, heartbeat_frames
+from drivers.cycle import CycleFrame, cycle_frames, event_frames, heartbeat_frames, status_frames
 
 from .devices import master_setup
 
@@ -124,10 +125,11 @@ class BusLoadReport:
     """Bus load of one configuration at one rate and bitrate.
 
     ``frames`` are sent once per cycle, ``events`` only on controlword changes
-    (not counted), ``heartbeats`` every ``heartbeat_ms`` (counted as an
-    averaged load).  ``load_worst`` = (``bits_per_cycle_worst`` * rate +
-    heartbeat bit/s) / bitrate; the maximum rates solve the same expression
-    for 1 and for ``budget``.
+    (not counted), ``heartbeats`` every ``heartbeat_ms`` and ``status`` (the
+    drives' event-driven statusword TPDOs) at most once per inhibit time (both
+    counted as an averaged load: the background).  ``load_worst`` =
+    (``bits_per_cycle_worst`` * rate + background bit/s) / bitrate; the maximum
+    rates solve the same expression for 1 and for ``budget``.
     """
 
     config: str
@@ -143,6 +145,8 @@ class BusLoadReport:
     background_bits_per_s_worst: float
     background_bits_per_s_nominal: float
     order: CycleOrder
+    tpdo_layout: str = "classic"
+    status: tuple[FrameLoad, ...] = ()
 
     @property
     def load_cyclic_worst(self) -> float:
@@ -151,12 +155,12 @@ class BusLoadReport:
 
     @property
     def background_load(self) -> float:
-        """Averaged worst-case load of the heartbeats (fraction of the bitrate)."""
+        """Averaged worst-case load of the heartbeats and statusword TPDOs (fraction of the bitrate)."""
         return self.background_bits_per_s_worst / self.bitrate
 
     @property
     def load_worst(self) -> float:
-        """Worst-case load: cycle frames at the rate plus averaged heartbeats (fraction)."""
+        """Worst-case load: cycle frames at the rate plus the averaged background (fraction)."""
         return self.load_cyclic_worst + self.background_load
 
     @property
@@ -196,11 +200,12 @@ class BusLoadReport:
             "rate_hz": self.rate_hz,
             "budget": self.budget,
             "shared_rpdo": self.shared_rpdo,
+            "tpdo_layout": self.tpdo_layout,
             "frames": [f.as_dict(self.bitrate) for f in self.frames],
             "bits_per_cycle_worst": self.bits_per_cycle_worst,
             "bits_per_cycle_nominal": self.bits_per_cycle_nominal,
             "load_cyclic_worst": self.load_cyclic_worst,
-            "background": [f.as_dict(self.bitrate) for f in self.heartbeats],
+            "background": [f.as_dict(self.bitrate) for f in (*self.heartbeats, *self.status)],
             "background_bits_per_s": self.background_bits_per_s_worst,
             "background_load": self.background_load,
             "load_worst": self.load_worst,
@@ -219,7 +224,8 @@ def _positive_finite(x: Any) -> bool:
 
 
 def check_rate(cfg: RobotConfig, rate_hz: float | None = None, bitrate: int | None = None,
-               shared_rpdo: bool | None = None, budget: float | None = None) -> BusLoadReport:
+               shared_rpdo: bool | None = None, budget: float | None = None,
+               tpdo_layout: str | None = None) -> BusLoadReport:
     """Bus load of ``cfg`` at ``rate_hz`` (Hz) and ``bitrate`` (bit/s) against ``budget`` (fraction).
 
     Each argument left ``None`` is taken from ``cfg.bus``.  Raises
@@ -230,6 +236,9 @@ def check_rate(cfg: RobotConfig, rate_hz: float | None = None, bitrate: int | No
     rate = bus.rate_hz if rate_hz is None else rate_hz
     rate_bps: Any = bus.bitrate if bitrate is None else bitrate
     shared = bus.shared_rpdo if shared_rpdo is None else bool(shared_rpdo)
+    layout = bus.tpdo_layout if tpdo_layout is None else tpdo_layout
+    if layout not in ("compact", "classic"):
+        raise UserError(f"TPDO layout {layout!r}: must be 'compact' or 'classic'")
     frac = bus.bus_load_budget if budget is None else budget
     if not _positive_finite(rate):
         raise UserError(f"rate {rate!r} Hz: must be a positive, finite number of Hz")
@@ -244,20 +253,25 @@ def check_rate(cfg: RobotConfig, rate_hz: float | None = None, bitrate: int | No
     rate = float(rate)
     frac = float(frac)
 
-    setup = master_setup(dataclasses.replace(cfg, bus=dataclasses.replace(bus, shared_rpdo=shared)))
+    setup = master_setup(dataclasses.replace(cfg, bus=dataclasses.replace(bus, shared_rpdo=shared,
+                                                                          tpdo_layout=layout)))
     frames = tuple(_load(f) for f in cycle_frames(setup))
     events = tuple(_load(f) for f in event_frames(setup))
     beats = tuple(_load(f) for f in heartbeat_frames(setup))
+    status = tuple(_load(f) for f in status_frames(setup))
     worst = sum(f.bits_worst for f in frames)
     nominal = sum(f.bits_nominal for f in frames)
-    bg_worst = sum(f.bits_worst / f.frame.period_s for f in beats)
-    bg_nominal = sum(f.bits_nominal / f.frame.period_s for f in beats)
+    period = 1.0 / rate
+    spacing = {id(f): f.frame.period_s or period for f in (*beats, *status)}   # no inhibit time: every cycle
+    bg_worst = sum(f.bits_worst / spacing[id(f)] for f in (*beats, *status))
+    bg_nominal = sum(f.bits_nominal / f.frame.nominal_period_s for f in (*beats, *status)
+                     if f.frame.nominal_period_s)
 
     period = 1.0 / rate
     tpdo_bits = sum(f.bits_worst for f in frames if f.group in ("sync", "tpdo"))
     rpdo_bits = sum(f.bits_worst for f in frames if f.group == "rpdo")
     # a producer with period P can put ceil(T / P) heartbeats into a window of length T
-    burst_bits = sum(f.bits_worst * math.ceil(period / f.frame.period_s - 1e-9) for f in beats)
+    burst_bits = sum(f.bits_worst * math.ceil(period / spacing[id(f)] - 1e-9) for f in (*beats, *status))
     compute = period - (tpdo_bits + rpdo_bits) / rate_bps
     order = CycleOrder(period_s=period, sync_tpdo_s=tpdo_bits / rate_bps, rpdo_s=rpdo_bits / rate_bps,
                        compute_s=compute, heartbeat_burst_s=burst_bits / rate_bps,
@@ -266,7 +280,8 @@ def check_rate(cfg: RobotConfig, rate_hz: float | None = None, bitrate: int | No
     return BusLoadReport(config=cfg.source, bitrate=rate_bps, rate_hz=rate, budget=frac, shared_rpdo=shared,
                          frames=frames, events=events, heartbeats=beats, bits_per_cycle_worst=worst,
                          bits_per_cycle_nominal=nominal, background_bits_per_s_worst=bg_worst,
-                         background_bits_per_s_nominal=bg_nominal, order=order)
+                         background_bits_per_s_nominal=bg_nominal, order=order, tpdo_layout=layout,
+                         status=status)
 
 
 def format_bitrate(bitrate: float) -> str:

@@ -185,7 +185,15 @@ class BusParams:
     heartbeat_ms: int = _f(100, "ms", "heartbeat producer time of drives and master", ge=1, le=65535)
     heartbeat_consumer_ms: int = _f(300, "ms", "consumer time for a peer's heartbeat", ge=1, le=65535)
     bus_load_budget: float = _f(0.7, "-", "worst-case bus load allowed", gt=0.0, le=1.0)
-    shared_rpdo: bool = _f(False, "-", "one RPDO COB-ID shared by all drives (one torque slot each)")
+    shared_rpdo: bool = _f(True, "-", "one RPDO COB-ID shared by all drives (one torque slot each); controlwords "
+                                      "in event-driven RPDO2s (false: controlword + torque in each drive's RPDO1)")
+    tpdo_layout: str = _f("compact", "-", "drive TPDOs: 'compact' = position + velocity every SYNC, statusword "
+                                          "event-driven; 'classic' = statusword + position + torque actual, then "
+                                          "velocity, both every SYNC", choices=("compact", "classic"))
+    statusword_inhibit_us: int = _f(5000, "us", "compact layout: inhibit time of the statusword TPDO (0x1800:03, a "
+                                                "multiple of 100 us)", ge=0, le=6553500)
+    statusword_event_ms: int = _f(100, "ms", "compact layout: event timer of the statusword TPDO (0x1800:05; "
+                                             "0 = on changes only)", ge=0, le=65535)
 
     @property
     def period(self) -> float:
@@ -364,6 +372,12 @@ def _validate_robot(cfg: RobotConfig, path: str) -> None:
                                   f"{[hex(c) for c in cobs]}: need as many COB-IDs as PDO numbers")
     if cfg.beam.gauge_position >= cfg.beam.length:
         raise ConfigError(f"{path}: [beam] gauge_position = {cfg.beam.gauge_position!r}: must be < length")
+    if cfg.bus.statusword_inhibit_us % 100:
+        raise ConfigError(f"{path}: [bus] statusword_inhibit_us = {cfg.bus.statusword_inhibit_us}: must be a "
+                          "multiple of 100 us (0x1800:03 counts 100 us)")
+    if cfg.bus.statusword_event_ms and cfg.bus.statusword_event_ms * 1000 < cfg.bus.statusword_inhibit_us:
+        raise ConfigError(f"{path}: [bus] statusword_event_ms = {cfg.bus.statusword_event_ms}: must be 0 or at "
+                          f"least the inhibit time ({cfg.bus.statusword_inhibit_us} us)")
     if cfg.bus.sync_window_us > 1e6 / cfg.bus.rate_hz:
         raise ConfigError(f"{path}: [bus] sync_window_us = {cfg.bus.sync_window_us}: must not exceed the "
                           f"cycle period {1e6 / cfg.bus.rate_hz:g} us")
@@ -422,7 +436,9 @@ def _resolve_eds(d: Any, path: str, where: str) -> Any:
 def load_config(path: str | Path | None = None) -> RobotConfig:
     """Load a robot description.
 
-    ``None`` gives the packaged default 5-bar; the names ``"fivebar"`` and
+    ``None`` gives the packaged default 5-bar; the names ``"fivebar"``,
+    ``"fivebar_classic"`` (the 5-bar with the classic PDO layout: statusword,
+    position, torque and velocity every SYNC, one RPDO per drive) and
     ``"single_link"`` give the packaged descriptions; anything else is a TOML
     file path.  A file may set ``base = "single_link"`` (or ``"fivebar"``) at
     top level to override a packaged description key by key.
@@ -430,7 +446,9 @@ def load_config(path: str | Path | None = None) -> RobotConfig:
     if path is None or str(path) in BUILTIN:
         name = "fivebar" if path is None else str(path)
         text = resources.files("fivebar_hil").joinpath("configs", f"{name}.toml").read_text()
-        return config_from_dict(tomllib.loads(text), f"<builtin {name}>")
+        data = tomllib.loads(text)
+        parent = load_config(data.pop("base")) if "base" in data else None
+        return config_from_dict(data, f"<builtin {name}>", parent)
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -451,7 +469,7 @@ def load_config(path: str | Path | None = None) -> RobotConfig:
     return config_from_dict(data, str(p), base)
 
 
-BUILTIN = ("fivebar", "single_link")
+BUILTIN = ("fivebar", "fivebar_classic", "single_link")
 
 
 def describe_fields(cls: type) -> list[tuple[str, str, str]]:

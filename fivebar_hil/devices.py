@@ -62,7 +62,8 @@ def drive_setup(cfg: RobotConfig, joint: int, **overrides: Any) -> DriveSetup:
     base = DriveSetup(node_id=d.node_id, scaling=joint_scaling(d), cycle_period_us=cycle_period_us(cfg),
                       sync_window_us=b.sync_window_us, heartbeat_ms=b.heartbeat_ms, master_node_id=b.master_node_id,
                       master_heartbeat_timeout_ms=b.heartbeat_consumer_ms, shared_rpdo=b.shared_rpdo,
-                      slot=joint, n_drives=cfg.n_joints,
+                      tpdo_layout=b.tpdo_layout, statusword_inhibit_us=b.statusword_inhibit_us,
+                      statusword_event_ms=b.statusword_event_ms, slot=joint, n_drives=cfg.n_joints,
                       expected_vendor=d.vendor_id or None, expected_product=d.product_code or None,
                       eds=d.eds or DRIVE_EDS, mapping=d.mapping)
     setup = dataclasses.replace(base, **overrides) if overrides else base

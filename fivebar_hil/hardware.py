@@ -194,6 +194,23 @@ class CanopenHardware:
         except can.CanError as e:
             raise HardwareFault(Fault(FaultKind.BUS, f"bus: RPDO not sent ({_one_line(e)})")) from e
 
+    def begin_cycles(self) -> None:
+        """The loop's thread reads the bus from now on (no thread hand-off between SYNC and the RPDOs)."""
+        self.master.begin_cycles()
+
+    def end_cycles(self) -> None:
+        self.master.end_cycles()
+
+    def idle(self, until: float) -> None:
+        """Between cycles: serve the bus (trace, SDO, EMCY, heartbeats) until ``until`` (monotonic s)."""
+        self.master.idle(until)
+
+    def flush(self) -> None:
+        """Hand the frames of the cycle to the run's trace (lockstep: no idle time between cycles)."""
+        rx = self.master.receiver
+        if rx is not None:
+            rx.flush()
+
     def check_faults(self, fb: CycleFeedback) -> Fault | None:
         """A reason to stop, or None: supervision alerts (heartbeat, NMT, EMCY, bus) and this cycle's statuswords.
 

@@ -262,6 +262,9 @@ class ControlLoop:
             self.prepare(n_cycles)
         s0 = int(getattr(self.hw, "syncs_sent", 0))   # SYNCs of the start-up: the run clock's offset
         res.loop_start_s = s0 * P
+        begin = getattr(self.hw, "begin_cycles", None)
+        if begin is not None:
+            begin()                                   # the loop's thread reads the bus from here on
         res.conditions = enter_realtime() if self.realtime else None
         pacer = Pacer(P) if self.realtime else None  # t0 after the GC freeze, not before
         # the plant's truth after cycle k's step is the state at SYNC k+1: keep it for the next row
@@ -273,6 +276,8 @@ class ControlLoop:
         wall0 = time.monotonic()
         epoch = time.time() - time.monotonic()      # wall clock - monotonic: t_epoch of a SYNC
         timeout = P if self.realtime else max(1.0, 50 * P)
+        idle = getattr(self.hw, "idle", None)          # serves the bus between cycles (real time)
+        flush = getattr(self.hw, "flush", None)        # hands the cycle's frames to the trace (lockstep)
         k = 0
         try:
             if self.on_start is not None:
@@ -283,7 +288,7 @@ class ControlLoop:
                     res.stop(Fault(FaultKind.SIGNAL, self.stop_request, t=t_run))
                     break
                 t = k * P
-                lateness = pacer.wait(k) if pacer else 0.0
+                lateness = pacer.wait(k, idle) if pacer else 0.0
                 t_sync = self.hw.sync()
                 fb = self.hw.read(t_sync + timeout)
                 t_fb = time.monotonic()
@@ -360,6 +365,8 @@ class ControlLoop:
                 last_tau = out.tau
                 if refill is not None:
                     refill(k)                      # references of later cycles, after the commands are out
+                if pacer is None and flush is not None:
+                    flush()
                 if pacer and t_cmd > pacer.due(k + 1):
                     miss = 1
                     res.deadline_misses += 1
@@ -416,6 +423,9 @@ class ControlLoop:
         finally:
             if res.conditions is not None:
                 leave_realtime(res.conditions)
+            end = getattr(self.hw, "end_cycles", None)
+            if end is not None:
+                end()
             res.wall_s = time.monotonic() - wall0
         return res
 

@@ -14,6 +14,7 @@ import ctypes.util
 import gc
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -29,6 +30,8 @@ class RealtimeConditions:
     gc_frozen: bool = False
     notes: list[str] = field(default_factory=list)
     switch_interval: float = 0.0
+    #: native IDs of the process's other threads given SCHED_FIFO one priority below (the embedded plant's)
+    other_threads: list[int] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {"policy": self.policy, "priority": self.priority, "affinity": self.affinity,
@@ -60,6 +63,20 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
         pol = os.sched_getscheduler(0)
         rc.policy = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR"}.get(pol, "SCHED_OTHER")
         rc.priority = os.sched_getparam(0).sched_priority
+        if rc.policy == "SCHED_FIFO":
+            # the process's other threads (the embedded plant answering SYNC, its heartbeats) must not lose
+            # their CPU to the machine's other processes either: SCHED_FIFO one below the loop (they block
+            # between frames, so they never hold a CPU)
+            me = threading.get_native_id()
+            for t in threading.enumerate():
+                tid = t.native_id
+                if tid is None or tid == me:
+                    continue
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, priority - 10)))
+                    rc.other_threads.append(tid)
+                except OSError:
+                    pass
     if lock_memory:
         libc_name = ctypes.util.find_library("c")
         try:
@@ -81,6 +98,22 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
     return rc
 
 
+def realtime_threads(priority: int = 70) -> str:
+    """SCHED_FIFO at ``priority`` for every thread of the process (a simulator answering SYNC); what was obtained."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "SCHED_OTHER (no sched_setscheduler)"
+    done = 0
+    for t in threading.enumerate():
+        if t.native_id is None:
+            continue
+        try:
+            os.sched_setscheduler(t.native_id, os.SCHED_FIFO, os.sched_param(priority))
+            done += 1
+        except OSError as e:
+            return f"SCHED_OTHER (SCHED_FIFO not granted: {e.strerror or e})"
+    return f"SCHED_FIFO priority {priority} ({done} threads)"
+
+
 def leave_realtime(rc: RealtimeConditions) -> None:
     """Back to normal scheduling and garbage collection (memory stays locked until exit)."""
     if rc.gc_frozen:
@@ -89,10 +122,11 @@ def leave_realtime(rc: RealtimeConditions) -> None:
     if rc.switch_interval:
         sys.setswitchinterval(rc.switch_interval)
     if rc.policy != "SCHED_OTHER" and hasattr(os, "sched_setscheduler"):
-        try:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
+        for tid in [0, *rc.other_threads]:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
 
 
 class Pacer:
@@ -113,13 +147,19 @@ class Pacer:
     def due(self, k: int) -> float:
         return self.t0 + k * self.period
 
-    def wait(self, k: int) -> float:
-        """Block until slot k is due; returns the lateness (s, >= 0 when on time or late)."""
+    def wait(self, k: int, idle=None) -> float:
+        """Block until slot k is due; returns the lateness (s, >= 0 when on time or late).
+
+        ``idle(until)``, if given, is called instead of sleeping (e.g. to serve the bus until then).
+        """
         due = self.t0 + k * self.period
         now = time.monotonic()
         rest = due - now - self.spin_s
         if rest > 0:
-            time.sleep(rest)
+            if idle is not None:
+                idle(now + rest)
+            else:
+                time.sleep(rest)
         while True:
             now = time.monotonic()
             if now >= due:

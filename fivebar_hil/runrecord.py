@@ -56,13 +56,17 @@ def config_from_record(data: dict[str, Any], where: str) -> RobotConfig:
 
 
 def pdo_to_dict(spec: PdoSpec) -> dict[str, Any]:
-    return {"name": spec.name, "cob_id": spec.cob_id, "transmission_type": spec.transmission_type,
-            "entries": [[e.index, e.subindex, e.bits, bool(e.signed)] for e in spec.entries]}
+    d = {"name": spec.name, "cob_id": spec.cob_id, "transmission_type": spec.transmission_type,
+         "entries": [[e.index, e.subindex, e.bits, bool(e.signed)] for e in spec.entries]}
+    if spec.inhibit_100us or spec.event_timer_ms:       # an event-driven TPDO's timing (100 us, ms)
+        d["inhibit_100us"], d["event_timer_ms"] = spec.inhibit_100us, spec.event_timer_ms
+    return d
 
 
 def pdo_from_dict(d: dict[str, Any]) -> PdoSpec:
     return PdoSpec(str(d["name"]), int(d["cob_id"]), int(d["transmission_type"]),
-                   tuple(MapEntry(int(i), int(s), int(b), bool(sg)) for i, s, b, sg in d["entries"]))
+                   tuple(MapEntry(int(i), int(s), int(b), bool(sg)) for i, s, b, sg in d["entries"]),
+                   int(d.get("inhibit_100us", 0)), int(d.get("event_timer_ms", 0)))
 
 
 def layout_of(master) -> dict[str, Any]:

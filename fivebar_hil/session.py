@@ -36,7 +36,7 @@ import can
 import numpy as np
 
 from drivers.errors import BusError, DeviceError
-from drivers.network import open_bus, open_network
+from drivers.network import BusReceiver, open_bus, open_network
 
 from .busload import SHARED_RPDO_IN_CONFIG, check_rate, require_fits
 from .config import RobotConfig, load_config
@@ -267,6 +267,11 @@ class Session:
                             "`fivebar-hil plant`)")
         check_seed(opts.seed)
         self.faults = self._parse_faults(opts.faults, cfg)
+        from drivers.heartbeat import heartbeat_times_problem
+
+        problem = heartbeat_times_problem(cfg.bus.heartbeat_ms, cfg.bus.heartbeat_consumer_ms, cfg.bus.period)
+        if problem:
+            raise UserError(f"{cfg.source}: [bus] heartbeat_consumer_ms = {cfg.bus.heartbeat_consumer_ms}: {problem}")
         # the bitrate the bus runs at: -b / CAN_BITRATE / python-can's configuration, else the config's
         self.busload = check_rate(cfg, bitrate=opts.bitrate)
         self.warning = require_fits(self.busload, opts.force, shared_rpdo_hint=SHARED_RPDO_IN_CONFIG)
@@ -519,8 +524,18 @@ class Session:
         stats = RunStats(index, cfg.n_joints, window_start=float(self.trajectory.t_end_of_last_move))
         self.log = log = CycleLog(self.log_dir, cols, keep=opts.keep_columns, stats=stats,
                                   plot_columns=plot_columns(cfg.n_joints))
-        network.notifier.add_listener(_TraceListener(log))
+        trace = _TraceListener(log)
+        if isinstance(network.notifier, BusReceiver):
+            network.notifier.add_listener(trace, deferred=True)     # off the cycle's path, in bus order
+        else:
+            network.notifier.add_listener(trace)
         realtime = opts.realtime or not opts.embedded
+        if realtime:
+            # from the start-up on, the threads that produce and consume heartbeats (the bus receiver with
+            # the master heartbeat, an embedded plant's) do not lose their CPU to the machine's load
+            from .realtime import realtime_threads
+
+            self.realtime_note = realtime_threads(70)
         # a CiA 402 transition may take a few cycles: at low rates, more than the 0.5 s default
         transition_timeout = max(0.5, 10.0 / self.rate)
         master = Master(network, master_setup(cfg), transition_timeout=transition_timeout, lockstep=not realtime)

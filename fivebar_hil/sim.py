@@ -19,7 +19,10 @@ The start-up the master runs in lockstep is reproduced SYNC by SYNC: SYNC 1-3 of
 sequence see the drives SWITCH ON DISABLED, READY TO SWITCH ON, SWITCHED ON (braked, no torque;
 the master already sends the gravity-holding torque of the last feedback), SYNC 4 OPERATION
 ENABLED (brakes released, the holding torque acts), and the loop's cycle 0 is SYNC 5
-(:data:`START_SYNCS` = 4 before it, the ``loop_start_sync`` of ``run.json``).
+(:data:`START_SYNCS` = 4 before it, the ``loop_start_sync`` of ``run.json``).  With the compact
+PDO layout the statusword is an event-driven TPDO spaced by its inhibit time, ``m`` SYNCs
+(:func:`startup_syncs`): the drives report at SYNC 1, 1 + m, 1 + 2m and 1 + 3m, are enabled from SYNC
+2 + 2m, and the loop starts after SYNC 1 + 3m (m = 1 gives the classic layout's 4).
 
 The result is the same per-cycle record and the same summary as ``run --json`` for the same
 description, plant, rate, trajectory and seed (``vcan_tests/loop/test_sim.py`` checks it against
@@ -56,6 +59,17 @@ from .session import rigid_torque_check, with_rate
 START_SYNCS = 4
 #: the SYNC (1-based) from which the drives are OPERATION ENABLED
 ENABLE_SYNC = 4
+
+
+def startup_syncs(cfg: RobotConfig) -> tuple[int, int]:
+    """(SYNCs of the lockstep start-up before the loop's first cycle, first SYNC with the drives enabled)."""
+    b = cfg.bus
+    m = 1
+    if b.tpdo_layout == "compact":
+        m = max(1, math.ceil(b.statusword_inhibit_us * 1e-6 / b.period - 1e-9))
+    return 1 + 3 * m, 2 + 2 * m
+
+
 #: controlwords the master sends during the power sequence and the loop (values do not reach the physics)
 _CW_ENABLE = 0x000F
 
@@ -226,7 +240,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     rows: list[list] = []
     nan = math.nan
     res = LoopResult()
-    s0 = START_SYNCS
+    s0, enable_sync = startup_syncs(cfg)
     res.loop_start_s = s0 * P
     zero = np.zeros(n)
     last_fb = None
@@ -257,7 +271,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     k = -1
     while True:
         sync += 1
-        enabled = sync >= ENABLE_SYNC
+        enabled = sync >= enable_sync
         # 1. torques from the latched targets
         if enabled:
             for j in range(n):

@@ -60,17 +60,23 @@ class Budget:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def default_budget(period_s: float, rpdo_wire_s: float, tpdo_wire_s: float) -> Budget:
+#: deadline misses allowed by the default budget, as a fraction of the cycles measured
+MISS_FRACTION = 0.001
+
+
+def default_budget(period_s: float, rpdo_wire_s: float, tpdo_wire_s: float, n_cycles: int = 0) -> Budget:
     """Budgets from the period and the wire times of the cycle's frames (from the bus-load calculation).
 
     Commands must be sent early enough that the RPDOs cross the bus before the
     next SYNC: command latency <= P - RPDO wire time - 5 % of P.  Feedback may
     take the TPDOs' wire time plus 20 % of P; compute 25 % of P; SYNC lateness 10 %.
+    Deadline misses: at most :data:`MISS_FRACTION` (0.1 %) of ``n_cycles``.
     """
     p = period_s * 1e6
     cmd = p - rpdo_wire_s * 1e6 - 0.05 * p
     return Budget(sync_lateness_us=0.10 * p, feedback_latency_us=tpdo_wire_s * 1e6 + 0.20 * p,
-                  compute_us=0.25 * p, command_latency_us=cmd, rpdo_arrival_us=cmd + rpdo_wire_s * 1e6)
+                  compute_us=0.25 * p, command_latency_us=cmd, rpdo_arrival_us=cmd + rpdo_wire_s * 1e6,
+                  deadline_misses=int(MISS_FRACTION * n_cycles))
 
 
 def load_budget(path: str | Path, base: Budget) -> Budget:

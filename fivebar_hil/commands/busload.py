@@ -32,6 +32,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--shared-rpdo", action=argparse.BooleanOptionalAction, default=None,
                    help="one RPDO shared by all drives, one torque slot each; controlword in an event-driven RPDO2 "
                         "(default: config)")
+    p.add_argument("--tpdo-layout", choices=("compact", "classic"), default=None,
+                   help="drive TPDOs: compact = position + velocity every SYNC, statusword event-driven; classic = "
+                        "statusword + position + torque, then velocity, every SYNC (default: config)")
     p.add_argument("--budget", metavar="FRACTION", type=float, default=None,
                    help="worst-case load allowed, a fraction of the bitrate in (0, 1] (default: config, 0.7)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -52,7 +55,7 @@ def _us(seconds: float) -> str:
 def format_report(r: BusLoadReport) -> str:
     """The human-readable table, summary lines and verdict."""
     o = r.order
-    layout = "shared RPDO layout" if r.shared_rpdo else "per-drive RPDO layout"
+    layout = ("shared RPDO" if r.shared_rpdo else "per-drive RPDOs") + f", {r.tpdo_layout} TPDOs"
     lines = [f"bus load of {r.config}: {r.rate_hz:g} Hz at {format_bitrate(r.bitrate)}, {layout}, "
              f"budget {percent(r.budget)} (worst case: 11-bit IDs, worst bit stuffing, 3-bit interframe space)",
              "",
@@ -66,15 +69,21 @@ def format_report(r: BusLoadReport) -> str:
         per_cycle = f.bits_worst / f.frame.period_s / r.rate_hz
         lines.append(_row(f, r.bitrate, f"every {f.frame.period_s * 1e3:g} ms: averaged, "
                                         f"{per_cycle:.2f} bits per cycle"))
+    for f in r.status:
+        spacing = f.frame.period_s or 1.0 / r.rate_hz
+        per_cycle = f.bits_worst / spacing / r.rate_hz
+        lines.append(_row(f, r.bitrate, f"on change, >= {spacing * 1e3:g} ms apart: averaged, "
+                                        f"{per_cycle:.2f} bits per cycle"))
     lines.append("-" * 96)
     n = len(r.frames)
     lines.append(f"bits per cycle: {r.bits_per_cycle_worst} worst case, {r.bits_per_cycle_nominal} nominal "
                  f"({n} frames every cycle)")
-    lines.append(f"background: {len(r.heartbeats)} heartbeats, {r.background_bits_per_s_worst:g} bit/s worst case, "
+    what = f"{len(r.heartbeats)} heartbeats" + (f" + {len(r.status)} statusword TPDOs" if r.status else "")
+    lines.append(f"background: {what}, {r.background_bits_per_s_worst:g} bit/s worst case, "
                  f"{r.background_load * 100:.2f} % as an averaged load "
                  f"({r.background_bits_per_s_worst / r.rate_hz:.2f} bits per cycle)")
     lines.append(f"load at {r.rate_hz:g} Hz: {r.load_worst * 100:.1f} % worst case "
-                 f"({r.load_cyclic_worst * 100:.1f} % cycle + {r.background_load * 100:.2f} % heartbeats), "
+                 f"({r.load_cyclic_worst * 100:.1f} % cycle + {r.background_load * 100:.2f} % background), "
                  f"{r.load_nominal * 100:.1f} % nominal")
     lines.append(f"max rate: {math.floor(r.max_rate_hz)} Hz at 100 %, {math.floor(r.max_rate_hz_at_budget)} Hz "
                  f"at the {percent(r.budget)} budget (worst case)")
@@ -105,7 +114,7 @@ def format_report(r: BusLoadReport) -> str:
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     report = check_rate(cfg, rate_hz=args.rate, bitrate=args.bitrate, shared_rpdo=args.shared_rpdo,
-                        budget=args.budget)
+                        budget=args.budget, tpdo_layout=args.tpdo_layout)
     if args.json:
         print(json.dumps({**report.as_dict(), "files": {}}, indent=2))      # it writes no file
     else:

@@ -50,6 +50,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--late-rpdo-limit", type=int, default=None, metavar="N",
                    help="late synchronous RPDOs in a row after which an enabled drive faults with EMCY 0x8250 "
                         "(0 = never; default: the simulator's, 10)")
+    p.add_argument("--realtime", action="store_true",
+                   help="SCHED_FIFO (priority 70) for the simulator's threads where permitted, so that it answers "
+                        "SYNC at once on a loaded machine")
     return p
 
 
@@ -81,6 +84,10 @@ def run(args: argparse.Namespace) -> int:
         sim.start()
         ids = ", ".join(str(d.id) for d in sim.drives)
         armed = f"; faults: {', '.join(map(str, faults))}" if faults else ""
+        if args.realtime:
+            from ..realtime import realtime_threads
+
+            armed += f"; {realtime_threads()}"
         print(f"{PROG}: ready: {cfg.name} ({cfg.kind}), drives {ids}, gauge {sim.gauge.id} on "
               f"{resolved}; seed {args.seed}{armed}", file=sys.stderr, flush=True)
         while not stop.wait(0.5):

@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
 
     session = Session(opts, on_startup=startup)
     order = session.busload.order
-    budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s)
+    budget = default_budget(1.0 / session.rate, order.rpdo_s, order.sync_tpdo_s, n_cycles=session.n_cycles)
     if args.budget:
         budget = load_budget(args.budget, budget)
     if session.warning:

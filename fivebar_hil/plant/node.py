@@ -22,8 +22,13 @@ What a device needs beyond that is here:
   answered with EMCY 0x8210.  A synchronous RPDO that arrives later than the sync
   window 0x1007 after the last SYNC is counted (``late_rpdos``, and in a row
   ``late_in_row``) and still used.  TPDOs are built from 0x18xx/0x1Axx on SYNC:
-  type 1-240 every n-th SYNC, types 0/254/255 when their data changed (the
-  device's values change only at SYNC).
+  type 1-240 every n-th SYNC, types 0/254/255 when their data changed since the
+  last transmission, or when their event timer 0x18xx:05 (ms) ran out, but never
+  sooner than their inhibit time 0x18xx:03 (100 us) after the last one (a change
+  within the inhibit time goes out at the first SYNC after it).  The device
+  evaluates them at SYNC, on the plant's clock (the SYNCs it has processed), so a
+  change reaches the master with that SYNC's TPDOs and a lockstep run stays
+  deterministic.
 * **mapping rules** (as CANopenNode implements CiA 301): mapping entries may be
   written only while the mapping's sub-index 0 is 0, sub-index 0 only while the PDO
   is invalid (COB-ID bit 31); the COB-ID of a valid PDO cannot change; unmappable
@@ -141,6 +146,9 @@ class _Pdo:
     codec: PdoCodec
     sync_count: int = 0
     last_data: bytes | None = None
+    inhibit_s: float = 0.0          # event-driven TPDOs: 0x18xx:03 (s)
+    event_s: float = 0.0            # event-driven TPDOs: 0x18xx:05 (s, 0 = none)
+    last_sent: float | None = None  # plant clock of the last transmission (s)
 
     @property
     def synchronous(self) -> bool:
@@ -244,6 +252,8 @@ class SimulatedNode:
         self.late_rpdo_limit = 0
         #: crashed (a fault): silent and deaf until :meth:`restart`
         self.crashed = False
+        #: called after a synchronous RPDO was latched (the plant integrates its pending step then)
+        self.on_sync_rpdo: Callable[[], None] | None = None
         self.values: dict[Key, int] = {}
         self._rpdos: list[_Pdo] = []
         self._tpdos: list[_Pdo] = []
@@ -430,7 +440,7 @@ class SimulatedNode:
         if cmd == Nmt.START:
             if self.nmt_state in (NmtState.PRE_OPERATIONAL, NmtState.STOPPED):
                 for p in self._tpdos:
-                    p.sync_count, p.last_data = 0, None
+                    p.sync_count, p.last_data, p.last_sent = 0, None, None
                 self._set_nmt(NmtState.OPERATIONAL, Nmt.START)
         elif cmd == Nmt.STOP:
             if self.nmt_state is not NmtState.STOPPED:
@@ -559,7 +569,11 @@ class SimulatedNode:
                               number)
                     number += 1
                     continue
-                pdos.append(_Pdo(number, spec.cob_id, not cob & COB_INVALID, spec.transmission_type, codec))
+                pdo = _Pdo(number, spec.cob_id, not cob & COB_INVALID, spec.transmission_type, codec)
+                if tx and not pdo.synchronous:
+                    pdo.inhibit_s = self._comm_sub(comm, 3) * 1e-4
+                    pdo.event_s = self._comm_sub(comm, 5) * 1e-3
+                pdos.append(pdo)
                 number += 1
             if tx:
                 self._tpdos = pdos
@@ -572,6 +586,13 @@ class SimulatedNode:
         for cob_id, pdos in by_id.items():
             self._subscribe("rpdo", cob_id, self._rpdo_handler(tuple(pdos)))
         self._latched = {k: v for k, v in self._latched.items() if any(p.number == k for p in self._rpdos)}
+
+    def _comm_sub(self, comm: int, sub: int) -> int:
+        """A PDO communication parameter sub-index (0 when the EDS does not have it)."""
+        try:
+            return self._od_read(comm, sub)
+        except (KeyError, TypeError):
+            return 0
 
     def _check_pdo_write(self, tx: bool, is_map: bool, number: int, sub: int, value: int) -> None:
         comm = (Obj.TPDO_COMM if tx else Obj.RPDO_COMM) + number - 1
@@ -658,17 +679,23 @@ class SimulatedNode:
                 else:
                     self.counters.late_in_row = 0
                 self._latched[p.number] = (p.codec.keys, vals)
+                if self.on_sync_rpdo is not None:
+                    self.on_sync_rpdo()
         return on_rpdo
 
     def sync_window_us(self) -> int:
         """The sync window 0x1007 (us, 0 = none)."""
         return self._od_read(Obj.SYNC_WINDOW) if Obj.SYNC_WINDOW in self.od else 0
 
-    def tpdo_frames(self) -> list[tuple[int, bytes]]:
-        """The TPDOs due at this SYNC, as ``(cob_id, data)``; none unless OPERATIONAL (or when crashed)."""
+    def tpdo_frames(self, now: float = 0.0) -> list[tuple[int, bytes]]:
+        """The TPDOs due at this SYNC, as ``(cob_id, data)``; none unless OPERATIONAL (or when crashed).
+
+        ``now``: the plant clock of this SYNC (s), for the inhibit time and event timer of event-driven TPDOs.
+        """
         if self.crashed or self.nmt_state is not NmtState.OPERATIONAL:
             return []
         out = []
+        eps = 1e-9
         for p in self._tpdos:
             if not p.valid:
                 continue
@@ -680,8 +707,13 @@ class SimulatedNode:
                 data = p.codec.encode(*[self.value(*k) for k in p.codec.keys])
             else:
                 data = p.codec.encode(*[self.value(*k) for k in p.codec.keys])
-                if data == p.last_data:
+                since = None if p.last_sent is None else now - p.last_sent
+                if since is not None and since < p.inhibit_s - eps:
                     continue
+                timer = p.event_s > 0 and since is not None and since >= p.event_s - eps
+                if data == p.last_data and not timer:
+                    continue
+                p.last_sent = now
             p.last_data = data
             out.append((p.cob_id, data))
         self.counters.tpdos += len(out)

@@ -216,7 +216,17 @@ class FiveBarMechanics(_Rk4Mechanics):
 
     @property
     def root_strain(self) -> float:
-        return float(self.model.strain(self.generalised_q, self.cfg.beam.gauge_position))
+        """Surface strain at the gauge (-): the modal coordinates times each mode's strain there (cached row)."""
+        row = getattr(self, "_strain_row", None)
+        if row is None:
+            modes = self.model.modes
+            row = (np.zeros(0) if modes is None
+                   else np.asarray(modes.surface_strain(self.cfg.beam.gauge_position, self.cfg.beam.thickness)))
+            self._strain_row = row
+        if not row.size:
+            return 0.0
+        _, eta = self.model._split(self.generalised_q)
+        return float(np.dot(eta, row))
 
 
 class SingleLinkMechanics(_Rk4Mechanics):

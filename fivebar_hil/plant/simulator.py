@@ -13,7 +13,13 @@ nodes 1-3; single link: node 1) and the :class:`~.gauge.SimulatedGauge` (node 4)
    waits in ``time.sleep`` and yields the interpreter while it waits (``sleep(0)``), so
    the SYNC handler goes on with step 3 and SDO requests keep being served;
 3. the mechanics integrate from ``t_k`` to ``t_k + P`` with those torques,
-   ``P`` = 0x1006 of the first drive (``1e6 / cfg.bus.rate_hz`` us by default).
+   ``P`` = 0x1006 of the first drive (``1e6 / cfg.bus.rate_hz`` us by default) --
+   not at once: the step is *pending* until the master's synchronous RPDO of the cycle
+   arrives (the master has sent its commands: the integration no longer competes with
+   its compute when the plant shares its interpreter), or the next SYNC comes, or
+   someone reads the state (:meth:`PlantSimulator.truth`), whichever is first.  The
+   torques and the brakes of the step are those of SYNC ``k`` either way, so the result
+   does not depend on when it is computed.
 
 So a run is deterministic for a given seed and goes as fast as the master sends SYNCs.
 The harness (running the plant in its own process, on a ``virtual`` bus) reads the true
@@ -186,6 +192,10 @@ class PlantSimulator:
         self._syncs = 0
         self._send_errors = 0
         self._diverged = False
+        #: the step of the last SYNC, not integrated yet: (torques N*m, joints held by their brakes)
+        self._pending: tuple[np.ndarray, list[int]] | None = None
+        for d in self.drives:
+            d.on_sync_rpdo = self._step_pending
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         #: TPDO senders by delay (s): one thread each, so every queue's deadlines come in order
@@ -243,6 +253,7 @@ class PlantSimulator:
     def truth(self) -> PlantTruth:
         """The true state (a snapshot, SI units)."""
         with self.lock:
+            self._step_pending()
             m = self.mechanics
             return PlantTruth(m.t, m.q, m.qd, m.tip_deflection, m.root_strain, self._applied.copy(), self._syncs)
 
@@ -296,6 +307,7 @@ class PlantSimulator:
                 if not n.crashed:
                     n.bad_sync()
             return
+        self._step_pending()
         self.injector.at_sync(self._clock)
         self._syncs += 1
         live = [n for n in self.nodes if not n.crashed]
@@ -315,7 +327,7 @@ class PlantSimulator:
         self.injector.after_sample()
         by_delay: dict[float, list[tuple[int, bytes]]] = {}
         for n in live:
-            due = n.tpdo_frames()
+            due = n.tpdo_frames(self._clock)
             frames, delay_us = self.injector.route(n.id, due)
             n.counters.tpdos -= len(due) - len(frames)      # dropped by a fault: not sent
             if frames:
@@ -329,19 +341,25 @@ class PlantSimulator:
         np.maximum(self._peak, np.abs(tau), out=self._peak)
         self._clock += self.drives[0].period
         if not self._diverged:
-            self._step(tau)
+            # holding brakes: a joint whose drive does not hold it under control stays where it was
+            held = [i for i, (d, j) in enumerate(zip(self.drives, self.cfg.joints))
+                    if j.brake and d.state not in _BRAKE_RELEASED]
+            self._pending = (tau, held)
 
     def _run_clock(self) -> float:
         """The run time (s) of the next SYNC to come (during a SYNC's handling: of that SYNC)."""
         return self._clock
 
-    def _step(self, tau: np.ndarray) -> None:
+    def _step_pending(self) -> None:
+        """Integrate the last SYNC's step if it is still pending (under the plant's lock)."""
+        pending, self._pending = self._pending, None
+        if pending is not None and not self._diverged:
+            self._step(*pending)
+
+    def _step(self, tau: np.ndarray, held: list[int]) -> None:
         m = self.mechanics
         before = m.state
         m.step(tau, self.drives[0].period)
-        # holding brakes: a joint whose drive does not hold it under control stays where it was
-        held = [i for i, (d, j) in enumerate(zip(self.drives, self.cfg.joints))
-                if j.brake and d.state not in _BRAKE_RELEASED]
         if held:
             x = m.state
             for i in held:

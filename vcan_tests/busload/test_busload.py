@@ -94,7 +94,7 @@ def test_bound_is_above_the_five_bit_stuffing_estimate():
 
 
 def test_default_frames_at_500_hz():
-    r = check_rate(load_config("fivebar"), rate_hz=500, bitrate=1_000_000, shared_rpdo=False)
+    r = check_rate(load_config("fivebar_classic"), rate_hz=500, bitrate=1_000_000, shared_rpdo=False)
     got = [(f.cob_id, f.dlc, f.bits_worst, f.bits_nominal, f.group) for f in r.frames]
     assert got == [
         (0x080, 0, 55, 47, "sync"),
@@ -131,12 +131,12 @@ def test_default_frames_at_500_hz():
 
 
 def test_defaults_come_from_the_config():
-    cfg = load_config("fivebar")
+    cfg = load_config("fivebar_classic")
     assert check_rate(cfg) == check_rate(cfg, rate_hz=500.0, bitrate=1_000_000, shared_rpdo=False, budget=0.7)
 
 
 def test_shared_rpdo_layout():
-    r = check_rate(load_config("fivebar"), rate_hz=1000, shared_rpdo=True)
+    r = check_rate(load_config("fivebar_classic"), rate_hz=1000, shared_rpdo=True)
     rpdos = [(f.cob_id, f.dlc, f.bits_worst) for f in r.frames if f.group == "rpdo"]
     assert rpdos == [(0x210, 6, 115)]  # one frame, three 2-byte torque slots
     # the controlword travels in each drive's event-driven RPDO2 (DLC 2), not counted per cycle
@@ -151,7 +151,7 @@ def test_shared_rpdo_layout():
 
 
 def test_shared_rpdo_makes_1_khz_fit_the_wire_default_does_not():
-    cfg = load_config("fivebar")
+    cfg = load_config("fivebar_classic")
     default = check_rate(cfg, rate_hz=1000, budget=1.0, shared_rpdo=False)
     shared = check_rate(cfg, rate_hz=1000, budget=1.0, shared_rpdo=True)
     assert default.load_worst == pytest.approx(1.10825) and not default.fits
@@ -161,7 +161,7 @@ def test_shared_rpdo_makes_1_khz_fit_the_wire_default_does_not():
 
 
 def test_at_700_hz_shared_fits_the_budget_default_does_not():
-    cfg = load_config("fivebar")
+    cfg = load_config("fivebar_classic")
     default = check_rate(cfg, rate_hz=700, shared_rpdo=False)
     shared = check_rate(cfg, rate_hz=700, shared_rpdo=True)
     assert default.load_worst == pytest.approx((1105 * 700 + 3250) / 1e6)  # 0.77675
@@ -170,7 +170,7 @@ def test_at_700_hz_shared_fits_the_budget_default_does_not():
 
 
 def test_max_rate_is_the_edge_of_the_budget():
-    cfg = load_config("fivebar")
+    cfg = load_config("fivebar_classic")
     r = check_rate(cfg)
     edge = r.max_rate_hz_at_budget
     assert check_rate(cfg, rate_hz=edge * 0.999).fits
@@ -181,7 +181,7 @@ def test_max_rate_is_the_edge_of_the_budget():
 
 
 def test_bitrate_scales_time_and_load():
-    r = check_rate(load_config("fivebar"), bitrate=500_000)
+    r = check_rate(load_config("fivebar_classic"), bitrate=500_000)
     assert r.load_worst == pytest.approx((1105 * 500 + 3250) / 5e5)  # 1.1115
     assert r.order.sync_tpdo_s == pytest.approx(1640e-6)
     assert r.max_rate_hz_at_budget == pytest.approx((350000 - 3250) / 1105)  # 313.8 Hz
@@ -203,7 +203,7 @@ def test_single_link():
 
 def test_heartbeat_period_changes_the_background(tmp_path):
     p = tmp_path / "hb.toml"
-    p.write_text('base = "fivebar"\n[bus]\nheartbeat_ms = 10\n')
+    p.write_text('base = "fivebar_classic"\n[bus]\nheartbeat_ms = 10\n')
     r = check_rate(load_config(p))
     assert r.background_bits_per_s_worst == pytest.approx(5 * 65 * 100)  # 32500 bit/s
     assert r.load_worst == pytest.approx((1105 * 500 + 32500) / 1e6)
@@ -215,18 +215,18 @@ def test_heartbeat_period_changes_the_background(tmp_path):
 
 
 def test_require_fits_refuses_with_one_line():
-    r = check_rate(load_config("fivebar"), rate_hz=700)
+    r = check_rate(load_config("fivebar_classic"), rate_hz=700)
     with pytest.raises(UserError) as e:
         require_fits(r, force=False)
     assert str(e.value) == ("700 Hz needs 78 % of 1 Mbit/s (worst case), over the 70 % budget; max 630 Hz; "
                             "use --shared-rpdo, a lower rate, or --force")
     assert "\n" not in str(e.value)
     assert require_fits(r, force=True) == str(e.value)
-    assert require_fits(check_rate(load_config("fivebar")), force=False) is None
+    assert require_fits(check_rate(load_config("fivebar_classic")), force=False) is None
 
 
 def test_refusal_message_suggests_only_what_helps():
-    cfg = load_config("fivebar")
+    cfg = load_config("fivebar_classic")
     msg = over_budget_message(check_rate(cfg, bitrate=500_000))
     assert msg == ("500 Hz needs 111 % of 500 kbit/s (worst case), over the 70 % budget; max 313 Hz; "
                    "use --shared-rpdo, a higher bitrate, a lower rate, or --force")
@@ -242,7 +242,7 @@ def test_refusal_message_suggests_only_what_helps():
 ])
 def test_bad_input(kwargs, word):
     with pytest.raises(UserError, match=word):
-        check_rate(load_config("fivebar"), **kwargs)
+        check_rate(load_config("fivebar_classic"), **kwargs)
 
 
 # ----------------------------------------------------------------- the command
@@ -255,7 +255,7 @@ def run_cli(capsys, *argv: str) -> tuple[int, str, str]:
 
 
 def test_cli_json(capsys):
-    rc, out, _ = run_cli(capsys, "--json")
+    rc, out, _ = run_cli(capsys, "--json", "--config", "fivebar_classic")
     d = json.loads(out)
     assert rc == 0
     for key in ("bitrate", "rate_hz", "budget", "frames", "bits_per_cycle_worst", "load_worst", "max_rate_hz",
@@ -272,15 +272,15 @@ def test_cli_json(capsys):
 
 
 def test_cli_exit_status_and_table(capsys):
-    rc, out, _ = run_cli(capsys, "--rate", "500")
+    rc, out, _ = run_cli(capsys, "--rate", "500", "--config", "fivebar_classic")
     assert rc == 0
     assert "verdict: fits" in out and "averaged" in out
     assert any(line.startswith("SYNC") and "0x080" in line and " 55 " in line for line in out.splitlines())
-    rc, out, _ = run_cli(capsys, "--rate", "1000", "--shared-rpdo")
+    rc, out, _ = run_cli(capsys, "--rate", "1000", "--shared-rpdo", "--config", "fivebar_classic")
     assert rc == 1
     assert "verdict: over budget" in out
     assert "on controlword changes only" in out
-    rc, out, _ = run_cli(capsys, "--rate", "1000", "--shared-rpdo", "--budget", "1")
+    rc, out, _ = run_cli(capsys, "--rate", "1000", "--shared-rpdo", "--budget", "1", "--config", "fivebar_classic")
     assert rc == 0
     rc, out, _ = run_cli(capsys, "--config", "single_link", "--json", "--rate", "1500")
     assert rc == 0 and json.loads(out)["bits_per_cycle_worst"] == 455  # (455 * 1500 + 1950) / 1e6 = 68.4 %
@@ -300,3 +300,44 @@ def test_cli_bad_input_exit_2(capsys, argv):
     lines = [ln for ln in err.splitlines() if ln]
     assert len(lines) == 1 and "error" in lines[0], err
 
+
+
+# ----------------------------------------------------------------- the compact layout (the default)
+def test_default_compact_layout_carries_1_khz_within_the_budget():
+    """SYNC 55 + 3 x TPDO2 (position + velocity, DLC 8) 135 + gauge 75 + shared RPDO (DLC 6) 115 = 650 bits a
+    cycle; the statusword TPDOs (DLC 2, 75 bits) at most every 5 ms each and 5 heartbeats every 100 ms:
+    3 x 75 / 0.005 + 5 x 65 / 0.1 = 48250 bit/s in the background."""
+    r = check_rate(load_config(), rate_hz=1000)
+    assert (r.tpdo_layout, r.shared_rpdo) == ("compact", True)
+    assert [(f.cob_id, f.dlc, f.group) for f in r.frames] == [
+        (0x080, 0, "sync"), (0x184, 2, "tpdo"), (0x281, 8, "tpdo"), (0x282, 8, "tpdo"), (0x283, 8, "tpdo"),
+        (0x210, 6, "rpdo")]
+    assert r.bits_per_cycle_worst == 55 + 3 * 135 + 75 + 115 == 650
+    assert [(f.cob_id, f.dlc, f.frame.period_s) for f in r.status] == [(0x181, 2, 0.005), (0x182, 2, 0.005),
+                                                                     (0x183, 2, 0.005)]
+    assert r.background_bits_per_s_worst == pytest.approx(3 * 75 / 0.005 + 5 * 65 / 0.1)
+    assert r.load_worst == pytest.approx((650 * 1000 + 48250) / 1e6) and r.load_worst <= 0.7
+    assert r.fits and r.max_rate_hz_at_budget == pytest.approx((0.7e6 - 48250) / 650)
+    assert r.max_rate_hz_at_budget >= 1000
+    # nominal: no stuff bits, the statusword at its event timer (100 ms)
+    assert r.load_nominal == pytest.approx((538 * 1000 + 3 * 63 / 0.1 + 5 * 55 / 0.1) / 1e6)
+
+
+def test_statusword_inhibit_time_bounds_its_load(tmp_path):
+    p = tmp_path / "inhibit.toml"
+    p.write_text('base = "fivebar"\n[bus]\nstatusword_inhibit_us = 10000\n')
+    r = check_rate(load_config(p), rate_hz=1000)
+    assert r.background_bits_per_s_worst == pytest.approx(3 * 75 / 0.010 + 5 * 65 / 0.1)
+    # no inhibit time: a statusword can follow every SYNC
+    p.write_text('base = "fivebar"\n[bus]\nstatusword_inhibit_us = 0\nstatusword_event_ms = 50\n')
+    r = check_rate(load_config(p), rate_hz=1000)
+    assert r.background_bits_per_s_worst == pytest.approx(3 * 75 * 1000 + 5 * 65 / 0.1)
+    assert not r.fits
+
+
+def test_cli_busload_1_khz_default(capsys):
+    rc, out, _ = run_cli(capsys, "--rate", "1000", "--json")
+    d = json.loads(out)
+    assert rc == 0 and d["fits"] and d["load_worst"] <= 0.7 and d["max_rate_hz_at_budget"] >= 1000
+    assert d["tpdo_layout"] == "compact"
+    assert {f["cob_id"] for f in d["background"]} >= {0x181, 0x182, 0x183}

@@ -109,8 +109,8 @@ def test_bitrate_without_an_interface_still_counts(user_can, monkeypatch):
 def test_run_bitrate_is_checked_against_the_budget(user_can, tmp_path, capsys):
     cfg = load_config(None)
     report = check_rate(cfg, bitrate=125000)
-    # 1105 bits per cycle at 500 Hz alone are 442 % of 125 kbit/s (the heartbeats add a few per cent)
-    assert report.bits_per_cycle_worst == 1105 and 4.42 < report.load_worst < 4.5
+    # 650 bits per cycle at 500 Hz alone are 260 % of 125 kbit/s (heartbeats and statuswords add 39 %)
+    assert report.bits_per_cycle_worst == 650 and 2.6 < report.load_worst < 3.0
     rc = main(["run", "-b", "125000", "--log-dir", str(tmp_path / "r"), "--json"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("fivebar-hil run: error: ")

@@ -267,6 +267,14 @@ class FakeDevice:
             self.on_sync()
             out = [(spec.cob_id, codec.encode(*[self.get(i, s) for i, s in codec.keys]))
                    for spec, codec in self.tpdos if spec.transmission_type == 1]
+            # event-driven TPDOs (254/255): at SYNC, when their data changed (no inhibit time here)
+            last = self.__dict__.setdefault("_event_last", {})
+            for spec, codec in self.tpdos:
+                if spec.transmission_type in (254, 255):
+                    payload = codec.encode(*[self.get(i, s) for i, s in codec.keys])
+                    if last.get(spec.cob_id) != payload:
+                        last[spec.cob_id] = payload
+                        out.insert(0, (spec.cob_id, payload))
         for cob, payload in out:
             self.network.send_message(cob, payload)
 

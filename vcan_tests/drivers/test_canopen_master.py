@@ -20,7 +20,7 @@ from fake_canopen_devices import make_bus
 from fivebar_hil.config import load_config
 from fivebar_hil.devices import joint_scaling, master_setup
 
-CFG = load_config()
+CFG = load_config("fivebar_classic")   # the tests decode the classic layout's frames
 FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
 
 

@@ -43,11 +43,15 @@ def raw(rig):
     return bus
 
 
-def wait_until(cond, timeout=5.0):
+def wait_until(cond, timeout=5.0, rx=None):
+    """Wait for ``cond()``; a receiver driven by this thread (after ``send_sync``) is read meanwhile."""
     deadline = time.monotonic() + timeout
     while not cond():
         assert time.monotonic() < deadline, "condition not met in time"
-        time.sleep(0.002)
+        if rx is not None and rx.reads_here():
+            rx.poll(time.monotonic() + 0.002)
+        else:
+            time.sleep(0.002)
 
 
 def make_io(rig, *a, **kw) -> CyclicIO:
@@ -97,7 +101,7 @@ def test_missing_frame_holds_value_and_flags_it(rig, raw):
     assert io.wait_feedback(time.monotonic() + 5.0).complete
     io.send_sync()
     send(raw, 0x181, tpdo1(0x0233, 200, 20))          # TPDO2 (velocity) and the gauge stay silent
-    wait_until(lambda: io.arrived == 1)
+    wait_until(lambda: io.arrived == 1, rx=io.receiver)
     fb = io.wait_feedback(time.monotonic())
     assert not fb.complete and fb.missing == ("node1.tpdo2", "node4.tpdo1")
     assert fb.stale.tolist() == [True] and fb.statusword_stale.tolist() == [False] and fb.strain_stale
@@ -126,7 +130,7 @@ def test_malformed_frames_counted_not_decoded(rig, raw):
     send(raw, 0x182, b"", is_remote_frame=True, dlc=8)                 # RTR on a TPDO COB-ID
     send(raw, 0x183, tpdo1(0x0237, 3, 3), ext=True)                    # 29-bit ID, same number
     send(raw, 0x184, b"\x01\x02\x03")                                  # gauge frame too long
-    wait_until(lambda: sum(io.bad_frames) == 4)                         # frames are handled in order
+    wait_until(lambda: sum(io.bad_frames) == 4, rx=io.receiver)                         # frames are handled in order
     fb = io.wait_feedback(time.monotonic())
     assert fb.bad == 4 and not fb.complete
     assert fb.missing == ("node1.tpdo1", "node2.tpdo1", "node3.tpdo1", "node4.tpdo1")
@@ -215,11 +219,9 @@ def test_late_and_duplicate_frames_counted(rig, raw):
     io.send_sync()
     send(raw, 0x181, tpdo1(0x0237, 1, 0))
     send(raw, 0x181, tpdo1(0x0237, 2, 0))
-    wait_until(lambda: io.duplicate_frames == 1)
+    wait_until(lambda: io.duplicate_frames == 1, rx=io.receiver)
     fb = io.wait_feedback(time.monotonic())
     assert fb.missing == ("node1.tpdo2",)
     send(raw, 0x281, struct.pack("<i", 0))           # after the feedback was taken
-    deadline = time.monotonic() + 5.0
-    while io.late_frames == 0 and time.monotonic() < deadline:
-        time.sleep(0.005)
+    wait_until(lambda: io.late_frames > 0, rx=io.receiver)   # the loop reads it between cycles
     assert io.late_frames == 1 and io.duplicate_frames == 1

@@ -15,7 +15,7 @@ from drivers.objects import DUMMY_INT16, SHARED_RPDO_COB_ID, Obj, drive_tpdos, g
 from fivebar_hil.config import load_config
 from fivebar_hil.devices import drive_setup, gauge_setup
 
-CFG = load_config()
+CFG = load_config("fivebar_classic")   # the tests check the classic layout's SDO sequence
 FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
 
 

@@ -5,8 +5,10 @@ The embedded plant's virtual channel is named by ``$FIVEBAR_HIL_EMBEDDED_CHANNEL
 and can put frames on it (an EMCY, error frames) after a given number of SYNCs -- the run
 clock of the fault specs: SYNC n (1-based, start-up SYNCs included) at ``(n - 1) * P``.
 
+The runs use the packaged ``fivebar_classic`` robot (the classic PDO layout; the default
+compact layout has its own fault tests in ``test_compact_layout.py``).
 The run's ``can.log`` is read back with python-can's ``LogReader`` and decoded here from
-the CiA 301/402 default layouts, written out independently of ``drivers/``: drive RPDO1
+the CiA 301/402 classic layout, written out independently of ``drivers/``: drive RPDO1
 (0x200 + n) = controlword u16, target torque i16 (per-mille of rated torque); drive TPDO1
 (0x180 + n) = statusword u16, position i32, torque actual i16.
 """
@@ -105,6 +107,8 @@ class BusAgent:
 def run_cli(log_dir: Path, *args: str) -> tuple[int, dict, str]:
     """``fivebar-hil run --json --no-plots`` in this process: (exit status, summary, stderr)."""
     out, err = io.StringIO(), io.StringIO()
+    if "--config" not in args:
+        args = ("--config", "fivebar_classic", *args)
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         rc = main(["run", "--log-dir", str(log_dir), "--json", "--no-plots", *args])
     lines = out.getvalue().strip().splitlines()

@@ -45,6 +45,8 @@ from master_fault_rig import hook_session, read_trace, run_cli
 P = load_config("fivebar").bus.period
 STEP = math.ceil(QUICK_STOP_SLOPE * P)          # per-mille per SYNC of the plant's quick-stop ramp
 TOLERANT = ("--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0")
+#: the trace is decoded in the classic layout (master_fault_rig)
+CLASSIC = ("--config", "fivebar_classic")
 
 
 class Child:
@@ -95,7 +97,7 @@ class Child:
 def _start(tmp_path: Path, name: str, *extra: str, realtime: bool = True) -> tuple[Child, Path]:
     d = tmp_path / name
     pace = ["--realtime", "--duration", "5", *TOLERANT] if realtime else ["--duration", "60"]
-    child = Child([*pace, "--log-dir", str(d), "--json", "--no-plots", *extra], tmp_path)
+    child = Child([*pace, "--log-dir", str(d), "--json", "--no-plots", *CLASSIC, *extra], tmp_path)
     return child, d
 
 

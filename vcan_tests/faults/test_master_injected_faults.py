@@ -28,7 +28,7 @@ import master_fault_rig as rig
 from master_fault_rig import hook_session, read_trace, run_cli, stop_trace
 from fivebar_hil.devices import joint_scaling
 
-CFG = load_config("fivebar")
+CFG = load_config("fivebar_classic")
 P = CFG.bus.period
 STEP = math.ceil(QUICK_STOP_SLOPE * P)
 AT = 0.3
@@ -191,7 +191,7 @@ def test_joint_speed_over_its_bound_stops(tmp_path, monkeypatch):
 
 def test_joint_pushed_past_its_limit_stops(tmp_path, monkeypatch):
     cfg = tmp_path / "narrow.toml"
-    cfg.write_text('base = "fivebar"\n[[joints]]\n[[joints]]\nposition_max = 0.79\n')   # joint 2 holds at 0.785
+    cfg.write_text('base = "fivebar_classic"\n[[joints]]\n[[joints]]\nposition_max = 0.79\n')   # joint 2 holds at 0.785
     hook_session(monkeypatch, at_cycle=200, action=_push(2, 4.5))     # under its speed bound (4.8 rad/s)
     rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--trajectory", "hold", "--config", str(cfg))
     assert rc == 1

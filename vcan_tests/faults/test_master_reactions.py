@@ -31,7 +31,7 @@ from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
 import master_fault_rig as rig
 from master_fault_rig import BusAgent, hook_session, read_trace, run_cli, stop_trace, syncs_between
 
-CFG = load_config("fivebar")
+CFG = load_config("fivebar_classic")
 P = CFG.bus.period
 STEP = math.ceil(QUICK_STOP_SLOPE * P)          # per-mille per SYNC of the plant's quick-stop ramp
 

@@ -33,7 +33,7 @@ import master_fault_rig as rig
 from master_fault_rig import hook_session, read_trace, run_cli
 from fivebar_hil.devices import joint_scaling
 
-CFG = load_config("fivebar")
+CFG = load_config("fivebar_classic")
 SECONDS = 10.0
 RATE = 5000.0
 STEP = math.ceil(QUICK_STOP_SLOPE * CFG.bus.period)

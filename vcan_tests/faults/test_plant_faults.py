@@ -189,11 +189,11 @@ class Rig:
 
 @pytest.fixture
 def rig(can_interface: str, can_channel: str) -> Iterator[Callable[..., Rig]]:
-    """``start(*specs, config="fivebar", late_rpdo_limit=0, enable=True, seed=0) -> Rig``: plant with those
+    """``start(*specs, config="fivebar_classic", late_rpdo_limit=0, enable=True, seed=0) -> Rig``: plant with those
     faults, master started up (drives OPERATION ENABLED unless ``enable=False``)."""
     rigs: list[Rig] = []
 
-    def start(*specs: str, config: str = "fivebar", late_rpdo_limit: int = 0, enable: bool = True,
+    def start(*specs: str, config: str = "fivebar_classic", late_rpdo_limit: int = 0, enable: bool = True,
               seed: int = 0) -> Rig:
         cfg = load_config(config)
         plant_bus = can.Bus(interface=can_interface, channel=can_channel)

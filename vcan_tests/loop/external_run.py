@@ -1,6 +1,6 @@
 """Start `fivebar-hil plant` as its own process on a bus, run `fivebar-hil run` against it, print the run's JSON.
 
-Usage: python external_run.py --interface IFACE --channel CH [run options...]
+Usage: python external_run.py --interface IFACE --channel CH [--command run|timing] [options...]
 The plant process is stopped with SIGTERM at the end; its exit status is reported too.
 """
 import json
@@ -15,10 +15,14 @@ def main() -> int:
     args = sys.argv[1:]
     iface = args[args.index("--interface") + 1]
     chan = args[args.index("--channel") + 1]
-    rest = [a for i, a in enumerate(args) if a not in ("--interface", "--channel")
-            and (i == 0 or args[i - 1] not in ("--interface", "--channel"))]
+    command = args[args.index("--command") + 1] if "--command" in args else "run"
+    plant_args = args[args.index("--plant-args") + 1].split() if "--plant-args" in args else []
+    own = ("--interface", "--channel", "--command", "--plant-args")
+    rest = [a for i, a in enumerate(args) if a not in own and (i == 0 or args[i - 1] not in own)]
     exe = [sys.executable, "-m", "fivebar_hil.cli"]
-    plant = subprocess.Popen(exe + ["plant", "-i", iface, "-c", chan], stderr=subprocess.PIPE, text=True)
+    # the simulated drives answer at once on a loaded machine (SCHED_FIFO where permitted), as real ones do
+    plant = subprocess.Popen(exe + ["plant", "-i", iface, "-c", chan, "--realtime", *plant_args],
+                             stderr=subprocess.PIPE, text=True)
     ready = threading.Event()
     lines: list[str] = []
 
@@ -34,7 +38,8 @@ def main() -> int:
         print(json.dumps({"error": "plant not ready", "plant_stderr": lines[-5:]}))
         return 1
     t0 = time.monotonic()
-    r = subprocess.run(exe + ["run", "-i", iface, "-c", chan, "--json", "--no-plots", *rest],
+    extra = ["--no-plots"] if command == "run" else []
+    r = subprocess.run(exe + [command, "-i", iface, "-c", chan, "--json", *extra, *rest],
                        capture_output=True, text=True, timeout=600)
     plant.send_signal(signal.SIGTERM)
     try:

@@ -6,6 +6,7 @@ namespace (loopback only) on python-can's udp_multicast interface.
 """
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -37,7 +38,7 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
         problem = _namespace_problem()
         if problem:
             pytest.skip(f"no cross-process bus: {problem}")
-        inner = " ".join(py + ["--interface", "udp_multicast", "--channel", GROUP, *run_args])
+        inner = " ".join(shlex.quote(a) for a in py + ["--interface", "udp_multicast", "--channel", GROUP, *run_args])
         cmd = ["unshare", "-n", "sh", "-c", f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {inner}"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=HERE)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -61,4 +62,23 @@ def test_run_against_plant_process(can_interface, can_channel, cross_process, tm
     assert s["tracking_rms_rad"][1] < 0.02 and s["tracking_rms_rad"][2] < 0.02, s
     # no plant truth across processes
     assert "residual_vibration_rms_m" not in s
+    assert out["plant_rc"] == 0, out
+
+
+def test_timing_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
+    """`fivebar-hil timing -i/-c` measures the loop against a plant in its own process (no embedded-only option)."""
+    out = _external_run(can_interface, can_channel, cross_process, "--command", "timing",
+                        "--plant-args", "--late-rpdo-limit 0", "--rate", str(RATE), "--duration", str(SECONDS),
+                        "--report", str(tmp_path / "timing"), "--max-missing-cycles", str(MISSING))
+    rep = out["summary"]
+    assert rep is not None, out
+    assert out["run_rc"] in (0, 1), out            # the verdict depends on the machine; the measurement runs
+    assert rep["conditions"]["stopped_by"] == "completed", rep
+    assert rep["samples"] == RATE * SECONDS
+    assert rep["conditions"]["interface"] != "virtual (embedded plant)"
+    fb = rep["metrics"]["feedback_latency_us"]
+    cmd = rep["metrics"]["command_latency_us"]
+    assert fb["n"] > RATE * SECONDS // 2 and 0 < fb["p50"] < cmd["p50"], rep["metrics"]
+    assert "rpdo_arrival_us" not in rep["metrics"]      # seen by the drives only on the embedded plant
+    assert (tmp_path / "timing" / "timing.json").exists()
     assert out["plant_rc"] == 0, out

@@ -105,8 +105,8 @@ def test_run_directory_contents(acceptance):
     msgs = list(can.LogReader(str(d / "can.log")))
     syncs = sum(1 for m in msgs if m.arbitration_id == 0x080)
     assert syncs >= len(rows)  # start-up and safe stop cycle too
-    # every cycle carries one RPDO per drive (controlword + torque) after the SYNC
-    rpdo1 = [m for m in msgs if m.arbitration_id == 0x201]
+    # every cycle carries the shared RPDO (the three torques) after the SYNC (the default compact layout)
+    rpdo1 = [m for m in msgs if m.arbitration_id == 0x210 and len(m.data) == 6]
     assert len(rpdo1) >= len(rows)
     # the summary on disk is the printed one
     assert json.loads((d / "summary.json").read_text())["cycles"] == len(rows)
@@ -136,7 +136,7 @@ def test_single_link_rig_runs(capsys, tmp_path):
     (["--trajectory", "nonexistent-move"], "trajectory 'nonexistent-move'"),
     (["--rate", "-5"], "--rate -5"),
     (["--duration", "0"], "--duration 0"),
-    (["--rate", "1000"], "over the 70 % budget"),
+    (["--rate", "1100"], "over the 70 % budget"),
 ])
 def test_bad_arguments_one_line_no_motion(capsys, tmp_path, args, needle):
     rc = main(["run", "--log-dir", str(tmp_path / "bad"), *args])

@@ -118,6 +118,7 @@ def test_inject_fault_and_divergence(sim_and_master):
     sim.mechanics.step = blow_up
     mark = m.log.mark()
     m.drive_cycle([1], 0x0F, 300)
+    sim.truth()       # that SYNC's step is integrated when the next command arrives or the state is read
     m.wait_emcy(1, EMCY_SIMULATION_DIVERGED, mark)
     fb = m.drive_cycle([1], 0x0F, 300)[1]
     assert sw_state(fb[0]) == "FAULT" and fb[2] == 0

@@ -81,7 +81,7 @@ def test_bad_budget_file_cli_one_line(capsys, tmp_path):
 
 
 def test_rate_over_bus_budget_refused(capsys, tmp_path):
-    rc = main(["timing", "--report", str(tmp_path / "x"), "--rate", "1000"])
+    rc = main(["timing", "--report", str(tmp_path / "x"), "--rate", "1100"])   # max 1002 Hz at the 70 % budget
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and "over the 70 % budget" in err[-1]
 
@@ -91,6 +91,10 @@ def test_default_budget_from_period_and_wire_times():
     assert b.command_latency_us == pytest.approx(2000 - 285 - 100)
     assert b.feedback_latency_us == pytest.approx(820 + 400)
     assert b.sync_lateness_us == pytest.approx(200) and b.compute_us == pytest.approx(500)
+    assert b.deadline_misses == 0
+    # deadline misses: at most 0.1 % of the cycles measured
+    assert default_budget(0.001, 115e-6, 535e-6, n_cycles=10000).deadline_misses == 10
+    assert default_budget(0.001, 115e-6, 535e-6, n_cycles=999).deadline_misses == 0
 
 
 def test_stats_and_evaluate_against_numpy():
