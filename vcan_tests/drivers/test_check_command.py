@@ -82,8 +82,8 @@ def test_embedded_plant_matches_and_nothing_is_written(rig, plant, capsys):
     assert drive["heartbeat_ms"]["expected"] == 100 and drive["sync_window_us"]["expected"] == 1800
     assert all(n["nmt_state"] == "PRE-OPERATIONAL" for n in res["nodes"])   # from their heartbeats
     assert drive["mapping"]["mode"] == "write"
-    assert drive["mapping"]["expected"]["tpdo"][0] == ("tpdo1: COB-ID 0x181, type 255, inhibit 5000 us, event timer 100 ms, "
-                                                      "[6041:00/16]")            # the compact layout
+    tp = drive["mapping"]["expected"]["tpdo"]                                      # the compact layout
+    assert tp[0] == "tpdo1: COB-ID 0x181, type 255, inhibit 5000 us, event timer 100 ms, [6041:00/16]"
     assert drive["mapping"]["expected"]["tpdo"][1] == "tpdo2: COB-ID 0x281, type 1, [6064:00/32 606C:00/32]"
     # the bus load of the configured layout: the same report as `fivebar-hil busload --json`
     assert res["busload"] == json.loads(json.dumps(check_rate(load_config(None)).as_dict()))
