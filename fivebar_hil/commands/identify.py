@@ -137,7 +137,8 @@ def run(args: argparse.Namespace) -> int:
         except Exception as e:  # noqa: BLE001 - the numbers are out; a plot is not worth a traceback
             print(f"warning: plot not written: {e}", file=sys.stderr)
     if args.json:
-        print(json.dumps(out))
+        files = {"config": out.get("config_written"), "plot": out.get("plot")}
+        print(json.dumps({**out, "files": {k: v for k, v in files.items() if v}}))
         return 0
     print(f"identified from {d} ({ident.fit['samples']} cycles at {rate:g} Hz, R^2 {ident.fit['r2']:.6f}):")
     for i, (m, fc) in enumerate(zip(ident.modes, ident.config_hz)):

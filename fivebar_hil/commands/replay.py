@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         except Exception as e:  # noqa: BLE001 - the numbers are out; a plot is not worth a traceback
             print(f"warning: plot not written: {e}", file=sys.stderr)
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps({**out, "files": {"plot": out["plot"]} if out.get("plot") else {}}))
     else:
         print(f"replay of {d} with {res.controller}: {res.cycles} cycles (from SYNC {res.start_sync + 1}), "
               f"{int(res.held.sum())} on the stale path")
