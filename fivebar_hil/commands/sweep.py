@@ -48,8 +48,9 @@ def run(args: argparse.Namespace) -> int:
     from ..sweep import (Progress, parse_param, plot_parameters, plot_stability, points_of, run_sweep,
                          stability_map, write_table)
 
-    if isinstance(args.seed, bool) or args.seed < 0:
-        raise UserError(f"--seed {args.seed}: must be a whole number >= 0")
+    from ..session import check_seed
+
+    check_seed(args.seed)                       # the same rule and message as run, timing and plant
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers {args.workers}: must be >= 1")
     if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
