@@ -1,0 +1,206 @@
+"""A run's memory does not grow with its length: the log streams, the references come a chunk at a time."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import fivebar_hil.runlog as runlog
+from fivebar_hil.control import REF_CHUNK
+from fivebar_hil.loop import log_columns
+from fivebar_hil.runlog import CycleLog, RunStats, plot_columns
+from fivebar_hil.session import Session, SessionOptions
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _robust_config(tmp_path: Path) -> str:
+    """The default robot with heartbeat consumer times of 10 s: a loaded machine may starve the heartbeat
+    threads of a lockstep run for longer than 300 ms; what is measured here is memory."""
+    path = tmp_path / "robot.toml"
+    path.write_text('base = "fivebar"\n[bus]\nheartbeat_consumer_ms = 10000\n')
+    return str(path)
+
+
+def _fill_log(d: Path, rows: int, seed: int = 0) -> tuple[int, CycleLog]:
+    """Record ``rows`` random rows into a fresh log, draining as the writer would; (peak traced bytes, log)."""
+    d.mkdir()
+    cols = log_columns(3)
+    index = {c: i for i, c in enumerate(cols)}
+    rng = np.random.default_rng(seed)
+    log = CycleLog(d, cols, flush_interval=3600.0, stats=RunStats(index, 3, window_start=1.0),
+                   plot_columns=plot_columns(3), plot_points=500, ring_rows=256)
+    tracemalloc.start()
+    try:
+        for k in range(rows):
+            row = rng.normal(size=len(cols))
+            row[index["t"]] = k * 0.002
+            log.record(row)
+            if k % 50 == 49:
+                log._drain()
+        log._drain()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    log.close()
+    return peak, log
+
+
+def test_cycle_log_memory_does_not_grow_with_the_rows(tmp_path):
+    short, log_s = _fill_log(tmp_path / "short", 2_000)
+    long, log_l = _fill_log(tmp_path / "long", 20_000)
+    # ten times the rows, not more memory (the 20 000 rows alone are 5.3 MB as floats)
+    assert long <= short * 1.15 + 200_000, (short, long)
+    for log, n in ((log_s, 2_000), (log_l, 20_000)):
+        with open(log.dir / "cycles.csv") as f:
+            assert sum(1 for _ in f) == n + 1
+        assert log.dropped == 0 and log.stats.rows == n
+        data, stride = log.plot_data()
+        assert len(data["t"]) <= 1000 and stride >= n // 1000
+        assert np.all(np.diff(data["t"]) == pytest.approx(0.002 * stride))
+
+
+def test_running_statistics_are_exact(tmp_path):
+    """The streamed RMS equals math.fsum over the rows read back from cycles.csv (9 significant digits)."""
+    _, log = _fill_log(tmp_path / "s", 3_000, seed=4)
+    rows = list(csv.DictReader(open(log.dir / "cycles.csv")))
+    for j, got in enumerate(log.stats.tracking_rms()):
+        e = [float(r[f"q{j + 1}"]) - float(r[f"q{j + 1}_ref"]) for r in rows]
+        want = math.sqrt(math.fsum(x * x for x in e) / len(e))
+        assert got == pytest.approx(want, rel=1e-7)
+    tip = log.stats.tip()
+    tt = np.array([float(r["tip_true"]) for r in rows])
+    te = np.array([float(r["tip_est"]) for r in rows])
+    t = np.array([float(r["t"]) for r in rows])
+    assert tip["peak_vibration_m"] == pytest.approx(np.max(np.abs(tt)), rel=1e-8)
+    assert tip["estimation_rms_m"] == pytest.approx(math.sqrt(math.fsum((te - tt) ** 2) / len(tt)), rel=1e-7)
+    w = (t >= 1.0) & (t < 2.0)
+    assert tip["residual_vibration_rms_m"] == pytest.approx(math.sqrt(math.fsum(tt[w] ** 2) / w.sum()), rel=1e-7)
+
+
+def test_exact_sums_do_not_depend_on_the_blocks():
+    rng = np.random.default_rng(1)
+    x = (rng.normal(size=5000) * 10.0 ** rng.integers(-8, 8, 5000)).tolist()
+    a, b = runlog.ExactSum(), runlog.ExactSum()
+    a.add_many(x)
+    for i in range(0, len(x), 37):
+        b.add_many(x[i:i + 37])
+    assert a.value == b.value == math.fsum(x)
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("refs")
+    return Session(SessionOptions(config=_robust_config(d), duration=1e9, log_dir=str(d / "run")))
+
+
+def test_references_memory_independent_of_the_run_length(session):
+    mgr = session.manager
+    peaks = []
+    for n in (1_000, 10 ** 12):
+        tracemalloc.start()
+        try:
+            mgr.prepare(n)
+            peaks.append(tracemalloc.get_traced_memory()[1])
+        finally:
+            tracemalloc.stop()
+    assert peaks[1] <= peaks[0] * 1.1 + 50_000, peaks
+
+
+def test_references_chunked_equal_the_trajectory(session):
+    """Through the refills of a run longer than the trajectory, every cycle's reference is the trajectory's."""
+    mgr = session.manager
+    P = mgr.period
+    n = 4 * REF_CHUNK + int(session.trajectory.duration / P) + 7
+    mgr.prepare(n)
+    ks = np.arange(n + 1)
+    q, qd, qdd = session.trajectory.sample_many(ks * P)
+    for k in range(n):
+        r = mgr.reference(k + 1)
+        np.testing.assert_array_equal(r.q, q[k + 1])
+        np.testing.assert_array_equal(r.qd, qd[k + 1])
+        np.testing.assert_array_equal(r.qdd, qdd[k + 1])
+        assert mgr.reference(k).q.tolist() == q[k].tolist()
+        mgr.refill(k)
+        assert len(mgr._ref[0]) <= 3 * REF_CHUNK
+    assert mgr._ref_base > 0                                   # old chunks were dropped
+
+
+def test_lockstep_run_memory_independent_of_its_duration(tmp_path, monkeypatch):
+    """The traced peak of a whole run (start-up, loop, safe stop) for 500 and for 3 000 cycles."""
+    monkeypatch.setattr(runlog, "PLOT_POINTS", 200)       # the plots' copy stays at its bound in both runs
+    monkeypatch.setattr(runlog, "RING_ROWS", 512)
+    config = _robust_config(tmp_path)
+    peaks = {}
+    for n in (500, 3_000):
+        s = Session(SessionOptions(config=config, duration=n / 500, trajectory="hold",
+                                   log_dir=str(tmp_path / f"r{n}")))
+        tracemalloc.start()
+        try:
+            res = s.execute()
+            peaks[n] = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert res.stopped_by == "completed" and res.cycles == n
+    # 2 500 cycles more: the old preallocated table and references would be 0.9 MB of that
+    assert peaks[3_000] - peaks[500] < 300_000, peaks
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def _lines(path: Path) -> int:
+    try:
+        with open(path, "rb") as f:
+            return sum(1 for _ in f) - 1
+    except FileNotFoundError:
+        return 0
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc for the RSS")
+def test_run_of_1e9_seconds_starts_streams_and_stops_on_sigint(tmp_path):
+    d = tmp_path / "r"
+    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    p = subprocess.Popen([sys.executable, "-m", "fivebar_hil.cli", "run", "--duration", "1e9", "--no-plots",
+                          "--json", "--log-dir", str(d), "--config", _robust_config(tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    err: list[str] = []
+    reader = threading.Thread(target=lambda: err.extend(p.stderr), daemon=True)
+    reader.start()
+    try:
+        def until(rows: int) -> int:
+            while _lines(d / "cycles.csv") < rows:
+                assert p.poll() is None, "".join(err)
+                time.sleep(0.05)
+            return _rss_kb(p.pid)
+
+        rss0 = until(2_000)
+        rss1 = until(8_000)
+        p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    reader.join(5)
+    assert p.returncode == 130, "".join(err)
+    assert "MemoryError" not in "".join(err) and "Traceback" not in "".join(err)
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["stopped_by"] == "SIGINT" and s["cycles"] >= 8_000
+    assert s["cycles"] == _lines(d / "cycles.csv")
+    # 6000 cycles more, no more memory (the old preallocated table alone was 116 TiB)
+    assert rss1 - rss0 < 8_000, (rss0, rss1)
