@@ -1,4 +1,4 @@
-"""Memory of a long run: `python vcan_tests/runs/measure_rss.py SECONDS [--lockstep] [run options...]`.
+"""Memory of a long run: `python vcan_tests/run_integrity/measure_rss.py SECONDS [--lockstep] [run options...]`.
 
 Starts `fivebar-hil run --realtime --duration SECONDS --no-plots --json [options]` (without `--realtime`
 with `--lockstep`), reads the process's resident set size (VmRSS, /proc) once a second with the rows
