@@ -49,6 +49,8 @@ import numpy as np
 
 #: rows the loop can record ahead of the writer (16384 rows: 33 s at 500 Hz, 4.3 MB at 33 columns)
 RING_ROWS = 16384
+#: rows formatted and written at a time (a writer that fell behind catches up in blocks of this size)
+DRAIN_ROWS = 1024
 #: the plots keep at most twice this many rows (every stride-th cycle)
 PLOT_POINTS = 10000
 #: columns written with a fixed number of decimals instead of 9 significant digits
@@ -314,8 +316,8 @@ class CycleLog:
 
     # ---------------------------------------------------------------- writer
     def _take(self) -> np.ndarray:
-        """A copy of the rows recorded since the last take (frees their ring slots)."""
-        end = self.n
+        """A copy of the rows recorded since the last take, at most :data:`DRAIN_ROWS` (frees their ring slots)."""
+        end = min(self.n, self._taken + DRAIN_ROWS)
         a, b = self._taken % self._ring, end % self._ring
         if end - self._taken == 0:
             return self.data[:0].copy()
@@ -330,8 +332,10 @@ class CycleLog:
         with self._io_lock:
             if self._closed:
                 return
-            block = self._take()
-            if len(block):
+            while True:             # a block of at most DRAIN_ROWS at a time: a bounded text buffer
+                block = self._take()
+                if not len(block):
+                    break
                 _write_all(self._csv, self._csv_lines(block).encode())
                 self._written += len(block)
                 if self.stats is not None:
