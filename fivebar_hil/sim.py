@@ -249,6 +249,12 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     last_q: list[float] | None = None
     last_tau = np.zeros(n)
     bad_run = 0
+    # the values are gathered in this order; cycles.csv's columns may be another (or have more, left empty)
+    mine = ["t", "cycle", "sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "miss",
+            "held"] + [f"{c}{j}{s}" for j in range(1, n + 1)
+                       for c, s in (("q", ""), ("qd", ""), ("q", "_ref"), ("tau", ""), ("tau", "_actual"),
+                                    ("q", "_true"), ("tau", "_plant"))] + ["strain", "tip_est", "tip_true"]
+    order = None if mine == cols else [mine.index(c) if c in mine else -1 for c in cols]
     tip_of, strain_of = _readouts(mech)
     N = mech.n
     substeps = mech.substeps(P)
@@ -353,8 +359,8 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
             qa, ra, ta, qt = fb.torque.tolist(), out.q_ref.tolist(), tl, x
             for j in range(n):
                 row += (ql[j], qdl[j], ra[j], ta[j], qa[j], qt[j], tau[j])
-            row += (fb.strain, out.tip_estimate, tip_true, nan)      # t_epoch: no SYNC was sent
-            rows.append(row)
+            row += (fb.strain, out.tip_estimate, tip_true)
+            rows.append(row if order is None else [row[i] if i >= 0 else nan for i in order])
             res.cycles = k + 1
         # RPDO bytes -> the drives' latched targets
         frames = dict(zip(tx_cobs, io.encode(tau_cmd, cws)))
