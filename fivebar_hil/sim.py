@@ -175,6 +175,8 @@ def _setup(cfg: RobotConfig, trajectory: str, duration: float | None) -> _Setup:
     key = (cfg, trajectory, duration)
     s = _SETUP_CACHE.get(key)
     if s is None:
+        if len(_SETUP_CACHE) >= 16:          # a sweep designing per point (--matched): keep memory bounded
+            _SETUP_CACHE.clear()
         torque_fn, limit = rigid_torque_check(cfg)
         traj, _ = trajectory_from_spec(trajectory, cfg, torque_fn, limit)
         d = duration if duration is not None else traj.duration

@@ -125,12 +125,18 @@ def plant_for(base: RobotConfig, params: dict[str, float]) -> RobotConfig:
 
 
 def run_point(params: dict[str, float], seed: int, config: str | None = None, trajectory: str = "pick-and-place",
-              duration: float | None = None, baseline: bool = True) -> dict[str, Any]:
-    """One point: the summary with damping (as ``run --json``), the ``--no-damping`` baseline, the reduction."""
+              duration: float | None = None, baseline: bool = True, matched: bool = False) -> dict[str, Any]:
+    """One point: the summary with damping (as ``run --json``), the ``--no-damping`` baseline, the reduction.
+
+    ``matched``: the controller is designed on the point's plant description (the simplified-model design
+    for that plant: what is left is the effect of the terms the design model drops), else on ``config``.
+    """
     from .sim import simulate
 
     cfg = load_config(config)
     plant = plant_for(cfg, params)
+    if matched:
+        cfg = plant
     rate = params.get("rate_hz")
     t0 = time.process_time()
     on = simulate(cfg, plant_config=plant, rate=rate, trajectory=trajectory, duration=duration, seed=seed)
@@ -197,10 +203,11 @@ class Progress:
 
 def run_sweep(points: list[dict[str, float]], seed: int, *, config: str | None = None,
               trajectory: str = "pick-and-place", duration: float | None = None, baseline: bool = True,
+              matched: bool = False,
               scheduler: str | None = None, workers: int | None = None,
               progress: Callable[[int], None] | None = None) -> SweepResult:
     """Run every point (plant seed ``seed + i``) in a local process pool, or on the Dask cluster at ``scheduler``."""
-    tasks = [(p, seed + i, config, trajectory, duration, baseline) for i, p in enumerate(points)]
+    tasks = [(p, seed + i, config, trajectory, duration, baseline, matched) for i, p in enumerate(points)]
     results: list[dict[str, Any] | None] = [None] * len(tasks)
     t0 = time.monotonic()
     if scheduler is not None:
@@ -354,15 +361,20 @@ def stability_map(config: str | None, payloads: list[float], ei_scales: list[flo
     q2s = np.linspace(j2.position_min, j2.position_max, n2)
     q3s = np.linspace(j3.position_min, j3.position_max, n3)
     radius = np.zeros((len(ei_scales), len(payloads), n2, n3))
+    hz = np.zeros_like(radius)
     for e, es in enumerate(ei_scales):
         for i, m in enumerate(payloads):
             plant = plant_for(cfg, {"payload_mass": m, "ei_scale": es})
             for a, q2 in enumerate(q2s):
                 for b, q3 in enumerate(q3s):
-                    radius[e, i, a, b] = closed_loop_radius(plant, design, host, float(q2), float(q3)).radius
+                    pt = closed_loop_radius(plant, design, host, float(q2), float(q3))
+                    radius[e, i, a, b], hz[e, i, a, b] = pt.radius, pt.slowest_hz
     return {"payload_mass": [float(m) for m in payloads], "ei_scale": [float(v) for v in ei_scales],
             "q2": q2s.tolist(), "q3": q3s.tolist(), "radius": radius.tolist(),
-            "max_radius": radius.max(axis=(2, 3)).tolist()}
+            "max_radius": radius.max(axis=(2, 3)).tolist(),
+            # frequency (Hz) of the eigenvalue of largest modulus: ~0 for the slow rigid/integral modes, a
+            # modal frequency for a vibration that grows or decays slowest
+            "dominant_hz": hz.tolist()}
 
 
 def plot_stability(smap: dict[str, Any], path: Path) -> Path:

@@ -36,6 +36,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--trajectory", default="pick-and-place", help="the move of every point")
     p.add_argument("--duration", type=float, default=None, help="run length in s (default: the trajectory's)")
     p.add_argument("--no-baseline", action="store_true", help="skip the runs without damping (no reduction)")
+    p.add_argument("--matched", action="store_true",
+                   help="design the controller on each point's plant (the design error left: the dropped terms)")
     p.add_argument("--stability-grid", type=int, default=7, metavar="N",
                    help="N x N (q2, q3) points of the stability map (0: no map)")
     p.add_argument("--out", default=None, metavar="DIR", help="output directory (default runs/sweep-<date-time>)")
@@ -68,14 +70,15 @@ def run(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"--out {out}: cannot create the directory: {e.strerror}") from None
-    bar = Progress(len(points), quiet=args.json)
+    bar = Progress(len(points))          # on stderr: the JSON goes to stdout
     res = run_sweep(points, args.seed, config=args.config, trajectory=args.trajectory, duration=args.duration,
-                    baseline=not args.no_baseline, scheduler=args.scheduler, workers=args.workers,
+                    baseline=not args.no_baseline, matched=args.matched, scheduler=args.scheduler,
+                    workers=args.workers,
                     progress=bar.step)
     files = {"table": str(write_table(res, names, out))}
     doc: dict[str, Any] = {"runs": res.runs, "wall_s": round(res.wall_s, 3), "runs_per_min": res.runs_per_min,
                            "points_count": len(res.points), "where": res.where, "workers": res.workers,
-                           "params": [vars(s) for s in specs], "seed": args.seed,
+                           "params": [vars(s) for s in specs], "seed": args.seed, "matched": args.matched,
                            "points": [{"params": p["params"], "seed": p["seed"], "summary": p["summary"],
                                        **({"baseline": p["baseline"], "reduction": p["reduction"]}
                                           if "baseline" in p else {})} for p in res.points]}
