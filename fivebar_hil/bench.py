@@ -202,7 +202,9 @@ def _floor_frames(cfg) -> tuple[list, list]:
 
     from drivers.cycle import cycle_frames
 
-    frames = cycle_frames(cfg)
+    from .devices import master_setup
+
+    frames = cycle_frames(master_setup(cfg))
     tpdos = [can.Message(arbitration_id=f.cob_id, is_extended_id=False, data=bytes(f.dlc))
              for f in frames if f.group == "tpdo"]
     rpdo = [can.Message(arbitration_id=f.cob_id, is_extended_id=False, data=bytes(f.dlc))
