@@ -100,10 +100,15 @@ class _Cycle:
     tpdo: dict[int, can.Message] = field(default_factory=dict)
     rpdo: dict[int, can.Message] = field(default_factory=dict)
     bad: int = 0
+    #: event-driven TPDOs (a statusword sent on change) received in the cycle, in order
+    status: list = field(default_factory=list)
+    #: RPDOs after the cycle's commands (the safe stop's first frames), in order
+    after: list = field(default_factory=list)
 
 
 def read_cycles_from_log(path: Path, tpdo_ids: set[int], rpdo_ids: set[int],
-                         sizes: dict[int, int], strict_order: bool = True) -> list[_Cycle]:
+                         sizes: dict[int, int], strict_order: bool = True,
+                         status_ids: set[int] | None = None) -> list[_Cycle]:
     """The trace's cycles, one per SYNC (see the module docstring).
 
     ``strict_order``: a cycle's TPDOs are the frames before its first RPDO; else every TPDO up to the
@@ -130,15 +135,27 @@ def read_cycles_from_log(path: Path, tpdo_ids: set[int], rpdo_ids: set[int],
     syncs = [m.timestamp for m in msgs if m.arbitration_id == SYNC_COB_ID and len(m.data) <= 1]
     cycles = [_Cycle() for _ in syncs]
     frames: list[tuple[int, can.Message]] = []
+    status_ids = status_ids or set()
     for m in msgs:
         cid = m.arbitration_id
         if cid in rpdo_ids or cid in tpdo_ids:
             k = bisect.bisect_right(syncs, m.timestamp) - 1
             if k >= 0:
                 frames.append((k, m))
+        elif cid in status_ids and cycles:
+            # an event-driven TPDO counts from when it arrived; before the first SYNC: for the first cycle
+            cycles[max(bisect.bisect_right(syncs, m.timestamp) - 1, 0)].status.append(m)
+    # the loop's commands of a cycle: its RPDOs up to the second frame on a COB-ID already seen (the safe
+    # stop's first quick-stop frames follow the last cycle's commands before the next SYNC)
+    closed: set[int] = set()
     for k, m in frames:
-        if m.arbitration_id in rpdo_ids:
-            cycles[k].rpdo.setdefault(m.arbitration_id, m)
+        cid = m.arbitration_id
+        if cid in rpdo_ids:
+            if k in closed or cid in cycles[k].rpdo:
+                closed.add(k)
+                cycles[k].after.append(m)
+            else:
+                cycles[k].rpdo[cid] = m
     for k, m in frames:
         cid = m.arbitration_id
         if cid not in tpdo_ids:
@@ -213,11 +230,21 @@ def replay(run_dir: Path, *, controller: str | None = None, controller_params: d
         torque_rpdo.append((tq, cw))
     rpdo_ids = {t[0][0] for t in torque_rpdo} | {t[1][0] for t in torque_rpdo if t[1] is not None}
     have_csv = run_dir.is_dir() and (run_dir / "cycles.csv").is_file()
-    cycles = read_cycles_from_log(log_path, tpdo_ids, rpdo_ids, sizes, strict_order=not have_csv)
+    status_ids = {st.cob_id for st in getattr(io, "_status", ())}
+    cycles = read_cycles_from_log(log_path, tpdo_ids, rpdo_ids, sizes, strict_order=not have_csv,
+                                  status_ids=status_ids)
     if not cycles:
         raise UserError(f"{log_path}: no SYNC in the trace")
 
     def decode(c: _Cycle):
+        io.cycle += 1                               # what send_sync counts: the event frames' age
+        status = getattr(io, "_status", ())
+        index = getattr(io, "_status_index", {})
+        for m in c.status:
+            st = status[index[m.arbitration_id]]
+            if len(m.data) == st.dlc:
+                st.data, st.rx, st.cycle, st.new = bytes(m.data), m.timestamp, io.cycle, True
+                st.count += 1
         got = [cid in c.tpdo for cid in io.cob_ids]
         data = [bytes(c.tpdo[cid].data) if cid in c.tpdo else None for cid in io.cob_ids]
         rx = [c.tpdo[cid].timestamp if cid in c.tpdo else math.nan for cid in io.cob_ids]
@@ -246,15 +273,25 @@ def replay(run_dir: Path, *, controller: str | None = None, controller_params: d
         csv = read_cycles(run_dir / "cycles.csv")
         loop_cycles = loop_cycles[:len(csv["t"])]
     # the loop's cycles: RPDOs with "enable operation"
+    # (an event-driven controlword is sent on change: the last one sent holds; the start-up's cycles set it)
     n_loop = 0
+    last_cw: dict[int, int] = {}
+
+    def note_cws(frames) -> None:
+        for m in frames:
+            for (_, cw) in torque_rpdo:
+                if cw is not None and cw[0] == m.arbitration_id:
+                    last_cw[cw[0]] = cw[1].decode(bytes(m.data))[cw[2]]
+
+    for c in cycles[:start]:
+        note_cws(c.rpdo.values())
+        note_cws(c.after)
     for c in loop_cycles:
-        cws = []
-        for (_, cw) in torque_rpdo:
-            if cw is not None and cw[0] in c.rpdo:
-                cws.append(cw[1].decode(bytes(c.rpdo[cw[0]].data))[cw[2]])
+        note_cws(c.rpdo.values())
         if not all(cid in c.rpdo for cid in {t[0][0] for t in torque_rpdo}) or \
-                any((w & 0x008F) != CW_ENABLE_OPERATION for w in cws):
+                any((w & 0x008F) != CW_ENABLE_OPERATION for w in last_cw.values()):
             break
+        note_cws(c.after)
         n_loop += 1
     loop_cycles = loop_cycles[:n_loop]
     if csv is not None and "held" in csv:

@@ -82,7 +82,8 @@ def test_a_candump_trace_from_another_writer(lockstep_run, capsys, tmp_path) -> 
             m.channel = "vcan0"
             w.on_message_received(m)
     rc, out = _replay(capsys, other, "--config", _robot(d), "--no-plot")
-    assert rc == 0 and out["max_abs_diff_nm"] == 0.0 and out["loop_start_sync"] == 4
+    start = json.loads((run_dir / "run.json").read_text())["loop_start_sync"]
+    assert rc == 0 and out["max_abs_diff_nm"] == 0.0 and out["loop_start_sync"] == start
     # candump -l style: "(epoch) iface ID#DATA", no direction, written by hand
     hand = tmp_path / "candump"
     hand.mkdir()
@@ -115,7 +116,8 @@ def test_a_run_against_the_plant_process(tmp_path, capsys, can_interface, can_ch
     assert s is not None and s["cycles"] > 0, out
     rc, res = _replay(capsys, run_dir, "--no-plot")
     # the trace is read, decoded with the run's layout and the loop found in it
-    assert res["loop_start_sync"] == 4 and res["cycles"] >= 0.8 * s["cycles"], res
+    start = json.loads((run_dir / "run.json").read_text())["loop_start_sync"]
+    assert res["loop_start_sync"] == start and res["cycles"] >= 0.8 * s["cycles"], res
     # real-time over udp_multicast on a loaded machine: the devices' late answers and the master's own frames
     # echoed through the network can reach the trace in another order than the loop saw them, so that a
     # cycle's feedback is not always the loop's; exact on the cycles before the first such cycle
