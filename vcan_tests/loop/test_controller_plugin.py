@@ -208,3 +208,36 @@ def test_controllers_import_nothing_from_the_harness():
             "import controllers.rigid, controllers.damping\nprint('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+STALE = textwrap.dedent('''
+    from controllers.standard import JointPDController
+
+    class Marked(JointPDController):
+        """Its stale cycles command a marker torque, and count."""
+
+        def __init__(self, **kw):
+            super().__init__(**kw)
+            self.stale_cycles = []
+
+        def stale(self, cycle):
+            self.stale_cycles.append(cycle.k)
+            assert cycle.last_torque.shape == (3,) and cycle.estimate is None
+            return [0.125, 1.5, -0.25]
+''')
+
+
+def test_stale_cycles_go_to_the_controllers_stale(tmp_path, monkeypatch):
+    """Cycles with feedback missing call the controller's stale(); what it returns is sent (and checked)."""
+    (tmp_path / "stalectl.py").write_text(STALE)
+    monkeypatch.chdir(tmp_path)
+    rc, s, err, d = _run(tmp_path, "stale", "--controller", "stalectl:Marked", "--trajectory", "hold",
+                         "--duration", "1", "--fault", "tpdo-drop:node=1:rate=0.2", "--max-missing-cycles", "50")
+    assert rc == 0 and s["stopped_by"] == "completed", (s, err)
+    rows = _rows(d)
+    held = [r for r in rows if r["held"] == "1"]
+    assert len(held) == s["held_cycles"] > 20
+    for r in held:
+        assert [float(r[f"tau{j}"]) for j in (1, 2, 3)] == [0.125, 1.5, -0.25]
+    good = [r for r in rows if r["held"] == "0"]
+    assert all(float(r["tau1"]) != 0.125 for r in good)
