@@ -241,3 +241,15 @@ def test_stale_cycles_go_to_the_controllers_stale(tmp_path, monkeypatch):
         assert [float(r[f"tau{j}"]) for j in (1, 2, 3)] == [0.125, 1.5, -0.25]
     good = [r for r in rows if r["held"] == "0"]
     assert all(float(r["tau1"]) != 0.125 for r in good)
+
+
+def test_timing_takes_the_controller_option(tmp_path, monkeypatch, capsys):
+    from fivebar_hil import session as session_mod
+
+    def no_bus(self):
+        raise AssertionError("the bus must not be opened")
+
+    monkeypatch.setattr(session_mod.Session, "execute", no_bus)
+    rc = main(["timing", "--controller", "no_such_module:X", "--report", str(tmp_path / "t")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("fivebar-hil timing: error: --controller"), err
