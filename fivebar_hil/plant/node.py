@@ -86,6 +86,8 @@ EMCY_ERROR_RESET = 0x0000
 EMCY_HEARTBEAT = 0x8130
 EMCY_PDO_LENGTH = 0x8210
 EMCY_SYNC_LENGTH = 0x8240
+#: synchronous RPDO arrival times a drive keeps for the timing suite (the most recent ones)
+RPDO_ARRIVALS = 65536
 
 #: error register 0x1001 bits (CiA 301)
 ERR_GENERIC = 0x01
@@ -259,8 +261,9 @@ class SimulatedNode:
         self._tpdos: list[_Pdo] = []
         self._latched: dict[int, tuple[tuple[Key, ...], tuple[int, ...]]] = {}
         self._last_sync_ts: float | None = None
-        #: arrival of each synchronous RPDO after the SYNC before it (us, bus time stamps), for the timing suite
-        self.rpdo_arrivals_us: collections.deque[float] = collections.deque(maxlen=1_000_000)
+        #: arrival of each synchronous RPDO after the SYNC before it (us, bus time stamps), for the timing suite:
+        #: the last RPDO_ARRIVALS (2 min at 500 Hz, 2 MB), so that a long run's memory does not grow with it
+        self.rpdo_arrivals_us: collections.deque[float] = collections.deque(maxlen=RPDO_ARRIVALS)
         self._consumers: list[_Consumer] = []
         #: lockstep: the plant's run clock (s); heartbeats are timed on it (None: time.monotonic)
         self.run_clock: Callable[[], float] | None = None

@@ -58,6 +58,7 @@ def main() -> int:
                       "rss_end_mb": samples[-1][1] if samples else None,
                       "rss_max_after_1min_mb": max(after_1min) if after_1min else None,
                       "growth_after_1min_mb": (max(after_1min) - after_1min[0]) if after_1min else None,
+                      "samples_rows_mb": [(n, round(r, 1)) for n, r in samples[::max(1, len(samples) // 40)]],
                       "stderr_tail": err.strip().splitlines()[-2:]}))
     return 0
 
