@@ -1,20 +1,18 @@
 """Data safety of the run directory, and the stop signals, with `fivebar-hil run` as its own process.
 
-The SIGINT / SIGTERM tests start ``fivebar-hil run --duration 60`` in lockstep (embedded
+The signal tests start ``fivebar-hil run --duration 60`` in lockstep (embedded
 plant, every timer on the SYNC clock: nothing but the signal can end it early, however busy
 the machine), wait until it has recorded a few hundred cycles, and send the signal.  The
-SIGKILL test judges what is lost against the wall clock, so it starts ``--realtime
---duration 5`` (paced by the wall clock), waits for its "loop started" line on stderr and
-~2 s later kills it; that run is made tolerant of a busy machine (``--max-missing-cycles``,
-``--plant-late-rpdo-limit 0``) so that the signal, not the machine's load, ends it.
+SIGKILL test judges what is lost on the wall clock through cycles.csv's ``t_epoch`` (each
+SYNC's wall-clock time).
 
 * SIGINT / SIGTERM: exit status 130 / 143, the reason in the summary, every recorded row in
   cycles.csv (summary.json's cycles == rows), every SYNC of the run in can.log (start-up +
   one per cycle + the safe stop's), the safe stop in the trace;
 * SIGKILL: status -9, both files hold whole lines only (python-can's ``LogReader`` reads
   every line of can.log), the rows are consecutive cycles, and what is missing is at most
-  the last 100 ms: judged by the last row's ``t`` (plus its own lateness against the
-  schedule) against the wall time from the "loop started" line to the kill.
+  the last 100 ms plus the run's longest cycle: the last row's ``t_epoch`` against the
+  wall-clock time of the kill.
 * a signal during the start-up (a bus with no devices: the start-up waits for their
   boot-up) ends the command at once, without waiting for the boot-up timeout.
 * an exception in the loop (a controller double raising): safe stop, exit status 1, one
@@ -157,10 +155,13 @@ def test_signal_stops_safely_and_nothing_is_lost(tmp_path, sig, status):
 
 @pytest.mark.timing                 # a wall-clock bound: not in the emulated VM
 def test_sigkill_loses_at_most_the_last_flush_interval(tmp_path):
-    child, d = _start(tmp_path, "kill")
-    t_start = child.wait_line("loop started")
-    time.sleep(2.0)
-    t_kill = time.monotonic()
+    # lockstep: only the kill ends the run; what is lost is judged on the wall clock through t_epoch (each
+    # SYNC's wall-clock time), against the wall-clock time of the kill
+    child, d = _start(tmp_path, "kill", realtime=False)
+    child.wait_line("loop started")
+    _wait_rows(child, d, 300)
+    time.sleep(0.5)
+    t_kill = time.time()
     child.p.send_signal(signal.SIGKILL)
     rc = child.finish()
     assert rc == -signal.SIGKILL
@@ -174,12 +175,14 @@ def test_sigkill_loses_at_most_the_last_flush_interval(tmp_path):
     lines = _whole_lines(d / "can.log")
     msgs = list(can.LogReader(str(d / "can.log")))
     assert len(msgs) == len(lines) > 0
-    last = rows[-1]
-    covered = float(last["t"]) + float(last["sync_lateness_us"]) * 1e-6
-    lost = (t_kill - t_start) - covered
-    print(f"SIGKILL after {t_kill - t_start:.3f} s of loop: {len(rows)} rows on disk, last t {float(last['t']):.3f} s, "
-          f"lateness {float(last['sync_lateness_us']) / 1e3:.1f} ms: {lost * 1e3:.1f} ms of the run not on disk")
-    assert lost <= 0.100
+    epochs = [float(r["t_epoch"]) for r in rows]
+    lost = t_kill - epochs[-1]
+    # a row is on disk at most one flush interval (50 ms) after its cycle; the cycle after the last recorded
+    # one may itself have taken as long as the longest cycle of this run (the machine's condition, measured)
+    longest = max(b - a for a, b in zip(epochs, epochs[1:]))
+    print(f"SIGKILL: {len(rows)} rows on disk, {lost * 1e3:.1f} ms of the run before the kill not on disk "
+          f"(longest cycle {longest * 1e3:.1f} ms)")
+    assert 0 <= lost <= 0.100 + longest
 
 
 @pytest.mark.timing                 # compared with the boot-up timeout on the wall clock: not in the emulated VM
