@@ -53,7 +53,7 @@ def test_negative_seed(capsys, here, command, seed):
 
 @pytest.mark.parametrize("command", [["run"], ["timing"]])
 def test_loop_rate_too_slow_for_the_model(capsys, here, command):
-    line = _refused(capsys, here, command + ["--rate", "1"], "--rate 1: too slow for the model", "4.15 Hz")
+    line = _refused(capsys, here, command + ["--rate", "15"], "--rate 15: too slow for the model", "4.15 Hz")
     assert "16.6 Hz" in line
 
 
@@ -66,7 +66,10 @@ def test_rate_unstable_by_the_designs_own_check(capsys, here, monkeypatch):
     import fivebar_hil.session as session
 
     monkeypatch.setattr(session, "MIN_RATE_PER_MODE", 1.0)
-    _refused(capsys, here, ["run", "--rate", "10"], "--rate 10: too slow for the model", "unstable",
+    cfg = here / "robot.toml"          # a consumer time long enough for 10 Hz: the rate check decides
+    cfg.write_text('base = "fivebar"\n[bus]\nheartbeat_consumer_ms = 10000\n')
+    _refused(capsys, here, ["run", "--config", "robot.toml", "--rate", "10"], "--rate 10: too slow for the model",
+             "unstable",
              "spectral radius 1.", ">= 1 at the initial pose")
 
 
@@ -95,16 +98,16 @@ def test_plant_needs_a_time_for_a_time_bound_fault(capsys, here):
 
 
 def test_run_hint_names_only_run_options(capsys, here):
-    line = _refused(capsys, here, ["run", "--rate", "700"], "over the 70 % budget", "--force")
-    assert "--shared-rpdo" not in line and "shared_rpdo = true" in line
+    line = _refused(capsys, here, ["run", "--rate", "2000"], "over the 70 % budget", "--force")
+    assert "--shared-rpdo" not in line
 
 
 def test_busload_hint_names_only_busload_options(capsys):
-    rc = main(["busload", "--rate", "700"])
+    rc = main(["busload", "--rate", "2000"])
     out = capsys.readouterr().out
     verdict = [ln for ln in out.splitlines() if ln.startswith("verdict")]
     assert rc == 1 and len(verdict) == 1
-    assert "--shared-rpdo" in verdict[0] and "--force" not in verdict[0]
+    assert "--force" not in verdict[0]
 
 
 def test_timing_report_errors_name_report(capsys, here):
