@@ -11,7 +11,11 @@ from fivebar_hil.config import load_config
 from fivebar_hil.errors import UserError
 
 #: what only the bus path has
-BUS_ONLY = {"wall_s", "log_dir", "safe_stop_s", "safe_stop"}
+BUS_ONLY = {"wall_s", "log_dir", "safe_stop_s", "safe_stop",
+            # what made the run and what it wrote: its own command, start time, bus handle and files
+            "version", "started_utc", "command_line", "config", "config_source", "config_sha256", "seed",
+            "embedded", "interface", "channel", "bitrate", "config_bitrate", "trajectory", "trajectory_sha256",
+            "controller", "files"}
 
 
 def _robot(tmp_path) -> str:
