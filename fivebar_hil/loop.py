@@ -262,10 +262,13 @@ class ControlLoop:
             self.prepare(n_cycles)
         s0 = int(getattr(self.hw, "syncs_sent", 0))   # SYNCs of the start-up: the run clock's offset
         res.loop_start_s = s0 * P
+        # real-time set-up first (mlockall faults in every page of a large process, which can take
+        # longer than a heartbeat consumer time): the threaded receiver keeps producing the master
+        # heartbeat meanwhile, and only then does the loop's thread take the bus over
+        res.conditions = enter_realtime() if self.realtime else None
         begin = getattr(self.hw, "begin_cycles", None)
         if begin is not None:
             begin()                                   # the loop's thread reads the bus from here on
-        res.conditions = enter_realtime() if self.realtime else None
         pacer = Pacer(P) if self.realtime else None  # t0 after the GC freeze, not before
         # the plant's truth after cycle k's step is the state at SYNC k+1: keep it for the next row
         truth = self.hw.truth()

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import fivebar_hil.runlog as runlog
+import fivebar_hil.plant.node as plant_node
 from fivebar_hil.control import REF_CHUNK
 from fivebar_hil.loop import log_columns
 from fivebar_hil.runlog import CycleLog, RunStats, plot_columns
@@ -141,6 +142,7 @@ def test_lockstep_run_memory_independent_of_its_duration(tmp_path, monkeypatch):
     """The traced peak of a whole run (start-up, loop, safe stop) for 500 and for 3 000 cycles."""
     monkeypatch.setattr(runlog, "PLOT_POINTS", 200)       # the plots' copy stays at its bound in both runs
     monkeypatch.setattr(runlog, "RING_ROWS", 512)
+    monkeypatch.setattr(plant_node, "RPDO_ARRIVALS", 256)  # the plant's bounded arrival record, full in both
     config = _robust_config(tmp_path)
     peaks = {}
     for n in (500, 3_000):
