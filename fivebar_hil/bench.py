@@ -17,15 +17,19 @@
   the floor on the same bus in the same run: a bare single-thread master (SYNC on the
   same absolute schedule, ``bus.recv`` until the cycle's TPDOs are in, a 60 us spin for
   the compute, the RPDO) and a bare responder answering each SYNC with the layout's
-  TPDOs; ratios harness / floor at p50 and p99, for the embedded plant (in-process
-  virtual bus) and for the plant as its own process (udp_multicast inside a private,
-  loopback-only network namespace, ``unshare -n``: skipped where that is not permitted).
+  TPDOs; ratios harness / floor at p50 and p99, for the embedded plant as real-time runs
+  have it (its own process on a local bus, the responder then in its own process too), for
+  the embedded plant in the loop's process (``--plant-in-process``: in-process virtual
+  bus, the responder a thread) and for ``fivebar-hil plant`` started on its own
+  (udp_multicast inside a private, loopback-only network namespace, ``unshare -n``:
+  skipped where that is not permitted).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import os
 import time
 
 import numpy as np
@@ -157,16 +161,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if a.floor:
         res = {"floor_embedded": floor_embedded(a.rate, a.seconds),
+               "floor_in_process": floor_in_process(a.rate, a.seconds),
                "floor_process": floor_process_in_namespace(a.rate, a.seconds)}
         if a.json:
             print(json.dumps(res))
         else:
-            print(format_floor("embedded plant", res["floor_embedded"]))
-            print(format_floor("plant process", res["floor_process"]))
+            _print_floors(res)
         return 0
     res = {"compute": compute_ratio(), "model": model_speed(), "pacer": pacer_ratio(),
            "sync": sync_period_ratio(), "sync_200hz": sync_period_ratio(rate=200.0),
            "floor_embedded": floor_embedded(a.rate, a.seconds),
+           "floor_in_process": floor_in_process(a.rate, a.seconds),
            "floor_process": floor_process_in_namespace(a.rate, a.seconds)}
     if a.json:
         print(json.dumps(res))
@@ -184,9 +189,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop with the embedded plant "
                   f"{y['loop_p99_us']:.1f} us "
                   f"vs plain time.sleep {y['plain_sleep_p99_us']:.1f} us: ratio {y['ratio']:.2f}")
-        print(format_floor("embedded plant", res["floor_embedded"]))
-        print(format_floor("plant process", res["floor_process"]))
+        _print_floors(res)
     return 0
+
+
+def _print_floors(res: dict) -> None:
+    print(format_floor("embedded plant (its own process)", res["floor_embedded"]))
+    print(format_floor("embedded plant in-process", res["floor_in_process"]))
+    print(format_floor("plant process (fivebar-hil plant)", res["floor_process"]))
 
 
 
@@ -273,7 +283,8 @@ def _pcts(x: np.ndarray) -> dict:
     return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99))} if x.size else {}
 
 
-def _harness(rate: float, seconds: float, interface: str | None = None, channel: str | None = None) -> dict:
+def _harness(rate: float, seconds: float, interface: str | None = None, channel: str | None = None,
+             plant_process: bool | None = None) -> dict:
     import tempfile
 
     from .session import Session, SessionOptions
@@ -281,7 +292,8 @@ def _harness(rate: float, seconds: float, interface: str | None = None, channel:
     with tempfile.TemporaryDirectory() as d:
         s = Session(SessionOptions(trajectory="hold", duration=seconds, realtime=True, rate=rate, log_dir=d,
                                    interface=interface, channel=channel, truth=False, max_missing_cycles=1000,
-                                   plant_late_rpdo_limit=0 if interface is None else None, force=True))
+                                   plant_late_rpdo_limit=0 if interface is None else None, force=True,
+                                   plant_process=plant_process))
         res = s.execute()
         cols = {m: s.log.column(m) for m in ("feedback_latency_us", "command_latency_us")}
     return {**cols, "misses": res.deadline_misses, "cycles": res.cycles, "stopped_by": res.stopped_by}
@@ -299,8 +311,53 @@ def _ratios(h: dict, f: dict) -> dict:
     return out
 
 
+def _responder_process(interface: str, channel: str, seconds: float):
+    """A bare responder (:func:`floor_responder`) in a process of its own on ``interface``/``channel``, once ready."""
+    import subprocess
+    import sys
+
+    code = ("import can,sys,time; from fivebar_hil.bench import floor_responder, _floor_frames;"
+            "from fivebar_hil.config import load_config; t,_=_floor_frames(load_config());"
+            f"b=can.Bus(interface={interface!r}, channel={channel!r}); end=time.monotonic()+{seconds + 30};"
+            "from fivebar_hil.realtime import realtime_threads; realtime_threads();"
+            "print('ready', flush=True); floor_responder(b, t, lambda: time.monotonic() > end)")
+    from .plant.process import plant_cpus
+
+    cpus = plant_cpus()
+    resp = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                            preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None)
+    resp.stdout.readline()
+    return resp
+
+
 def floor_embedded(rate: float = 1000.0, seconds: float = 3.0) -> dict:
-    """Harness (embedded plant, real time) vs the floor, both on python-can's in-process virtual bus."""
+    """Harness (embedded plant, real time: its own process on a local bus) vs the floor (the bare responder in
+    its own process) on the same local bus."""
+    import tempfile
+
+    import can
+
+    from .config import load_config
+
+    tpdos, rpdo = _floor_frames(load_config())
+    with tempfile.TemporaryDirectory(prefix="fivebar-floor-") as d:
+        resp = _responder_process("local", d, seconds)
+        try:
+            mbus = can.Bus(interface="local", channel=d)
+            try:
+                f = floor_master(mbus, tpdos, rpdo, rate, seconds)
+            finally:
+                mbus.shutdown()
+        finally:
+            resp.kill()
+            resp.wait()
+    h = _harness(rate, seconds)
+    return {"rate_hz": rate, "bus": "local (embedded plant process)", **_ratios(h, f)}
+
+
+def floor_in_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+    """Harness (embedded plant in the loop's process, ``--plant-in-process``) vs the floor, both on python-can's
+    in-process virtual bus."""
     import threading
     import uuid
 
@@ -321,8 +378,8 @@ def floor_embedded(rate: float = 1000.0, seconds: float = 3.0) -> dict:
         t.join(2)
         mbus.shutdown()
         rbus.shutdown()
-    h = _harness(rate, seconds)
-    return {"rate_hz": rate, "bus": "virtual (in-process)", **_ratios(h, f)}
+    h = _harness(rate, seconds, plant_process=False)
+    return {"rate_hz": rate, "bus": "virtual (embedded plant in-process)", **_ratios(h, f)}
 
 
 def floor_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
@@ -336,14 +393,8 @@ def floor_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
     from .config import load_config
 
     tpdos, rpdo = _floor_frames(load_config())
-    code = ("import can,sys,time; from fivebar_hil.bench import floor_responder, _floor_frames;"
-            "from fivebar_hil.config import load_config; t,_=_floor_frames(load_config());"
-            f"b=can.Bus(interface='udp_multicast', channel='{_NS_GROUP}'); end=time.monotonic()+{seconds + 30};"
-            "from fivebar_hil.realtime import realtime_threads; realtime_threads();"
-            "print('ready', flush=True); floor_responder(b, t, lambda: time.monotonic() > end)")
-    resp = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    resp = _responder_process("udp_multicast", _NS_GROUP, seconds)
     try:
-        resp.stdout.readline()
         mbus = can.Bus(interface="udp_multicast", channel=_NS_GROUP)
         try:
             f = floor_master(mbus, tpdos, rpdo, rate, seconds)

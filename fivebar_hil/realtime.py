@@ -32,6 +32,8 @@ class RealtimeConditions:
     switch_interval: float = 0.0
     #: native IDs of the process's other threads given SCHED_FIFO one priority below (the embedded plant's)
     other_threads: list[int] = field(default_factory=list)
+    #: the CPUs the thread could use before it was pinned (restored by :func:`leave_realtime`)
+    previous_affinity: list[int] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return {"policy": self.policy, "priority": self.priority, "affinity": self.affinity,
@@ -50,6 +52,7 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
     if hasattr(os, "sched_setaffinity"):
         try:
             cpus = sorted(os.sched_getaffinity(0))
+            rc.previous_affinity = cpus
             target = cpus[-1] if cpu is None else cpu
             os.sched_setaffinity(0, {target})
         except (OSError, ValueError) as e:
@@ -115,12 +118,17 @@ def realtime_threads(priority: int = 70) -> str:
 
 
 def leave_realtime(rc: RealtimeConditions) -> None:
-    """Back to normal scheduling and garbage collection (memory stays locked until exit)."""
+    """Back to normal scheduling, the CPUs of before and garbage collection (memory stays locked until exit)."""
     if rc.gc_frozen:
         gc.enable()
         gc.unfreeze()
     if rc.switch_interval:
         sys.setswitchinterval(rc.switch_interval)
+    if rc.previous_affinity and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, rc.previous_affinity)
+        except OSError:
+            pass
     if rc.policy != "SCHED_OTHER" and hasattr(os, "sched_setscheduler"):
         for tid in [0, *rc.other_threads]:
             try:

@@ -151,10 +151,23 @@ class SessionOptions:
     #: the embedded plant's own robot description (a file, a builtin name or a RobotConfig); None: the
     #: controller's.  The plant differs, the controller keeps the description it was designed for.
     plant_config: object = None
+    #: real-time runs on the embedded plant: the plant as its own process on a local bus (True), in the
+    #: loop's process on a virtual bus (False); None: its own process unless $FIVEBAR_HIL_EMBEDDED_CHANNEL
+    #: names a virtual channel.  Lockstep runs always have it in-process (deterministic).
+    plant_process: bool | None = None
 
     @property
     def embedded(self) -> bool:
         return self.interface is None and self.channel is None
+
+    @property
+    def uses_plant_process(self) -> bool:
+        """The embedded plant runs as a process of its own (a real-time run; see ``plant_process``)."""
+        if not (self.embedded and self.realtime):
+            return False
+        if self.plant_process is None:
+            return not os.environ.get(EMBEDDED_CHANNEL_ENV)
+        return bool(self.plant_process)
 
 
 def with_rate(cfg: RobotConfig, rate: float | None) -> RobotConfig:
@@ -383,6 +396,18 @@ class Session:
         # own frames come back so that the CAN trace holds both directions
         return can.Bus(interface="virtual", channel=channel, receive_own_messages=True, ignore_config=True)
 
+    def _open_plant_process(self):
+        """The embedded plant as its own process on a local bus (real-time runs), and the master's handle."""
+        from .plant.process import INTERFACE, PlantProcess
+
+        late = self.opts.plant_late_rpdo_limit
+        log_path = self.log_dir / "plant.log" if self.log_dir is not None else None
+        self.plant = plant = PlantProcess(self.plant_cfg, seed=self.opts.seed, tpdo_delay_us=self.opts.tpdo_delay_us,
+                                          faults=self.faults, late_rpdo_limit=late, log_path=log_path)
+        self.channel = plant.channel
+        plant.start()
+        return can.Bus(interface=INTERFACE, channel=plant.channel, receive_own_messages=True, ignore_config=True)
+
     def execute(self):
         """Open the bus, start the devices, run the loop, stop safely; returns the loop result.
 
@@ -449,7 +474,9 @@ class Session:
 
         opts, cfg = self.opts, self.cfg
         resolved = _json.dumps(config_to_dict(cfg), sort_keys=True, separators=(",", ":"), default=str)
-        if opts.embedded:
+        if opts.uses_plant_process:
+            bus = {"interface": "local", "channel": self.channel, "bitrate": None, "plant": "process"}
+        elif opts.embedded:
             bus = {"interface": "virtual", "channel": self.channel, "bitrate": None}
         else:
             from drivers.network import bus_kwargs
@@ -505,7 +532,9 @@ class Session:
 
         cfg, opts = self.cfg, self.opts
         self._claim_log_dir()
-        if opts.embedded:
+        if opts.uses_plant_process:
+            self.bus = bus = self._open_plant_process()
+        elif opts.embedded:
             self.bus = bus = self._open_embedded(cfg)
         else:
             try:

@@ -16,7 +16,9 @@ each injection is printed on stderr when the plant stops (``fault:`` lines).
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -50,6 +52,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--late-rpdo-limit", type=int, default=None, metavar="N",
                    help="late synchronous RPDOs in a row after which an enabled drive faults with EMCY 0x8250 "
                         "(0 = never; default: the simulator's, 10)")
+    p.add_argument("--results", metavar="FILE", default=None,
+                   help="when stopped, write the plant's results as JSON: injected faults, RPDO arrival times "
+                        "after SYNC (us), counters, the final true state")
+    p.add_argument("--cpus", metavar="LIST", default=None,
+                   help="pin the simulator to these CPUs (comma-separated numbers, e.g. 0 or 0,2)")
+    p.add_argument("--config-record", metavar="FILE", default=None, help=argparse.SUPPRESS)
     p.add_argument("--realtime", action="store_true",
                    help="SCHED_FIFO (priority 70) for the simulator's threads where permitted, so that it answers "
                         "SYNC at once on a loaded machine")
@@ -64,7 +72,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--bitrate {args.bitrate}: must be > 0 (bit/s)")
     if args.late_rpdo_limit is not None and args.late_rpdo_limit < 0:
         raise UserError(f"--late-rpdo-limit {args.late_rpdo_limit}: must be an integer >= 0 (0 = never)")
-    cfg = load_config(args.config)
+    cpus = _cpus(args.cpus)
+    if args.config_record is not None:
+        if args.config is not None:
+            raise UserError("--config and --config-record: give one of them")
+        cfg = _config_record(args.config_record)
+    else:
+        cfg = load_config(args.config)
     try:
         faults = parse_faults(args.fault, cfg)
     except UserError as e:
@@ -73,6 +87,11 @@ def run(args: argparse.Namespace) -> int:
     from ..plant.simulator import PlantSimulator
 
     where = cmdbus.command_bus(args)
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)          # before any thread: they all inherit it
+        except OSError as e:
+            raise UserError(f"--cpus {args.cpus}: {e.strerror}") from None
     bus = open_bus(args.interface, args.channel, args.bitrate)
     resolved = f"{where.interface} {where.channel}"
     stop = threading.Event()
@@ -99,8 +118,50 @@ def run(args: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
     t = sim.truth()
+    if args.results:
+        _write_results(args.results, sim, t)
     for inj in sim.injected():
         node = "" if inj["node"] is None else f" node {inj['node']}"
         print(f"{PROG}: fault: t={inj['t']:.4f}s {inj['kind']}{node}: {inj['detail']}", file=sys.stderr, flush=True)
     print(f"{PROG}: stopped: t={t.t:.3f}s {sim.counters().summary()}", file=sys.stderr, flush=True)
     return 0
+
+
+def _cpus(text: str | None) -> set[int]:
+    """``--cpus 0,2`` as a set of CPUs this process may use."""
+    if text is None:
+        return set()
+    try:
+        cpus = {int(x) for x in text.split(",") if x.strip()}
+    except ValueError:
+        raise UserError(f"--cpus {text!r}: comma-separated CPU numbers, e.g. 0 or 0,2") from None
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not cpus or (allowed and not cpus <= set(allowed)):
+        raise UserError(f"--cpus {text!r}: this process may use CPUs {','.join(map(str, allowed))}")
+    return cpus
+
+
+def _config_record(path: str):
+    from ..runrecord import config_from_record
+
+    try:
+        data = json.loads(open(path, encoding="utf-8").read())
+    except (OSError, ValueError) as e:
+        raise UserError(f"--config-record {path}: cannot read a robot description: {e}") from None
+    return config_from_record(data, path)
+
+
+def _write_results(path: str, sim, t) -> None:
+    """The plant's results as JSON (what a session reads of a plant process)."""
+    out = {"injected": sim.injected(), "rpdo_arrivals_us": sim.rpdo_arrivals_us(),
+           "counters": sim.counters().as_dict(), "peak_torque": sim.peak_torque().tolist(),
+           "truth": {"t": t.t, "q": list(map(float, t.q)), "qd": list(map(float, t.qd)),
+                     "tip_deflection": float(t.tip_deflection), "strain": float(t.strain),
+                     "torque": list(map(float, t.torque)), "syncs": int(t.syncs)}}
+    tmp = f"{path}.part"
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(out, f)
+        os.replace(tmp, path)
+    except OSError as e:
+        print(f"{PROG}: cannot write --results {path}: {e.strerror}", file=sys.stderr, flush=True)

@@ -2,7 +2,10 @@
 
 With no ``-i/-c`` it starts the embedded plant simulator on a python-can
 ``virtual`` bus in this process and runs in lockstep (deterministic for a seed,
-as fast as the machine allows) unless ``--realtime``.  With ``-i/-c`` it talks to
+as fast as the machine allows) unless ``--realtime``: then the plant runs as a
+process of its own on a local bus (:mod:`fivebar_hil.localbus`), so that it
+does not take the loop's interpreter and CPU (``--plant-in-process`` keeps it
+here).  With ``-i/-c`` it talks to
 whatever is on that bus (the plant process on vcan0, or real drives on can0),
 runs the drivers' start-up first, and is paced by the wall clock.
 
@@ -23,6 +26,7 @@ from pathlib import Path
 
 
 from ..config import RobotConfig
+from ..errors import UserError
 from ..hardware import FaultKind
 from ..session import Session, SessionOptions, StopRequested, StopSignals, exit_status
 from . import bus as cmdbus
@@ -44,7 +48,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--trajectory", default="pick-and-place", help="a named trajectory or a CSV file (t,q1,q2,q3)")
     p.add_argument("--no-damping", action="store_true",
                    help="joint 1 without vibration damping (rigid control only): the controller's damping = false")
-    p.add_argument("--realtime", action="store_true", help="pace the embedded plant by the wall clock too")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace the embedded plant by the wall clock too (the plant then runs as its own process "
+                        "on a local bus: the q*_true, tip_true and tau*_plant columns stay empty)")
+    p.add_argument("--plant-in-process", action="store_true",
+                   help="with --realtime: the embedded plant in this process (on a virtual bus), as in "
+                        "lockstep; it then shares the loop's interpreter, and the truth columns are filled")
     p.add_argument("--seed", type=int, default=0, help="seed of the embedded plant's sensor noise (integer >= 0)")
     p.add_argument("--log-dir", default=None,
                    help="run directory (default: a new runs/<date-time>); refused if it already holds a run")
@@ -138,11 +147,17 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     from ..runlog import plot_run, write_summary
 
+    if args.plant_in_process and (args.interface is not None or args.channel is not None):
+        raise UserError("--plant-in-process works on the embedded plant only (no -i/-c)")
+    if args.plant_in_process and not args.realtime:
+        raise UserError("--plant-in-process goes with --realtime (a lockstep run has its plant in-process anyway)")
+
     opts = options_from_args(args, trajectory=args.trajectory, damping=not args.no_damping,
                              realtime=args.realtime, estimator=args.estimator, faults=tuple(args.fault),
                              max_missing_cycles=args.max_missing_cycles,
                              plant_late_rpdo_limit=args.plant_late_rpdo_limit,
-                             plant_config=args.plant_config)
+                             plant_config=args.plant_config,
+                             plant_process=False if args.plant_in_process else None)
     status = _StatusLine(0, 0.0, quiet=args.json)
 
     def startup() -> None:

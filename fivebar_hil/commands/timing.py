@@ -1,7 +1,7 @@
 """``fivebar-hil timing``: does the real-time loop meet its deadlines on this machine and bus?
 
-Runs the loop paced by the wall clock (embedded plant when no ``-i/-c``,
-else the plant or the drives on the bus), holding the robot still with the
+Runs the loop paced by the wall clock (the embedded plant, as its own process
+on a local bus, when no ``-i/-c``; else the plant or the drives on the bus), holding the robot still with the
 full controller running, and measures every cycle against its schedule.
 Exit status: 0 within budget, 1 over budget, 2 bad input.
 """
@@ -15,6 +15,7 @@ import sys
 
 import numpy as np
 
+from ..errors import UserError
 from ..session import Session, SessionOptions
 from ..timing import default_budget, evaluate, format_table, load_budget, plot_histograms
 from . import bus as cmdbus
@@ -36,6 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=10.0, help="measurement length in s (default 10)")
     p.add_argument("--plant-tpdo-delay-us", type=float, default=0.0, dest="tpdo_delay_us",
                    help="embedded plant: hold the TPDOs this long after SYNC (proves the measurement)")
+    p.add_argument("--plant-in-process", action="store_true",
+                   help="the embedded plant in this process (virtual bus) instead of its own process (local bus)")
     p.add_argument("--budget", default=None, help="TOML file with a [budget] table overriding the defaults")
     p.add_argument("--report", default=None,
                    help="report directory (default: a new runs/timing-<date-time>); refused if it already holds a run")
@@ -51,6 +54,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     bus = cmdbus.command_bus(args, allow_embedded=True)
+    if args.plant_in_process and not bus.embedded:
+        raise UserError("--plant-in-process works on the embedded plant only (no -i/-c)")
     opts = SessionOptions(config=args.config, rate=args.rate, interface=bus.interface, channel=bus.channel,
                           bitrate=bus.bitrate, trajectory="hold", duration=args.duration, damping=True,
                           realtime=True, seed=args.seed, log_dir=args.report, force=args.force,
@@ -58,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
                           tpdo_delay_us=args.tpdo_delay_us, max_missing_cycles=args.max_missing_cycles,
                           # the embedded drives count late RPDOs (reported) instead of faulting on them
                           plant_late_rpdo_limit=0 if bus.embedded else None,
-                          truth=False, controller=args.controller, keep_columns=METRICS)
+                          truth=False, controller=args.controller, keep_columns=METRICS,
+                          plant_process=False if args.plant_in_process else None)
     where = bus.describe()
 
     def startup() -> None:              # once the bus is open (a bus that does not open: one error line only)
@@ -94,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
         "gc_frozen": rc.gc_frozen if rc else False,
         "notes": rc.notes if rc else [],
         "rate_hz": session.rate,
-        "interface": "virtual (embedded plant)" if opts.embedded else where,
+        "interface": ("local (embedded plant process)" if opts.uses_plant_process else
+                      "virtual (embedded plant in-process)" if opts.embedded else where),
         "plant_tpdo_delay_us": args.tpdo_delay_us,
         "run_length_s": res.cycles / session.rate,
         "stopped_by": res.stopped_by,
