@@ -299,5 +299,5 @@ class LocalBus(can.BusABC):
         super().shutdown()
 
     @staticmethod
-    def _detect_available_configs() -> list[dict[str, Any]]:
-        return []
+    def _detect_available_configs() -> list:
+        return []                       # a channel is any directory: nothing to detect

@@ -90,7 +90,10 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
                 rc.notes.append(f"mlockall refused: {os.strerror(ctypes.get_errno())}")
         except OSError as e:
             rc.notes.append(f"mlockall unavailable: {e}")
-    gc.collect()
+    if gc.isenabled():
+        # a full collection holds the interpreter (in a large process, for longer than a heartbeat
+        # consumer time): a caller with heartbeats going does it before they start (:func:`collect_now`)
+        gc.collect()
     gc.freeze()
     gc.disable()
     rc.gc_frozen = True
@@ -99,6 +102,23 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
     rc.switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     return rc
+
+
+def collect_now() -> None:
+    """Collect the garbage and stop the collector until :func:`leave_realtime` (or :func:`resume_collection`).
+
+    Call it before the devices' start-up, while nothing on the bus depends on this
+    process's threads: a full collection holds the interpreter for as long as it takes
+    (hundreds of ms in a large process), which must not happen once heartbeats are
+    produced and consumed.  :func:`enter_realtime` then only freezes what is there.
+    """
+    gc.collect()
+    gc.disable()
+
+
+def resume_collection() -> None:
+    """The collector back on (after :func:`collect_now`, when the real-time loop did not run)."""
+    gc.enable()
 
 
 def realtime_threads(priority: int = 70) -> str:

@@ -577,6 +577,13 @@ class Session:
         if self.on_startup is not None:
             self.on_startup()
         self._write_record(None)         # before the start-up: nothing to write between enable and cycle 0
+        if realtime:
+            # the garbage now, before any heartbeat is produced or consumed: the loop start then has no
+            # full collection to do (it holds the interpreter, and the heartbeats with it)
+            from .realtime import collect_now
+
+            collect_now()
+            self._collected = True
         hw.start(lockstep=not realtime, holding_torque=self.manager.holding_torque)
         sig.target = loop.request_stop
         sig.mode = "flag"
@@ -612,6 +619,11 @@ class Session:
         """Safe stop, bus and log closed, faults gathered, error.txt written (each step on its own)."""
         from .loop import LoopResult
 
+        if getattr(self, "_collected", False):
+            from .realtime import resume_collection
+
+            resume_collection()      # the loop's end did it already unless the start-up failed
+            self._collected = False
         hw = self.hardware
         if self.result is None:          # not an Exception (SystemExit, an interrupt outside the main thread)
             self.result = LoopResult()
@@ -642,10 +654,10 @@ class Session:
         if self.log is not None:
             self.log.close()
         if self.plant is not None:
+            self.plant.stop()                # a plant process hands over its results when it stops
             injected = getattr(self.plant, "injected", None)
             if injected is not None:
                 res.faults.extend({"source": "plant", **d} for d in injected())
-            self.plant.stop()
         if self._plant_bus is not None:
             self._plant_bus.shutdown()
         if res.traceback and self.log_dir is not None and self.run_dir is not None:

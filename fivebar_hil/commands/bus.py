@@ -53,8 +53,12 @@ class CommandBus:
     def embedded(self) -> bool:
         return self.interface is None and self.channel is None
 
-    def describe(self) -> str:
-        return "embedded plant (in-process virtual bus)" if self.embedded else self.choice.describe()
+    def describe(self, plant_process: bool = False) -> str:
+        """Where the command runs; ``plant_process``: the embedded plant runs as its own process."""
+        if not self.embedded:
+            return self.choice.describe()
+        return "embedded plant (its own process, local bus)" if plant_process else \
+            "embedded plant (in-process virtual bus)"
 
 
 def command_bus(args: argparse.Namespace, allow_embedded: bool = False) -> CommandBus:

@@ -161,7 +161,7 @@ def _run(args: argparse.Namespace, signals: StopSignals) -> int:
     status = _StatusLine(0, 0.0, quiet=args.json)
 
     def startup() -> None:
-        where = args.bus.describe()
+        where = args.bus.describe(opts.uses_plant_process)
         print(f"start-up: {session.cfg.n_joints} drives and the strain gauge ({where})", file=sys.stderr,
               flush=True)
 

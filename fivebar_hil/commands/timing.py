@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
                           plant_late_rpdo_limit=0 if bus.embedded else None,
                           truth=False, controller=args.controller, keep_columns=METRICS,
                           plant_process=False if args.plant_in_process else None)
-    where = bus.describe()
+    where = bus.describe(opts.uses_plant_process)
 
     def startup() -> None:              # once the bus is open (a bus that does not open: one error line only)
         if not args.json:

@@ -24,7 +24,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 from ..errors import UserError
 
@@ -71,7 +71,7 @@ class PlantProcess:
         self._results_path = self._tmp / "results.json"
         self._results: dict[str, Any] = {}
         self._proc: subprocess.Popen | None = None
-        self._log = None
+        self._log: IO[str] | None = None
 
     # ------------------------------------------------------------ life
     def argv(self) -> list[str]:

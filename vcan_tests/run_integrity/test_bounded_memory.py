@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import fivebar_hil.control as control
 import fivebar_hil.runlog as runlog
 import fivebar_hil.plant.node as plant_node
 from fivebar_hil.control import REF_CHUNK
@@ -139,15 +140,28 @@ def test_references_chunked_equal_the_trajectory(session):
 
 
 def test_lockstep_run_memory_independent_of_its_duration(tmp_path, monkeypatch):
-    """The traced peak of a whole run (start-up, loop, safe stop) for 500 and for 3 000 cycles."""
-    monkeypatch.setattr(runlog, "PLOT_POINTS", 200)       # the plots' copy stays at its bound in both runs
+    """The traced peak of the loop and the safe stop for 500 and for 3 000 cycles.
+
+    Every bounded store is at its bound in both runs (the plots' copy, the ring, the plant's
+    arrival record, the references' chunks).  The peak is taken from the loop's first cycle on
+    (:func:`tracemalloc.reset_peak` then), after a full collection: the start-up's own peak is the
+    same for any length, and its height varies with when the collector last ran.
+    """
+    import gc
+
+    monkeypatch.setattr(runlog, "PLOT_POINTS", 200)
     monkeypatch.setattr(runlog, "RING_ROWS", 512)
-    monkeypatch.setattr(plant_node, "RPDO_ARRIVALS", 256)  # the plant's bounded arrival record, full in both
+    monkeypatch.setattr(plant_node, "RPDO_ARRIVALS", 256)
+    monkeypatch.setattr(control, "REF_CHUNK", 64)
     config = _robust_config(tmp_path)
+    # a first run, not measured: what a process allocates once (caches, first calls) is not the run's
+    assert Session(SessionOptions(config=config, duration=1.0, trajectory="hold",
+                                  log_dir=str(tmp_path / "warm-up"))).execute().stopped_by == "completed"
     peaks = {}
     for n in (500, 3_000):
         s = Session(SessionOptions(config=config, duration=n / 500, trajectory="hold",
-                                   log_dir=str(tmp_path / f"r{n}")))
+                                   log_dir=str(tmp_path / f"r{n}")), on_loop_start=tracemalloc.reset_peak)
+        gc.collect()
         tracemalloc.start()
         try:
             res = s.execute()
@@ -156,7 +170,7 @@ def test_lockstep_run_memory_independent_of_its_duration(tmp_path, monkeypatch):
             tracemalloc.stop()
         assert res.stopped_by == "completed" and res.cycles == n
     # 2 500 cycles more: the old preallocated table and references would be 0.9 MB of that
-    assert peaks[3_000] - peaks[500] < 300_000, peaks
+    assert abs(peaks[3_000] - peaks[500]) < 100_000, peaks
 
 
 def _rss_kb(pid: int) -> int:

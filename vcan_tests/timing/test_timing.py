@@ -10,13 +10,7 @@ from fivebar_hil.errors import UserError
 
 
 def _timing(capsys, tmp_path, name, *extra):
-    # A long master-heartbeat consumer time: these tests are about the measurement and the report; the
-    # start of a real-time loop in a large process (the whole suite's) can still miss a heartbeat, a known
-    # defect of the real-time start that the heartbeat tests of the drivers and faults folders cover.
-    robot = tmp_path / "robot.toml"
-    if not robot.exists():
-        robot.write_text('base = "fivebar"\n[bus]\nheartbeat_consumer_ms = 10000\n')
-    rc = main(["timing", "--config", str(robot), "--report", str(tmp_path / name), "--json", *extra])
+    rc = main(["timing", "--report", str(tmp_path / name), "--json", *extra])
     out = capsys.readouterr().out.strip().splitlines()
     return rc, json.loads(out[-1])
 

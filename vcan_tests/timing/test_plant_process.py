@@ -1,0 +1,121 @@
+"""Real-time runs on the embedded plant: the plant as its own process on a local bus (fivebar_hil/plant/process.py)."""
+import json
+import os
+
+import pytest
+
+from fivebar_hil.cli import main
+from fivebar_hil.config import load_config
+from fivebar_hil.errors import UserError
+from fivebar_hil.plant.faults import parse_fault
+from fivebar_hil.plant.process import PlantProcess, plant_cpus
+from fivebar_hil.session import SessionOptions
+
+
+def _robot(tmp_path):
+    return "fivebar"
+
+
+def test_which_runs_have_the_plant_process(monkeypatch):
+    monkeypatch.delenv("FIVEBAR_HIL_EMBEDDED_CHANNEL", raising=False)
+    assert SessionOptions(realtime=True).uses_plant_process
+    assert not SessionOptions(realtime=False).uses_plant_process, "lockstep keeps its plant in-process"
+    assert not SessionOptions(realtime=True, plant_process=False).uses_plant_process
+    assert not SessionOptions(realtime=True, interface="socketcan", channel="vcan0").uses_plant_process
+    monkeypatch.setenv("FIVEBAR_HIL_EMBEDDED_CHANNEL", "mine")
+    assert not SessionOptions(realtime=True).uses_plant_process, "a named virtual channel is in-process"
+
+
+def test_the_plant_process_takes_the_cpus_the_loop_does_not():
+    cpus = sorted(os.sched_getaffinity(0))
+    got = plant_cpus()
+    if len(cpus) > 1:
+        assert cpus[-1] not in got and set(got) == set(cpus[:-1])
+    else:
+        assert got == cpus
+
+
+def test_argv_carries_the_plants_description_and_options(tmp_path):
+    cfg = load_config("single_link")
+    fault = parse_fault("heartbeat-stop:node=1:at=0.5", cfg)
+    p = PlantProcess(cfg, seed=7, tpdo_delay_us=250.0, faults=(fault,), late_rpdo_limit=0,
+                     log_path=tmp_path / "plant.log")
+    argv = p.argv()
+    i = argv.index("--config-record")
+    from fivebar_hil.runrecord import config_from_record
+
+    rec = config_from_record(json.loads(open(argv[i + 1]).read()), "x")
+    assert rec.kind == cfg.kind and rec.bus == cfg.bus and rec.links == cfg.links
+    assert argv[argv.index("--seed") + 1] == "7"
+    assert float(argv[argv.index("--tpdo-delay-us") + 1]) == 250.0
+    assert argv[argv.index("--late-rpdo-limit") + 1] == "0"
+    assert argv[argv.index("--fault") + 1] == "heartbeat-stop:node=1:at=0.5"
+    assert argv[argv.index("-i") + 1] == "local" and argv[argv.index("-c") + 1] == p.channel
+    p.stop()
+
+
+def test_a_plant_process_that_ends_at_start_up_is_reported_in_one_line(tmp_path, monkeypatch):
+    p = PlantProcess(load_config(), log_path=tmp_path / "plant.log")
+    monkeypatch.setattr(p, "argv", lambda: [*PlantProcess.argv(p), "--cpus", "99999"])
+    with pytest.raises(UserError, match=r"ended at start-up: .*--cpus"):
+        p.start()
+    p.stop()
+
+
+def test_timing_runs_against_the_plant_process(capsys, tmp_path):
+    rc = main(["timing", "--config", _robot(tmp_path), "--rate", "100", "--duration", "1", "--json",
+               "--report", str(tmp_path / "t")])
+    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc in (0, 1)
+    c = rep["conditions"]
+    assert c["stopped_by"] == "completed" and c["interface"] == "local (embedded plant process)"
+    assert rep["samples"] == 100
+    # the RPDO arrivals come back from the other process: every drive's, every cycle
+    assert rep["metrics"]["rpdo_arrival_us"]["n"] >= 3 * 100
+    log = (tmp_path / "t" / "plant.log").read_text()
+    assert ": ready:" in log and ": stopped:" in log
+    assert rep["run"]["interface"] == "local"
+
+
+def test_run_realtime_faults_go_to_the_plant_process(capsys, tmp_path):
+    """A --fault reaches the plant process; the run stops on it and the summary lists the plant's injection."""
+    rc = main(["run", "--config", _robot(tmp_path), "--realtime", "--rate", "100", "--trajectory", "hold",
+               "--duration", "3", "--fault", "emcy:node=2:code=0x5530:at=1.0", "--log-dir", str(tmp_path / "r"),
+               "--json", "--no-plots"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 1
+    assert "node 2" in out["stopped_by"], out["stopped_by"]
+    plant = [f for f in out["faults"] if f.get("source") == "plant"]
+    assert plant and plant[0]["kind"] == "emcy" and plant[0]["node"] == 2 and plant[0]["t"] == pytest.approx(1.0)
+    assert 0.9 <= out["cycles"] / 100 <= 1.2
+
+
+def test_plant_in_process_option_rules(capsys, tmp_path):
+    assert main(["run", "--plant-in-process", "--log-dir", str(tmp_path / "a")]) == 2
+    assert "--plant-in-process goes with --realtime" in capsys.readouterr().err
+    assert main(["timing", "--plant-in-process", "-i", "virtual", "-c", "x", "--report", str(tmp_path / "b")]) == 2
+    assert "embedded plant only" in capsys.readouterr().err
+
+
+def test_a_realtime_start_in_a_large_process_loses_no_heartbeat(capsys, tmp_path):
+    """A full garbage collection in a large process holds the interpreter longer than the heartbeat consumer
+    time (300 ms by default): the session collects before the devices' start-up, never at the loop's start."""
+    import gc
+    import time
+
+    junk = []
+    took = 0.0
+    while took < 0.6 and len(junk) < 200:            # the heap grows until one collection takes 2x 300 ms
+        junk.append([[i] for i in range(100_000)])
+        t0 = time.perf_counter()
+        gc.collect()
+        took = time.perf_counter() - t0
+    assert took >= 0.6, f"a collection of this heap takes only {took:.3f} s"
+    try:
+        rc = main(["run", "--realtime", "--rate", "100", "--trajectory", "hold", "--duration", "1.5",
+                   "--log-dir", str(tmp_path / "r"), "--json", "--no-plots"])
+        out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    finally:
+        del junk
+    assert out["stopped_by"] == "completed", out["stopped_by"]
+    assert rc == 0
