@@ -309,7 +309,13 @@ def test_single_link_limit(cfg, beam_fe, n_modes):
     fe = beam_fe(b.length, b.ei, b.rho, 200, root="hub", hub_inertia=ih, payload_mass=b.payload_mass,
                  payload_inertia=b.payload_inertia)
     np.testing.assert_allclose(w[:3], fe[:3], rtol=1e-5)
-    assert np.all(w[:3] >= fe[:3] * (1 - 1e-9))
+    # assumed modes give an upper bound of the continuum's frequencies; the reference itself is only as
+    # exact as its round-off allows (its spread over 100, 200 and 400 elements, ~1e-7..1e-6 relative)
+    fes = np.array([beam_fe(b.length, b.ei, b.rho, ne, root="hub", hub_inertia=ih, payload_mass=b.payload_mass,
+                            payload_inertia=b.payload_inertia)[:3] for ne in (100, 400)] + [fe[:3]])
+    spread = np.ptp(fes, axis=0) / fes.min(axis=0)
+    assert np.all(spread < 1e-5)
+    assert np.all(w[:3] >= fes.min(axis=0) * (1 - 2 * spread)), (w[:3], fes)
     # the hub's inertia lifts the frequencies above the clamped ones
     assert np.all(w > m.omega)
 
