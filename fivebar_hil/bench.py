@@ -330,27 +330,34 @@ def _responder_process(interface: str, channel: str, seconds: float):
     return resp
 
 
-def floor_embedded(rate: float = 1000.0, seconds: float = 3.0) -> dict:
-    """Harness (embedded plant, real time: its own process on a local bus) vs the floor (the bare responder in
-    its own process) on the same local bus."""
-    import tempfile
-
+def _floor_across_processes(interface: str, channel: str, rate: float, seconds: float) -> dict:
+    """The floor with the bare responder in a process of its own and the bare master here, on one bus."""
     import can
 
     from .config import load_config
 
     tpdos, rpdo = _floor_frames(load_config())
-    with tempfile.TemporaryDirectory(prefix="fivebar-floor-") as d:
-        resp = _responder_process("local", d, seconds)
+    resp = _responder_process(interface, channel, seconds)
+    try:
+        mbus = can.Bus(interface=interface, channel=channel)
         try:
-            mbus = can.Bus(interface="local", channel=d)
-            try:
-                f = floor_master(mbus, tpdos, rpdo, rate, seconds)
-            finally:
-                mbus.shutdown()
+            return floor_master(mbus, tpdos, rpdo, rate, seconds)
         finally:
-            resp.kill()
-            resp.wait()
+            mbus.shutdown()
+    finally:
+        resp.kill()
+        resp.wait()
+
+
+def floor_embedded(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+    """Harness (embedded plant, real time: its own process on a local bus) vs the floor (the bare responder in
+    its own process) on the same local bus."""
+    import tempfile
+
+
+
+    with tempfile.TemporaryDirectory(prefix="fivebar-floor-") as d:
+        f = _floor_across_processes("local", d, rate, seconds)
     h = _harness(rate, seconds)
     return {"rate_hz": rate, "bus": "local (embedded plant process)", **_ratios(h, f)}
 
@@ -388,21 +395,9 @@ def floor_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
     import subprocess
     import sys
 
-    import can
 
-    from .config import load_config
 
-    tpdos, rpdo = _floor_frames(load_config())
-    resp = _responder_process("udp_multicast", _NS_GROUP, seconds)
-    try:
-        mbus = can.Bus(interface="udp_multicast", channel=_NS_GROUP)
-        try:
-            f = floor_master(mbus, tpdos, rpdo, rate, seconds)
-        finally:
-            mbus.shutdown()
-    finally:
-        resp.kill()
-        resp.wait()
+    f = _floor_across_processes("udp_multicast", _NS_GROUP, rate, seconds)
     plant = subprocess.Popen([sys.executable, "-m", "fivebar_hil.cli", "plant", "-i", "udp_multicast", "-c",
                               _NS_GROUP, "--late-rpdo-limit", "0", "--realtime"], stderr=subprocess.PIPE, text=True)
     try:

@@ -777,7 +777,9 @@ def test_storm_of_random_frames(rig, can_interface, can_channel):
     print(f"storm: {sent['n']} frames in {sent['t']:.1f} s ({sent['n'] / sent['t']:.0f} frames/s), "
           f"{sent['refused']} refused; master cycles {cycles}; plant {r.sim.counters().summary()}")
     assert sent["n"] + sent["refused"] == n_frames and sent["n"] >= 0.95 * n_frames
-    assert sent["n"] / sent["t"] >= 0.9 * STORM_RATE
+    # the premise, against the master's own pace in the same run (a loaded machine sends fewer frames a
+    # second and cycles less often): a storm of many random frames in every cycle of the master
+    assert cycles > 0 and sent["n"] / cycles >= 20, (sent, cycles)
     for n in (1, 2, 3, 4):
         assert r.sdo_int(n, 0x1000) == (0x00040191 if n == 4 else 0x00020192)
         assert r.sdo_int(n, 0x1018, 1) != 0

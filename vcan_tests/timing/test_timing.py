@@ -17,14 +17,23 @@ def _timing(capsys, tmp_path, name, *extra):
 
 @pytest.mark.timing
 def test_injected_tpdo_delay_shifts_feedback_latency(capsys, tmp_path):
-    """The plant holds its TPDOs N us after SYNC: the measured feedback latency moves by N (same run, relative)."""
+    """The plant holds its TPDOs N us after SYNC: the measured feedback latency moves by N (same run, relative).
+
+    Compared at the 10th percentile of each run's cycles: the delay is a floor under every cycle's latency,
+    and a machine that is busy for a moment only adds to some cycles, so the low percentiles keep the shift.
+    """
+    from fivebar_hil.runlog import read_column
+
     med = {}
     for n_us in (1000, 4000, 7000):
         rc, rep = _timing(capsys, tmp_path, f"d{n_us}", "--rate", "50", "--duration", "1.5",
                           "--plant-tpdo-delay-us", str(n_us))
         assert rc in (0, 1)  # the verdict may be either on a loaded machine; the measurement is what counts
         assert rep["conditions"]["stopped_by"] == "completed", rep
-        med[n_us] = rep["metrics"]["feedback_latency_us"]["p50"]
+        fb = read_column(tmp_path / f"d{n_us}" / "cycles.csv", "feedback_latency_us")
+        fb = fb[np.isfinite(fb)]
+        assert fb.size >= 70
+        med[n_us] = float(np.percentile(fb, 10))
         assert rep["conditions"]["plant_tpdo_delay_us"] == n_us
     assert med[1000] > 1000
     assert med[4000] - med[1000] == pytest.approx(3000, abs=1000), med
