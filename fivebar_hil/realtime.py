@@ -53,7 +53,7 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
         try:
             cpus = sorted(os.sched_getaffinity(0))
             rc.previous_affinity = cpus
-            target = cpus[-1] if cpu is None else cpu
+            target = cpus[-1] if cpu is None else cpu       # see loop_cpu()
             os.sched_setaffinity(0, {target})
         except (OSError, ValueError) as e:
             rc.notes.append(f"CPU affinity not set: {e}")
@@ -102,6 +102,13 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
     rc.switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     return rc
+
+
+def loop_cpu() -> int | None:
+    """The CPU :func:`enter_realtime` pins the loop to by default (the last this process may use), or None."""
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    return sorted(os.sched_getaffinity(0))[-1]
 
 
 def collect_now() -> None:

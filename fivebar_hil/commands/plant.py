@@ -155,9 +155,9 @@ def _write_results(path: str, sim, t) -> None:
     """The plant's results as JSON (what a session reads of a plant process)."""
     out = {"injected": sim.injected(), "rpdo_arrivals_us": sim.rpdo_arrivals_us(),
            "counters": sim.counters().as_dict(), "peak_torque": sim.peak_torque().tolist(),
-           "truth": {"t": t.t, "q": list(map(float, t.q)), "qd": list(map(float, t.qd)),
+           "truth": {"t": float(t.t), "q": t.q.tolist(), "qd": t.qd.tolist(),
                      "tip_deflection": float(t.tip_deflection), "strain": float(t.strain),
-                     "torque": list(map(float, t.torque)), "syncs": int(t.syncs)}}
+                     "torque": t.torque.tolist(), "syncs": int(t.syncs)}}
     tmp = f"{path}.part"
     try:
         with open(tmp, "w", encoding="utf-8") as f:

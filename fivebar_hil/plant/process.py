@@ -36,13 +36,15 @@ STOP_TIMEOUT_S = 30.0
 INTERFACE = "local"
 
 
-def plant_cpus(loop_cpu: int | None = None) -> list[int]:
-    """The CPUs for the plant process: all this process may use but the loop's (the last one, see
-    :func:`fivebar_hil.realtime.enter_realtime`); all of them on a single-CPU machine."""
+def plant_cpus() -> list[int]:
+    """The CPUs for the plant process: all this process may use but the loop's
+    (:func:`fivebar_hil.realtime.loop_cpu`); all of them on a single-CPU machine."""
+    from ..realtime import loop_cpu
+
     if not hasattr(os, "sched_getaffinity"):
         return []
     cpus = sorted(os.sched_getaffinity(0))
-    loop = cpus[-1] if loop_cpu is None else loop_cpu
+    loop = loop_cpu()
     rest = [c for c in cpus if c != loop]
     return rest or cpus
 
@@ -144,10 +146,6 @@ class PlantProcess:
             return self.log_path.read_text(encoding="utf-8", errors="replace")
         except OSError:
             return ""
-
-    @property
-    def returncode(self) -> int | None:
-        return None if self._proc is None else self._proc.poll()
 
     # ------------------------------------------------------------ what the session asks of a plant
     def truth(self) -> None:
