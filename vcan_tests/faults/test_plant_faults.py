@@ -189,21 +189,22 @@ class Rig:
 
 @pytest.fixture
 def rig(can_interface: str, can_channel: str) -> Iterator[Callable[..., Rig]]:
-    """``start(*specs, config="fivebar_classic", late_rpdo_limit=0, enable=True, seed=0) -> Rig``: plant with those
-    faults, master started up (drives OPERATION ENABLED unless ``enable=False``)."""
+    """``start(*specs, config="fivebar_classic", late_rpdo_limit=0, enable=True, seed=0, lockstep=False) -> Rig``:
+    plant with those faults, master started up (drives OPERATION ENABLED unless ``enable=False``); ``lockstep``:
+    plant and master on the SYNC clock (heartbeats produced and supervised on the SYNC count)."""
     rigs: list[Rig] = []
 
     def start(*specs: str, config: str = "fivebar_classic", late_rpdo_limit: int = 0, enable: bool = True,
-              seed: int = 0) -> Rig:
+              seed: int = 0, lockstep: bool = False) -> Rig:
         cfg = load_config(config)
         plant_bus = can.Bus(interface=can_interface, channel=can_channel)
         sim = PlantSimulator(plant_bus, cfg, seed=seed, faults=parse_faults(specs, cfg),
-                             late_rpdo_limit=late_rpdo_limit)
+                             late_rpdo_limit=late_rpdo_limit, lockstep=lockstep)
         sim.start()
         network = open_network(can.Bus(interface=can_interface, channel=can_channel, receive_own_messages=True))
         log = FrameLog()
         network.notifier.add_listener(log)
-        r = Rig(cfg, sim, Master(network, master_setup(cfg)), network, log, plant_bus, can_interface,
+        r = Rig(cfg, sim, Master(network, master_setup(cfg), lockstep=lockstep), network, log, plant_bus, can_interface,
                 can.Bus(interface=can_interface, channel=can_channel))
         rigs.append(r)
         r.master.startup()
@@ -743,7 +744,9 @@ def _storm_frames(rng: random.Random, cfg, n: int) -> Iterator[can.Message]:
 @pytest.mark.slow
 @pytest.mark.timing                 # its premise is a frame rate the emulated VM cannot produce
 def test_storm_of_random_frames(rig, can_interface, can_channel):
-    r = rig(late_rpdo_limit=0)       # the storm slows the master: late commands are not what this is about
+    # the storm slows the master: late commands are not what this is about; nor are heartbeats timed on the wall
+    # clock, which a process that holds the master, the plant and the storm cannot promise on a busy machine: lockstep
+    r = rig(late_rpdo_limit=0, lockstep=True)
     cfg = r.cfg
     storm_bus = can.Bus(interface=can_interface, channel=can_channel)
     r.extra.append(storm_bus)

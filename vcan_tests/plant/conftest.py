@@ -76,17 +76,22 @@ class PlantHandle:
 
 
 def start_plant(interface: str, channel: str, cross_process: bool, config: str = "fivebar", seed: int = 0,
-                tpdo_delay_us: float = 0.0) -> PlantHandle:
+                tpdo_delay_us: float = 0.0, late_rpdo_limit: int = 0) -> PlantHandle:
+    """The plant on the bus; ``late_rpdo_limit`` 0 by default: the tests' master is no real-time controller (it
+    cycles at the machine's pace, so on a busy machine every RPDO comes after the sync window), and the drives'
+    late-command fault is not what these tests are about (they count late RPDOs all the same; the fault has its
+    own tests in ``vcan_tests/faults``)."""
     if not cross_process:
         from fivebar_hil.config import load_config
         from fivebar_hil.plant.simulator import PlantSimulator
 
         bus = can.Bus(interface=interface, channel=channel)
-        sim = PlantSimulator(bus, load_config(config), seed=seed, tpdo_delay_us=tpdo_delay_us)
+        sim = PlantSimulator(bus, load_config(config), seed=seed, tpdo_delay_us=tpdo_delay_us,
+                             late_rpdo_limit=late_rpdo_limit)
         sim.start()
         return PlantHandle(sim=sim, bus=bus)
     cmd = plant_command() + ["plant", "-i", interface, "-c", channel, "--config", config, "--seed", str(seed),
-                             "--tpdo-delay-us", str(tpdo_delay_us)]
+                             "--tpdo-delay-us", str(tpdo_delay_us), "--late-rpdo-limit", str(late_rpdo_limit)]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
     h = PlantHandle(proc=proc)
@@ -101,7 +106,7 @@ def start_plant(interface: str, channel: str, cross_process: bool, config: str =
 @pytest.fixture
 def plant_factory(can_interface: str, can_channel: str, cross_process: bool
                   ) -> Iterator[Callable[..., PlantHandle]]:
-    """``start(config="fivebar", seed=0, tpdo_delay_us=0.0) -> PlantHandle``; all stopped at teardown."""
+    """``start(config="fivebar", seed=0, tpdo_delay_us=0.0, late_rpdo_limit=0) -> PlantHandle``; all stopped at teardown."""
     handles: list[PlantHandle] = []
 
     def start(**kw: object) -> PlantHandle:
