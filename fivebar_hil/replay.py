@@ -344,6 +344,7 @@ def replay(run_dir: Path, *, controller: str | None = None, controller_params: d
         frames = dict(zip(io.tx_cob_ids, io.encode(tau, [CW_ENABLE_OPERATION] * n)))
         for j, ((cid, codec, pos), _) in enumerate(torque_rpdo):
             rep_t[k, j] = codec.decode(frames[cid])[pos] * scale[j]
+        host.refill(k)                  # references of later cycles, in the chunks of the live loop
     res = ReplayResult(rec_t, rep_t, raw_t, held, float(tolerance), name, int(start), notes=notes,
                        ambiguous=ambiguous)
     if ambiguous:

@@ -364,6 +364,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
             row += (fb.strain, out.tip_estimate, tip_true)
             rows.append(row if order is None else [row[i] if i >= 0 else nan for i in order])
             res.cycles = k + 1
+            manager.refill(k)           # references of later cycles, in the chunks of the live loop
         # RPDO bytes -> the drives' latched targets
         frames = dict(zip(tx_cobs, io.encode(tau_cmd, cws)))
         for j, (cob_id, codec, pos) in enumerate(rx_torque):
