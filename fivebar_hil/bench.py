@@ -23,6 +23,10 @@
   bus, the responder a thread) and for ``fivebar-hil plant`` started on its own
   (udp_multicast inside a private, loopback-only network namespace, ``unshare -n``:
   skipped where that is not permitted).
+* ``memory`` (``--memory SECONDS``: only this): a real-time ``fivebar-hil run
+  --realtime --trajectory hold --duration SECONDS`` as its own process, its resident memory (VmRSS of the
+  run and of its plant process, MiB) sampled every second; the growth after the first
+  minute (or after the first sixth of a shorter run) is what a long run adds.
 """
 from __future__ import annotations
 
@@ -154,8 +158,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--floor", action="store_true", help="only the floor benchmark (harness vs bare master/responder)")
     p.add_argument("--rate", type=float, default=1000.0, help="rate of the floor benchmark (Hz, default 1000)")
     p.add_argument("--seconds", type=float, default=3.0, help="length of each floor measurement (s, default 3)")
+    p.add_argument("--memory", type=float, default=None, metavar="SECONDS",
+                   help="only the memory benchmark: RSS of a real-time run of this length (s)")
     p.add_argument("--in-namespace", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    if a.memory is not None:
+        if not (math.isfinite(a.memory) and a.memory >= 2):
+            p.error(f"--memory {a.memory:g}: must be at least 2 s")
+        res = memory_growth(a.memory)
+        print(json.dumps(res) if a.json else format_memory(res))
+        return 0 if res["exit_status"] == 0 else 1
     if a.in_namespace:          # the cross-process half, already inside the private namespace
         print(json.dumps(floor_process(a.rate, a.seconds)))
         return 0
@@ -446,6 +458,90 @@ def format_floor(name: str, r: dict) -> str:
         lines.append(f"  {label}: harness p50 {h['p50']:.0f} / p99 {h['p99']:.0f} us, floor p50 {f['p50']:.0f} / "
                      f"p99 {f['p99']:.0f} us: ratio p50 {q['p50']:.2f}, p99 {q['p99']:.2f}")
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- memory of a long real-time run
+def rss_mib(pid: int) -> float | None:
+    """Resident memory (VmRSS) of process ``pid`` in MiB, None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc/*/stat: /proc/PID/task/*/children is not on every kernel)."""
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append(int(d))
+    return out
+
+
+def memory_growth(seconds: float, sample_s: float = 1.0) -> dict:
+    """RSS (MiB) of ``fivebar-hil run --realtime --trajectory hold --duration seconds`` and of its plant process,
+    every ``sample_s``."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="fivebar-memory-") as tmp:
+        cmd = [sys.executable, "-m", "fivebar_hil.cli", "run", "--realtime", "--duration", f"{seconds:g}", "--json",
+               "--trajectory", "hold",
+               "--log-dir", os.path.join(tmp, "run"),
+               # memory is measured here, not timing: a late cycle on a busy machine must not end the run
+               "--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0"]
+        t0 = time.monotonic()
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        samples: list[tuple[float, float, float | None]] = []
+        while proc.poll() is None:
+            loop = rss_mib(proc.pid)
+            kids = [r for r in (rss_mib(c) for c in _children(proc.pid)) if r is not None]
+            if loop is not None:
+                samples.append((time.monotonic() - t0, loop, max(kids) if kids else None))
+            time.sleep(sample_s)
+        out = proc.stdout.read() if proc.stdout else ""
+        rc = proc.wait()
+    try:
+        summary = json.loads(out)
+    except ValueError:
+        summary = {}
+    settle = min(60.0, seconds / 6.0)              # from the process's start: imports, start-up, first cycles
+
+    def series(i: int) -> dict:
+        pts = [(t, v[i - 1]) for t, *v in samples if v[i - 1] is not None]
+        after = [v for t, v in pts if t >= settle]
+        if not after:
+            return {"settled": None, "end": None, "peak": None, "growth": None}
+        return {"settled": after[0], "end": after[-1], "peak": max(v for _, v in pts),
+                "growth": float(after[-1] - after[0])}
+    return {"seconds": seconds, "exit_status": rc, "samples": len(samples), "settled_at_s": round(settle, 1),
+            "loop_rss_mib": series(1), "plant_rss_mib": series(2),
+            "series": [[round(t, 1), a, b] for t, a, b in samples],
+            "cycles": summary.get("cycles"), "stopped_by": summary.get("stopped_by"),
+            "deadline_misses": summary.get("deadline_misses")}
+
+
+def format_memory(r: dict) -> str:
+    lo, pl = r["loop_rss_mib"], r["plant_rss_mib"]
+
+    def f(v: float | None) -> str:
+        return "-" if v is None else f"{v:.1f}"
+    return (f"real-time run of {r['seconds']:g} s ({r['cycles']} cycles, {r['stopped_by']}, exit {r['exit_status']}): "
+            f"loop RSS {f(lo['settled'])} MiB at {r['settled_at_s']:g} s -> {f(lo['end'])} MiB at the end "
+            f"(growth {f(lo['growth'])} MiB, peak {f(lo['peak'])}); plant process {f(pl['settled'])} -> "
+            f"{f(pl['end'])} MiB (growth {f(pl['growth'])} MiB)")
 
 
 if __name__ == "__main__":  # pragma: no cover

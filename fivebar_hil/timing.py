@@ -157,7 +157,8 @@ def format_table(rep: TimingReport) -> str:
     lines.append(f"{rep.samples} cycles at {rep.rate_hz:g} Hz, deadline misses {rep.deadline_misses} "
                  f"(budget {rep.budget.deadline_misses}); verdict: {rep.verdict.upper()}")
     lines.append(f"conditions: kernel {c.get('kernel')}, {c.get('policy')} priority {c.get('priority')}, "
-                 f"CPUs {c.get('affinity')}, mlockall {c.get('mlockall')}, interface {c.get('interface')}")
+                 f"CPUs {c.get('affinity')}, mlockall {c.get('mlockall')}, interface {c.get('interface')}"
+                 + ("" if c.get("cpu_steal") is None else f", CPU steal {100 * c['cpu_steal']:.1f} %"))
     for note in c.get("notes", []):
         lines.append(f"  note: {note}")
     for v in rep.violations:

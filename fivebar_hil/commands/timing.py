@@ -16,9 +16,13 @@ import sys
 import numpy as np
 
 from ..errors import UserError
+from ..realtime import cpu_times, steal_fraction
 from ..session import Session, SessionOptions
 from ..timing import default_budget, evaluate, format_table, load_budget, plot_histograms
 from . import bus as cmdbus
+
+#: CPU steal (share of the run's CPU time) from which the report notes it
+STEAL_NOTE = 0.02
 
 
 #: the cycles.csv columns the report measures (kept in memory over the run: the percentiles need all of them)
@@ -79,7 +83,9 @@ def run(args: argparse.Namespace) -> int:
         budget = load_budget(args.budget, budget)
     if session.warning:
         print(f"warning: {session.warning}", file=sys.stderr)
+    times0 = cpu_times()
     res = session.execute()
+    steal = steal_fraction(times0, cpu_times())
     report_dir = session.log_dir
     if session.startup_error:
         print(f"fivebar-hil timing: error: {session.startup_error}", file=sys.stderr)
@@ -98,7 +104,10 @@ def run(args: argparse.Namespace) -> int:
         "affinity": rc.affinity if rc else [],
         "mlockall": rc.mlockall if rc else False,
         "gc_frozen": rc.gc_frozen if rc else False,
-        "notes": rc.notes if rc else [],
+        "notes": (rc.notes if rc else []) + ([f"the hypervisor took {100 * steal:.0f} % of the CPUs' time during "
+                                              "the run (steal): threads that were due ran late whatever their "
+                                              "priority"] if steal is not None and steal >= STEAL_NOTE else []),
+        "cpu_steal": None if steal is None else round(steal, 4),
         "rate_hz": session.rate,
         "interface": ("local (embedded plant process)" if opts.uses_plant_process else
                       "virtual (embedded plant in-process)" if opts.embedded else where),

@@ -106,7 +106,8 @@ def start_plant(interface: str, channel: str, cross_process: bool, config: str =
 @pytest.fixture
 def plant_factory(can_interface: str, can_channel: str, cross_process: bool
                   ) -> Iterator[Callable[..., PlantHandle]]:
-    """``start(config="fivebar", seed=0, tpdo_delay_us=0.0, late_rpdo_limit=0) -> PlantHandle``; all stopped at teardown."""
+    """``start(config="fivebar", seed=0, tpdo_delay_us=0.0, late_rpdo_limit=0) -> PlantHandle``; all stopped at
+    teardown."""
     handles: list[PlantHandle] = []
 
     def start(**kw: object) -> PlantHandle:

@@ -7,6 +7,7 @@ import pytest
 from fivebar_hil.cli import main
 from fivebar_hil.timing import Budget, default_budget, evaluate, load_budget, stats
 from fivebar_hil.errors import UserError
+from fivebar_hil.realtime import cpu_times, steal_fraction
 
 
 def _timing(capsys, tmp_path, name, *extra):
@@ -51,7 +52,8 @@ def test_report_shape_and_files(capsys, tmp_path):
     # every synchronous RPDO of the 3 drives seen by the plant, after its SYNC
     assert rep["metrics"]["rpdo_arrival_us"]["n"] >= 3 * 50 and rep["metrics"]["rpdo_arrival_us"]["p50"] > 0
     c = rep["conditions"]
-    assert {"kernel", "policy", "priority", "affinity", "rate_hz", "interface"} <= set(c)
+    assert {"kernel", "policy", "priority", "affinity", "rate_hz", "interface", "cpu_steal"} <= set(c)
+    assert c["cpu_steal"] is None or 0.0 <= c["cpu_steal"] <= 1.0
     assert (tmp_path / "r" / "timing.png").stat().st_size > 0
     assert json.loads((tmp_path / "r" / "timing.json").read_text())["samples"] == 50
 
@@ -93,6 +95,23 @@ def test_rate_over_bus_budget_refused(capsys, tmp_path):
     rc = main(["timing", "--report", str(tmp_path / "x"), "--rate", "1100"])   # max 1002 Hz at the 70 % budget
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and "over the 70 % budget" in err[-1]
+
+
+PROC_STAT = """cpu  100 5 50 800 10 1 4 30 7 0
+cpu0 50 2 25 400 5 0 2 15 3 0
+intr 12345
+"""
+
+
+def test_cpu_steal_from_proc_stat():
+    steal, total = cpu_times(PROC_STAT)
+    assert (steal, total) == (30, 100 + 5 + 50 + 800 + 10 + 1 + 4 + 30)     # guest time is inside user already
+    later = cpu_times(PROC_STAT.replace("cpu  100 5 50 800 10 1 4 30", "cpu  150 5 60 830 10 1 4 80"))
+    assert steal_fraction((steal, total), later) == pytest.approx(50 / (50 + 10 + 30 + 50))
+    assert steal_fraction(None, later) is None and steal_fraction(later, (steal, total)) is None
+    assert cpu_times("intr 1\n") is None and cpu_times("cpu  1 2 3\n") is None and cpu_times("cpu  a b\n") is None
+    real = cpu_times()                           # this machine's: /proc/stat on Linux
+    assert real is None or 0 <= real[0] <= real[1]
 
 
 def test_default_budget_from_period_and_wire_times():
