@@ -459,7 +459,7 @@ def _jerk(trajectory: Any, ts: np.ndarray, qdd: np.ndarray) -> np.ndarray:
     qdd = np.asarray(qdd, dtype=float).reshape(len(ts), -1)
     if len(ts) < 2:
         return np.zeros_like(qdd)
-    return np.gradient(qdd, ts, axis=0)
+    return np.asarray(np.gradient(qdd, ts, axis=0))
 
 
 def build_host(cfg: RobotConfig, design: LoopDesign, trajectory: Any, spec: str | None = None,

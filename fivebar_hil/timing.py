@@ -21,6 +21,7 @@ import math
 import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -103,7 +104,7 @@ def load_budget(path: str | Path, base: Budget) -> Budget:
         if k == "deadline_misses" and float(v) != int(v):
             raise UserError(f"{p}: [budget] deadline_misses = {v!r}: must be a whole number")
         kw[k] = int(v) if k == "deadline_misses" else float(v)
-    values = base.as_dict() | kw | {"source": str(p)}
+    values: dict[str, Any] = base.as_dict() | kw | {"source": str(p)}
     return Budget(**values)
 
 
