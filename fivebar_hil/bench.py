@@ -502,8 +502,19 @@ def memory_growth(seconds: float, sample_s: float = 1.0) -> dict:
                "--log-dir", os.path.join(tmp, "run"),
                # memory is measured here, not timing: a late cycle on a busy machine must not end the run
                "--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0"]
+        import threading
+
         t0 = time.monotonic()
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        loop_started: list[float] = []
+
+        def read_stderr() -> None:          # the loop's start, from the run's "loop started" line
+            assert proc.stderr is not None
+            for line in proc.stderr:
+                if line.startswith("loop started") and not loop_started:
+                    loop_started.append(time.monotonic() - t0)
+        reader = threading.Thread(target=read_stderr, daemon=True)
+        reader.start()
         samples: list[tuple[float, float, float | None]] = []
         while proc.poll() is None:
             loop = rss_mib(proc.pid)
@@ -513,20 +524,25 @@ def memory_growth(seconds: float, sample_s: float = 1.0) -> dict:
             time.sleep(sample_s)
         out = proc.stdout.read() if proc.stdout else ""
         rc = proc.wait()
+        reader.join(timeout=5)
     try:
         summary = json.loads(out)
     except ValueError:
         summary = {}
-    settle = min(60.0, seconds / 6.0)              # from the process's start: imports, start-up, first cycles
+    # from the loop's start (else the process's): the first minute, or the first sixth of a shorter run; up to
+    # the loop's end (the run's report and plots come after it)
+    start = loop_started[0] if loop_started else 0.0
+    settle, end = start + min(60.0, seconds / 6.0), start + seconds
 
     def series(i: int) -> dict:
         pts = [(t, v[i - 1]) for t, *v in samples if v[i - 1] is not None]
-        after = [v for t, v in pts if t >= settle]
+        after = [v for t, v in pts if settle <= t <= end]
         if not after:
             return {"settled": None, "end": None, "peak": None, "growth": None}
-        return {"settled": after[0], "end": after[-1], "peak": max(v for _, v in pts),
+        return {"settled": after[0], "end": after[-1], "peak": max(after),
                 "growth": float(after[-1] - after[0])}
-    return {"seconds": seconds, "exit_status": rc, "samples": len(samples), "settled_at_s": round(settle, 1),
+    return {"seconds": seconds, "exit_status": rc, "samples": len(samples), "loop_started_s": round(start, 1),
+            "settled_at_s": round(settle, 1),
             "loop_rss_mib": series(1), "plant_rss_mib": series(2),
             "series": [[round(t, 1), a, b] for t, a, b in samples],
             "cycles": summary.get("cycles"), "stopped_by": summary.get("stopped_by"),
@@ -539,7 +555,7 @@ def format_memory(r: dict) -> str:
     def f(v: float | None) -> str:
         return "-" if v is None else f"{v:.1f}"
     return (f"real-time run of {r['seconds']:g} s ({r['cycles']} cycles, {r['stopped_by']}, exit {r['exit_status']}): "
-            f"loop RSS {f(lo['settled'])} MiB at {r['settled_at_s']:g} s -> {f(lo['end'])} MiB at the end "
+            f"loop RSS {f(lo['settled'])} MiB at {r['settled_at_s']:g} s -> {f(lo['end'])} MiB at the loop's end "
             f"(growth {f(lo['growth'])} MiB, peak {f(lo['peak'])}); plant process {f(pl['settled'])} -> "
             f"{f(pl['end'])} MiB (growth {f(pl['growth'])} MiB)")
 
