@@ -462,48 +462,38 @@ def format_floor(name: str, r: dict) -> str:
 
 # ---------------------------------------------------------------------- memory of a long real-time run
 def rss_mib(pid: int) -> float | None:
-    """Resident memory (VmRSS) of process ``pid`` in MiB, None once it is gone."""
+    """Resident memory (RSS) of process ``pid`` in MiB, None once it is gone."""
+    import psutil
+
     try:
-        with open(f"/proc/{pid}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except (OSError, ValueError):
+        return psutil.Process(pid).memory_info().rss / 2**20
+    except psutil.Error:
         return None
-    return None
 
 
 def _children(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (from /proc/*/stat: /proc/PID/task/*/children is not on every kernel)."""
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                stat = f.read()
-        except OSError:
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-            out.append(int(d))
-    return out
+    """The processes whose parent is ``pid``."""
+    import psutil
+
+    try:
+        return [c.pid for c in psutil.Process(pid).children()]
+    except psutil.Error:
+        return []
 
 
 def memory_growth(seconds: float, sample_s: float = 1.0) -> dict:
     """RSS (MiB) of ``fivebar-hil run --realtime --trajectory hold --duration seconds`` and of its plant process,
-    every ``sample_s``."""
+    every ``sample_s``; the growth from one minute after the loop's start (a sixth of a shorter run) to its end."""
     import subprocess
     import sys
     import tempfile
+    import threading
 
     with tempfile.TemporaryDirectory(prefix="fivebar-memory-") as tmp:
         cmd = [sys.executable, "-m", "fivebar_hil.cli", "run", "--realtime", "--duration", f"{seconds:g}", "--json",
-               "--trajectory", "hold",
-               "--log-dir", os.path.join(tmp, "run"),
+               "--trajectory", "hold", "--log-dir", os.path.join(tmp, "run"),
                # memory is measured here, not timing: a late cycle on a busy machine must not end the run
                "--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0"]
-        import threading
-
         t0 = time.monotonic()
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         loop_started: list[float] = []
@@ -515,12 +505,14 @@ def memory_growth(seconds: float, sample_s: float = 1.0) -> dict:
                     loop_started.append(time.monotonic() - t0)
         reader = threading.Thread(target=read_stderr, daemon=True)
         reader.start()
-        samples: list[tuple[float, float, float | None]] = []
+        t, loop_rss, plant_rss = [], [], []      # seconds since the start; MiB (None: no plant process yet)
         while proc.poll() is None:
-            loop = rss_mib(proc.pid)
-            kids = [r for r in (rss_mib(c) for c in _children(proc.pid)) if r is not None]
-            if loop is not None:
-                samples.append((time.monotonic() - t0, loop, max(kids) if kids else None))
+            rss = rss_mib(proc.pid)
+            kids = [r for r in map(rss_mib, _children(proc.pid)) if r is not None]
+            if rss is not None:
+                t.append(time.monotonic() - t0)
+                loop_rss.append(rss)
+                plant_rss.append(max(kids) if kids else None)
             time.sleep(sample_s)
         out = proc.stdout.read() if proc.stdout else ""
         rc = proc.wait()
@@ -529,22 +521,18 @@ def memory_growth(seconds: float, sample_s: float = 1.0) -> dict:
         summary = json.loads(out)
     except ValueError:
         summary = {}
-    # from the loop's start (else the process's): the first minute, or the first sixth of a shorter run; up to
-    # the loop's end (the run's report and plots come after it)
+    # from the loop's start (else the process's) up to the loop's end: the run's report and plots come after it
     start = loop_started[0] if loop_started else 0.0
     settle, end = start + min(60.0, seconds / 6.0), start + seconds
 
-    def series(i: int) -> dict:
-        pts = [(t, v[i - 1]) for t, *v in samples if v[i - 1] is not None]
-        after = [v for t, v in pts if settle <= t <= end]
-        if not after:
+    def growth(values: list) -> dict:
+        inside = [v for ti, v in zip(t, values) if v is not None and settle <= ti <= end]
+        if not inside:
             return {"settled": None, "end": None, "peak": None, "growth": None}
-        return {"settled": after[0], "end": after[-1], "peak": max(after),
-                "growth": float(after[-1] - after[0])}
-    return {"seconds": seconds, "exit_status": rc, "samples": len(samples), "loop_started_s": round(start, 1),
-            "settled_at_s": round(settle, 1),
-            "loop_rss_mib": series(1), "plant_rss_mib": series(2),
-            "series": [[round(t, 1), a, b] for t, a, b in samples],
+        return {"settled": inside[0], "end": inside[-1], "peak": max(inside), "growth": inside[-1] - inside[0]}
+    return {"seconds": seconds, "exit_status": rc, "samples": len(t), "loop_started_s": round(start, 1),
+            "settled_at_s": round(settle, 1), "loop_rss_mib": growth(loop_rss), "plant_rss_mib": growth(plant_rss),
+            "series": [[round(ti, 1), a, b] for ti, a, b in zip(t, loop_rss, plant_rss)],
             "cycles": summary.get("cycles"), "stopped_by": summary.get("stopped_by"),
             "deadline_misses": summary.get("deadline_misses")}
 

@@ -104,32 +104,22 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
     return rc
 
 
-def cpu_times(stat_text: str | None = None) -> tuple[int, int] | None:
-    """(steal, total) CPU time of all CPUs since boot (clock ticks), from ``/proc/stat`` (or ``stat_text``).
+def cpu_times() -> tuple[float, float] | None:
+    """(steal, total) CPU time of all CPUs since boot (s), from psutil; None where the kernel reports no steal.
 
     Steal is the time a hypervisor ran something else while this machine's virtual CPUs
-    had work: a thread that was due then ran late whatever its priority.  None where the
-    kernel gives no such line."""
-    if stat_text is None:
-        try:
-            with open("/proc/stat") as f:
-                stat_text = f.read()
-        except OSError:
-            return None
-    for line in stat_text.splitlines():
-        parts = line.split()
-        if parts and parts[0] == "cpu":
-            try:
-                v = [int(x) for x in parts[1:]]
-            except ValueError:
-                return None
-            if len(v) < 8:
-                return None
-            return v[7], sum(v[:8])          # user nice system idle iowait irq softirq steal (guest: in user)
-    return None
+    had work: a thread that was due then ran late whatever its priority."""
+    import psutil
+
+    t = psutil.cpu_times()
+    steal = getattr(t, "steal", None)
+    if steal is None:
+        return None
+    busy = sum(getattr(t, f, 0.0) for f in ("user", "nice", "system", "idle", "iowait", "irq", "softirq"))
+    return steal, busy + steal
 
 
-def steal_fraction(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+def steal_fraction(before: tuple[float, float] | None, after: tuple[float, float] | None) -> float | None:
     """The share of the CPUs' time stolen by the hypervisor between two :func:`cpu_times` (None if unknown)."""
     if before is None or after is None or after[1] <= before[1]:
         return None

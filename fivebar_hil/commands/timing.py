@@ -86,6 +86,10 @@ def run(args: argparse.Namespace) -> int:
     times0 = cpu_times()
     res = session.execute()
     steal = steal_fraction(times0, cpu_times())
+    steal_notes = []
+    if steal is not None and steal >= STEAL_NOTE:
+        steal_notes.append(f"the hypervisor took {100 * steal:.0f} % of the CPUs' time during the run (steal): "
+                           "threads that were due ran late whatever their priority")
     report_dir = session.log_dir
     if session.startup_error:
         print(f"fivebar-hil timing: error: {session.startup_error}", file=sys.stderr)
@@ -104,9 +108,7 @@ def run(args: argparse.Namespace) -> int:
         "affinity": rc.affinity if rc else [],
         "mlockall": rc.mlockall if rc else False,
         "gc_frozen": rc.gc_frozen if rc else False,
-        "notes": (rc.notes if rc else []) + ([f"the hypervisor took {100 * steal:.0f} % of the CPUs' time during "
-                                              "the run (steal): threads that were due ran late whatever their "
-                                              "priority"] if steal is not None and steal >= STEAL_NOTE else []),
+        "notes": (rc.notes if rc else []) + steal_notes,
         "cpu_steal": None if steal is None else round(steal, 4),
         "rate_hz": session.rate,
         "interface": ("local (embedded plant process)" if opts.uses_plant_process else

@@ -97,21 +97,14 @@ def test_rate_over_bus_budget_refused(capsys, tmp_path):
     assert rc == 2 and "over the 70 % budget" in err[-1]
 
 
-PROC_STAT = """cpu  100 5 50 800 10 1 4 30 7 0
-cpu0 50 2 25 400 5 0 2 15 3 0
-intr 12345
-"""
-
-
-def test_cpu_steal_from_proc_stat():
-    steal, total = cpu_times(PROC_STAT)
-    assert (steal, total) == (30, 100 + 5 + 50 + 800 + 10 + 1 + 4 + 30)     # guest time is inside user already
-    later = cpu_times(PROC_STAT.replace("cpu  100 5 50 800 10 1 4 30", "cpu  150 5 60 830 10 1 4 80"))
-    assert steal_fraction((steal, total), later) == pytest.approx(50 / (50 + 10 + 30 + 50))
-    assert steal_fraction(None, later) is None and steal_fraction(later, (steal, total)) is None
-    assert cpu_times("intr 1\n") is None and cpu_times("cpu  1 2 3\n") is None and cpu_times("cpu  a b\n") is None
-    real = cpu_times()                           # this machine's: /proc/stat on Linux
-    assert real is None or 0 <= real[0] <= real[1]
+def test_cpu_steal_share():
+    assert steal_fraction((30.0, 1000.0), (80.0, 1140.0)) == pytest.approx(50 / 140)
+    assert steal_fraction((30.0, 1000.0), (30.0, 1100.0)) == 0.0
+    assert steal_fraction(None, (80.0, 1140.0)) is None and steal_fraction((80.0, 1140.0), (30.0, 1000.0)) is None
+    real = cpu_times()                           # this machine's (Linux reports steal)
+    assert real is not None and 0.0 <= real[0] <= real[1]
+    later = cpu_times()
+    assert later is not None and later[1] >= real[1] and later[0] >= real[0]
 
 
 def test_default_budget_from_period_and_wire_times():
