@@ -11,13 +11,23 @@ The suite does not depend on the developer's python-can set-up: the
 are removed from the environment (also for the commands the tests start), and
 python-can's configuration files are not read in the test process.  A test
 that exercises them sets them itself.
+
+On a bus shared by the whole run (any interface but ``virtual``: SocketCAN vcan0 in
+the VM) a process a test leaves behind -- a plant, a ``run`` -- would answer the next
+tests' SYNCs, heartbeats and SDO requests.  There every bus test ends with no process
+of its own still running (:func:`_nothing_left_on_the_bus`): the test process is made
+the subreaper of the processes it starts, so that even a grandchild whose parent
+died is found; what is left is killed and the test that left it fails.
 """
 from __future__ import annotations
 
+import ctypes
 import itertools
 import os
+import sys
 
 import can.util
+import psutil
 import pytest
 
 #: the developer's python-can environment, removed for the suite
@@ -40,6 +50,53 @@ def pytest_report_header(config):
     return lines
 
 _counter = itertools.count()
+
+#: prctl(2) option: orphaned descendants are reparented to this process, not to init
+_PR_SET_CHILD_SUBREAPER = 36
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if config.getoption("--can-interface") != "virtual" and sys.platform == "linux":
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) != 0:
+            raise pytest.UsageError(f"prctl(PR_SET_CHILD_SUBREAPER) failed: {os.strerror(ctypes.get_errno())}")
+
+
+def _left_behind() -> list[psutil.Process]:
+    """This process's descendants still running (zombies reaped)."""
+    out = []
+    for p in psutil.Process().children(recursive=True):
+        try:
+            if p.status() == psutil.STATUS_ZOMBIE:
+                if p.ppid() == os.getpid():
+                    os.waitpid(p.pid, os.WNOHANG)
+                continue
+            out.append(p)
+        except (psutil.NoSuchProcess, ChildProcessError):
+            continue
+    return out
+
+
+@pytest.fixture(autouse=True)
+def _nothing_left_on_the_bus(request: pytest.FixtureRequest):
+    """On a shared bus: a bus test that leaves a process running fails, and the process is killed."""
+    shared = request.config.getoption("--can-interface") != "virtual" and "bus" in request.keywords
+    yield
+    if not shared:
+        return
+    left = _left_behind()
+    if not left:
+        return
+    names = []
+    for p in left:
+        try:
+            names.append(f"{p.pid} {' '.join(p.cmdline())[:120]}")
+            p.kill()
+        except psutil.NoSuchProcess:
+            continue
+    psutil.wait_procs(left, timeout=10)
+    _left_behind()
+    pytest.fail(f"{len(names)} process(es) left running on the shared bus (killed): " + "; ".join(names))
 
 #: the fixtures through which a test gets the bus under test: such a test is marked ``bus``
 BUS_FIXTURES = frozenset({"can_interface", "can_channel", "cross_process"})

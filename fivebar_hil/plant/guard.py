@@ -11,7 +11,15 @@ instead of canopen's own listener.  It
   handler is counted (``callback_errors``) and logged, never propagated into the
   notifier thread, so one bad frame cannot stop the bus;
 * handles receive errors of the bus (``on_error``) the same way and clears the
-  notifier's stored exception, which canopen would otherwise re-raise on every send.
+  notifier's stored exception, which canopen would otherwise re-raise on every send;
+* keeps the **bus clock** of the heartbeat supervision (:meth:`GuardedListener.bus_now`):
+  the arrival time of the last frame it processed (``msg.timestamp``: the kernel's receive
+  time on SocketCAN, the send time on python-can's virtual bus; :func:`time.time` where an
+  interface gives no plausible stamp), plus the time since it processed that frame.  A
+  receive thread that is behind (frames waiting in the socket) keeps processing, so that
+  clock runs no faster than the frames it has seen, and it stands still while a frame's
+  handler runs or waits for the plant's lock: a heartbeat waiting in the queue is never
+  judged missing.  An idle receive thread lets it run on with the wall clock.
 """
 from __future__ import annotations
 
@@ -27,6 +35,17 @@ import canopen
 log = logging.getLogger(__name__)
 
 Callback = Callable[[int, bytearray, float], None]
+
+#: a frame's stamp further than this from the wall clock (s) is not taken as its arrival time
+_PLAUSIBLE_STAMP_S = 60.0
+
+
+def frame_time(msg: can.Message) -> float:
+    """A received frame's arrival time (s since the epoch): its ``timestamp`` when the interface gives one on
+    the wall clock's base, else :func:`time.time` now."""
+    now = time.time()
+    ts = msg.timestamp
+    return ts if abs(ts - now) < _PLAUSIBLE_STAMP_S else now
 
 
 @dataclass
@@ -51,25 +70,50 @@ class GuardedListener(can.Listener):
         self.network = network
         self.lock = lock
         self.counters = FrameCounters()
+        #: arrival (s, the bus clock: see the module docstring) of the latest frame processed; None before
+        self.bus_time: float | None = None
+        #: when that frame's processing ended (s, time.monotonic())
+        self.processed_at = 0.0
+        #: frames being processed now (a handler running or waiting for the lock)
+        self._in_progress = 0
+        self._progress_lock = threading.Lock()       # frames also come from the fault injector's thread
 
     def on_message_received(self, msg: can.Message) -> None:
         c = self.counters
         c.frames += 1
-        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
-            c.ignored += 1
-            return
-        callbacks = self.network.subscribers.get(msg.arbitration_id)
-        if not callbacks:
-            c.unhandled += 1
-            return
-        with self.lock:
-            for cb in tuple(callbacks):
-                try:
-                    cb(msg.arbitration_id, msg.data, msg.timestamp)
-                except Exception:  # noqa: BLE001 - a device handler must never stop the bus
-                    c.callback_errors += 1
-                    log.exception("handler of COB-ID 0x%03X failed on data %s", msg.arbitration_id,
-                                  bytes(msg.data).hex())
+        ts = frame_time(msg)
+        with self._progress_lock:
+            self._in_progress += 1
+        try:
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
+                c.ignored += 1
+                return
+            callbacks = self.network.subscribers.get(msg.arbitration_id)
+            if not callbacks:
+                c.unhandled += 1
+                return
+            with self.lock:
+                for cb in tuple(callbacks):
+                    try:
+                        cb(msg.arbitration_id, msg.data, ts)
+                    except Exception:  # noqa: BLE001 - a device handler must never stop the bus
+                        c.callback_errors += 1
+                        log.exception("handler of COB-ID 0x%03X failed on data %s", msg.arbitration_id,
+                                      bytes(msg.data).hex())
+        finally:
+            # after the handlers: a supervisor (under the lock) never sees a frame's time before its effect
+            if self.bus_time is None or ts > self.bus_time:
+                self.bus_time = ts
+            with self._progress_lock:
+                self.processed_at = time.monotonic()
+                self._in_progress -= 1
+
+    def bus_now(self, mono: float) -> float | None:
+        """The bus clock at ``mono`` (s, :func:`time.monotonic`): the last processed frame's arrival, plus the
+        time since its processing when no frame is being processed (None before the first frame)."""
+        if self.bus_time is None or self._in_progress:
+            return self.bus_time
+        return self.bus_time + max(0.0, mono - self.processed_at)
 
     def on_error(self, exc: Exception) -> None:
         """A receive error of the bus: counted, logged, and the notifier kept running."""

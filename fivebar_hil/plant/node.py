@@ -42,7 +42,9 @@ What a device needs beyond that is here:
 * **heartbeat consumer** 0x1016 (``node << 16 | ms``, 0 = off): supervision starts
   with the first heartbeat received; a timeout sets the communication bit of 0x1001
   and calls :meth:`SimulatedNode.on_heartbeat_lost` once per loss (EMCY 0x8130 and
-  the device's reaction); the next heartbeat re-arms the supervision.
+  the device's reaction); the next heartbeat re-arms the supervision.  Heartbeats are
+  timed by their arrival on the bus (the frame's stamp), not by when the receive thread
+  got to them, so a plant process that is behind on its frames loses no heartbeat.
 * **lockstep** (:attr:`SimulatedNode.run_clock` set, :meth:`SimulatedNode.sync_heartbeat`
   called on every SYNC): heartbeats are produced and supervised on the plant's run
   clock (SYNCs times the period) instead of the wall clock, so a lockstep run loses
@@ -58,7 +60,6 @@ import collections
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 from importlib import resources
 from typing import Callable, ClassVar, Iterable, Mapping
@@ -163,7 +164,7 @@ class _Consumer:
 
     node: int
     time_ms: int
-    last: float | None = None       # time of the last heartbeat (time.monotonic() or the run clock)
+    last: float | None = None       # arrival of the last heartbeat (s: the bus clock, or the run clock)
     lost: bool = False
 
 
@@ -265,7 +266,7 @@ class SimulatedNode:
         #: the last RPDO_ARRIVALS (2 min at 500 Hz, 2 MB), so that a long run's memory does not grow with it
         self.rpdo_arrivals_us: collections.deque[float] = collections.deque(maxlen=RPDO_ARRIVALS)
         self._consumers: list[_Consumer] = []
-        #: lockstep: the plant's run clock (s); heartbeats are timed on it (None: time.monotonic)
+        #: lockstep: the plant's run clock (s); heartbeats are timed on it (None: their arrival on the bus)
         self.run_clock: Callable[[], float] | None = None
         self._subs: dict[str, list[tuple[int, Callback]]] = {}
         self.node.add_write_callback(self._check_write)
@@ -499,7 +500,7 @@ class SimulatedNode:
             if len(data) != 1:
                 self.counters.bad_frames += 1
                 return
-            c.last = time.monotonic() if self.run_clock is None else self.run_clock()
+            c.last = timestamp if self.run_clock is None else self.run_clock()
             c.lost = False
         return on_heartbeat
 
@@ -508,8 +509,9 @@ class SimulatedNode:
         self.node.nmt.beat_on_sync(period)
 
     def poll(self, now: float) -> None:
-        """Heartbeat supervision (called periodically, ``now`` from ``time.monotonic()``, or on every SYNC
-        with the run clock in lockstep)."""
+        """Heartbeat supervision: called periodically with ``now`` on the bus clock (the arrival times the
+        heartbeats are stamped with: :meth:`.guard.GuardedListener.bus_now`), or on every SYNC with the run clock
+        in lockstep."""
         if self.crashed:
             return
         for c in self._consumers:

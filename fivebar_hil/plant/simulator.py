@@ -24,7 +24,8 @@ nodes 1-3; single link: node 1) and the :class:`~.gauge.SimulatedGauge` (node 4)
 So a run is deterministic for a given seed and goes as fast as the master sends SYNCs.
 The harness (running the plant in its own process, on a ``virtual`` bus) reads the true
 state with :meth:`PlantSimulator.truth`; :meth:`PlantSimulator.counters` gives the
-statistics.  A thread supervises the heartbeats the nodes consume (0x1016) every 5 ms.
+statistics.  A thread supervises the heartbeats the nodes consume (0x1016) every 5 ms, on the
+frames' arrival times (:meth:`PlantSimulator._supervise`).
 
 ``lockstep=True`` (the embedded plant of a lockstep run, whose master counts SYNCs
 too): from the first SYNC on, the nodes produce their heartbeats on the SYNC count
@@ -78,6 +79,9 @@ EMCY_SIMULATION_DIVERGED = 0x6100
 NOTIFIER_CYCLE = 0.05
 #: heartbeat supervision period (s)
 SUPERVISION_PERIOD = 0.005
+#: a supervision wake-up later than this (s) means the process stalled: the wall clock is not trusted again
+#: before this long
+STALL_GUARD_S = 0.05
 #: the TPDO sender sleeps until this long (s) before the deadline, then yields in a loop
 _SPIN_MARGIN = 0.0005
 #: default number of late synchronous RPDOs in a row after which a drive faults
@@ -406,9 +410,26 @@ class PlantSimulator:
             self._send(frames)              # not under the plant lock: the SYNC handler may be integrating
 
     def _supervise(self) -> None:
+        """Every SUPERVISION_PERIOD: the nodes' heartbeat consumers against the bus clock.
+
+        The bus clock (:meth:`.guard.GuardedListener.bus_now`) is the latest processed frame's arrival, plus the
+        time since, while this thread has been awake on schedule for STALL_GUARD_S; after a stall of the whole
+        process (this thread woke late: a busy or emulated machine) only the frames' own arrival times count
+        until the receive thread has had the time to catch up."""
+        last_wake = awake_since = time.monotonic()
         while not self._stop.wait(SUPERVISION_PERIOD):
+            mono = time.monotonic()
+            if mono - last_wake > STALL_GUARD_S:
+                awake_since = mono
+            last_wake = mono
             with self.lock:
-                now = time.monotonic()
+                rx = self.listener
+                if mono - awake_since >= STALL_GUARD_S:
+                    now = rx.bus_now(time.monotonic())
+                else:
+                    now = rx.bus_time
+                if now is None:
+                    continue
                 for n in self.nodes:
                     try:
                         n.poll(now)

@@ -33,20 +33,16 @@ def main() -> int:
                 ready.set()
 
     threading.Thread(target=read, daemon=True).start()
-    if not ready.wait(240):
-        plant.kill()
-        print(json.dumps({"error": "plant not ready", "plant_stderr": lines[-5:]}))
-        return 1
-    t0 = time.monotonic()
-    extra = ["--no-plots"] if command == "run" else []
-    r = subprocess.run(exe + [command, "-i", iface, "-c", chan, "--json", *extra, *rest],
-                       capture_output=True, text=True, timeout=600)
-    plant.send_signal(signal.SIGTERM)
     try:
-        prc = plant.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        plant.kill()
-        prc = None
+        if not ready.wait(240):
+            print(json.dumps({"error": "plant not ready", "plant_stderr": lines[-5:]}))
+            return 1
+        t0 = time.monotonic()
+        extra = ["--no-plots"] if command == "run" else []
+        r = subprocess.run(exe + [command, "-i", iface, "-c", chan, "--json", *extra, *rest],
+                           capture_output=True, text=True, timeout=600)
+    finally:
+        prc = _stop(plant)                 # on every way out: no plant is left on the bus
     try:
         summary = json.loads(r.stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):
@@ -55,6 +51,18 @@ def main() -> int:
                       "plant_rc": prc, "plant_stderr": lines[-3:], "wall_s": time.monotonic() - t0}))
     return 0
 
+
+def _stop(plant: subprocess.Popen) -> int | None:
+    """SIGTERM, then SIGKILL after 20 s; the exit status (None when it had to be killed)."""
+    if plant.poll() is not None:
+        return plant.returncode
+    plant.send_signal(signal.SIGTERM)
+    try:
+        return plant.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        plant.kill()
+        plant.wait()
+        return None
 
 if __name__ == "__main__":
     sys.exit(main())

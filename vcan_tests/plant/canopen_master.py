@@ -75,16 +75,33 @@ def rpdo1(controlword: int, torque: int = 0) -> bytes:
 
 
 class FrameLog(can.Listener):
-    """Every received frame, in order, with a condition to wait on."""
+    """Every received frame, in order, with a condition to wait on.
+
+    The master's own frames come back too (the bus is opened with ``receive_own_messages``) in bus order; they
+    are not logged, but where each of its own SYNCs fell among the received frames is (``syncs``): the frames
+    a SYNC produced are the ones after it on the bus, not the ones that came after the master sent it (a
+    device still sending the previous SYNC's TPDOs would otherwise answer for this one).
+    """
 
     def __init__(self) -> None:
         self.frames: list[can.Message] = []
+        #: per own SYNC on the bus: the number of frames received before it
+        self.syncs: list[int] = []
         self.cond = threading.Condition()
 
     def on_message_received(self, msg: can.Message) -> None:
         with self.cond:
+            if not msg.is_rx:
+                if msg.arbitration_id == SYNC and not msg.is_extended_id:
+                    self.syncs.append(len(self.frames))
+                    self.cond.notify_all()
+                return
             self.frames.append(msg)
             self.cond.notify_all()
+
+    def sync_count(self) -> int:
+        with self.cond:
+            return len(self.syncs)
 
     def mark(self) -> int:
         with self.cond:
@@ -111,13 +128,28 @@ class FrameLog(can.Listener):
         pass
 
 
+class _Received(canopen.network.MessageListener):
+    """canopen's dispatch of received frames, without the master's own (they come back for the log)."""
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_rx:
+            super().on_message_received(msg)
+
+
 class Master:
     """A canopen ``Network`` on its own bus, with a frame log."""
 
     def __init__(self, interface: str, channel: str, **bus_kw: object) -> None:
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = 0.05      # quick disconnect
-        self.network.connect(interface=interface, channel=channel, **bus_kw)
+        self.network.listeners = [_Received(self.network)]
+        try:
+            self.network.connect(interface=interface, channel=channel, receive_own_messages=True, **bus_kw)
+            #: own frames come back in bus order (SYNC replies matched by position, see FrameLog)
+            self.own_echo = True
+        except can.CanInterfaceNotImplementedError:            # udp_multicast: replies matched by time
+            self.network.connect(interface=interface, channel=channel, **bus_kw)
+            self.own_echo = False
         self.log = FrameLog()
         self.network.notifier.add_listener(self.log)
         self.nodes: dict[int, canopen.RemoteNode] = {}
@@ -160,13 +192,18 @@ class Master:
         return self.log.wait(booted, mark, timeout)
 
     def sync(self, expect: Iterable[int] = (), timeout: float = 3.0) -> dict[int, bytes]:
-        """Send one SYNC; wait for one frame of each COB-ID in ``expect`` after it; their data."""
+        """Send one SYNC; wait for one frame of each COB-ID in ``expect`` after it on the bus; their data."""
         want = set(expect)
-        mark = self.log.mark()
+        k, mark = self.log.sync_count(), self.log.mark()
         self.send(SYNC)
         if not want:
             return {}
-        frames = self.log.wait(lambda fs: want <= {m.arbitration_id for m in fs}, mark, timeout)
+        end = time.monotonic() + timeout
+        if self.own_echo:
+            self.log.wait(lambda _: len(self.log.syncs) > k, 0, timeout)
+            mark = self.log.syncs[k]
+        frames = self.log.wait(lambda fs: want <= {m.arbitration_id for m in fs}, mark,
+                               max(0.0, end - time.monotonic()))
         out: dict[int, bytes] = {}
         for m in frames:
             if m.arbitration_id in want and m.arbitration_id not in out:

@@ -6,7 +6,7 @@ import time
 import can
 import pytest
 
-from canopen_master import HEARTBEAT, NMT_START, TPDO1, sw_state
+from canopen_master import HEARTBEAT, NMT_START, TPDO1, Master, sw_state
 
 MASTER = 127
 
@@ -159,3 +159,56 @@ def test_heartbeat_supervision_starts_with_the_first_heartbeat(rig):
     assert sw_state(m.drive_cycle([1], 0x0F)[1][0]) == "OPERATION ENABLED"
     assert m.emcys(1) == []
     assert m.log.since(0, TPDO1 + 1)
+
+
+def test_a_heartbeat_waiting_behind_a_slow_handler_is_not_lost():
+    """Heartbeats are timed by their arrival on the bus: a receive thread that is behind loses none.
+
+    A handler that keeps the receive thread busy for 1 s (what a slow step of the physics does on an emulated
+    machine), with the plant's lock free for the supervision all the while, as the master keeps beating every
+    20 ms against a consumer time of 200 ms: no EMCY 0x8130, no loss.
+    Then the heartbeat stops for real and the bus goes silent: the loss is still seen.  (The plant is built
+    here on the in-process bus: the test reaches into its receive path.)
+    """
+    from fivebar_hil.config import load_config
+    from fivebar_hil.plant.simulator import PlantSimulator
+
+    channel = f"slow-handler-{time.monotonic_ns()}"
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    sim = PlantSimulator(plant_bus, load_config("single_link"), late_rpdo_limit=0)
+    sim.start()
+    m = Master("virtual", channel)
+    try:
+        d = m.node(1)
+        d.sdo[0x6007].raw = 1                                     # heartbeat loss: fault
+        d.sdo[0x1016][1].raw = (MASTER << 16) | 200
+        beat = m.network.bus.send_periodic(
+            can.Message(arbitration_id=HEARTBEAT + MASTER, data=b"\x05", is_extended_id=False), 0.02)
+        time.sleep(0.3)                                           # supervision armed by the first heartbeat
+        mark = m.log.mark()
+        sim.network.subscribe(SLOW_COB_ID, _slow_handler(sim.lock))
+        m.send(SLOW_COB_ID, b"")
+        time.sleep(1.6)                                           # the 1 s hold, then the backlog drains
+        assert m.emcys(1, mark) == [] and sim.counters().heartbeat_losses == 0
+        beat.stop()
+        m.wait_emcy(1, 0x8130, mark, timeout=3)
+        assert sim.counters().heartbeat_losses == 1
+    finally:
+        m.close()
+        sim.stop()
+        plant_bus.shutdown()
+
+
+#: a COB-ID no device of the plant uses (the slow handler's)
+SLOW_COB_ID = 0x6F0
+
+
+def _slow_handler(lock):
+    """A handler that takes 1 s without holding the plant's lock (it runs under it: released, then taken back)."""
+    def handle(*_):
+        lock.release()
+        try:
+            time.sleep(1.0)
+        finally:
+            lock.acquire()
+    return handle

@@ -24,8 +24,11 @@ def test_bootup_after_reset_node_and_reset_communication(plant_factory, master_f
         mark = m.log.mark()
         m.reset_and_wait_bootups([1, 4], command)
         for n in (1, 4):
-            frames = [f for f in m.log.since(mark, HEARTBEAT + n)]
-            assert bytes(frames[0].data) == b"\x00" and frames[0].dlc == 1
+            frames = [bytes(f.data) for f in m.log.since(mark, HEARTBEAT + n)]
+            # a PRE-OPERATIONAL heartbeat the node sent before it took the command may come first; then one
+            # boot-up message (one byte, 0x00)
+            boot = frames.index(b"\x00")
+            assert set(frames[:boot]) <= {b"\x7f"} and frames.count(b"\x00") == 1, frames
         # then PRE-OPERATIONAL heartbeats (producer time from the configuration)
         m.log.wait(lambda fs: any(f.arbitration_id == HEARTBEAT + 4 and bytes(f.data) == b"\x7f" for f in fs),
                    mark, timeout=5 * CFG.bus.heartbeat_ms / 1000 + 2)
