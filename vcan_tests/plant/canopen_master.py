@@ -13,6 +13,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -74,30 +75,50 @@ def rpdo1(controlword: int, torque: int = 0) -> bytes:
     return struct.pack("<Hh", controlword, torque)
 
 
-class FrameLog(can.Listener):
-    """Every received frame, in order, with a condition to wait on.
+def _key(msg: can.Message) -> tuple[int, bool, bytes]:
+    return msg.arbitration_id, msg.is_extended_id, bytes(msg.data)
 
-    The master's own frames come back too (the bus is opened with ``receive_own_messages``) in bus order; they
-    are not logged, but where each of its own SYNCs fell among the received frames is (``syncs``): the frames
-    a SYNC produced are the ones after it on the bus, not the ones that came after the master sent it (a
-    device still sending the previous SYNC's TPDOs would otherwise answer for this one).
+
+class FrameLog(can.Listener):
+    """Every received frame, in order, with a condition to wait on; the others go on to canopen (``forward``).
+
+    Where the interface can, the bus is opened with ``receive_own_messages``: the frames the master sends
+    through its bus handle come back in bus order.  They are recognised against the list of frames sent and
+    not yet seen back (``pending``: ``is_rx`` cannot tell, SocketCAN clears it for every frame of the host),
+    neither logged nor passed on, but where each own SYNC fell among the received frames is kept (``syncs``):
+    the frames a SYNC produced are those after it on the bus, not those that came after the master sent it
+    (a device still sending the previous SYNC's TPDOs would otherwise answer for this one).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, forward: can.Listener) -> None:
         self.frames: list[can.Message] = []
         #: per own SYNC on the bus: the number of frames received before it
         self.syncs: list[int] = []
+        #: own frames sent, not seen back yet (in send order)
+        self.pending: deque[tuple[int, bool, bytes]] = deque()
+        self.forward = forward
         self.cond = threading.Condition()
+
+    def sending(self, msg: can.Message) -> None:
+        with self.cond:
+            self.pending.append(_key(msg))
+
+    def not_sent(self, msg: can.Message) -> None:
+        with self.cond:
+            self.pending.remove(_key(msg))
 
     def on_message_received(self, msg: can.Message) -> None:
         with self.cond:
-            if not msg.is_rx:
+            key = _key(msg)
+            if key in self.pending:         # own: in send order per thread (threads may interleave)
+                self.pending.remove(key)
                 if msg.arbitration_id == SYNC and not msg.is_extended_id:
                     self.syncs.append(len(self.frames))
                     self.cond.notify_all()
                 return
             self.frames.append(msg)
             self.cond.notify_all()
+        self.forward.on_message_received(msg)
 
     def sync_count(self) -> int:
         with self.cond:
@@ -128,30 +149,32 @@ class FrameLog(can.Listener):
         pass
 
 
-class _Received(canopen.network.MessageListener):
-    """canopen's dispatch of received frames, without the master's own (they come back for the log)."""
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if msg.is_rx:
-            super().on_message_received(msg)
-
-
 class Master:
     """A canopen ``Network`` on its own bus, with a frame log."""
 
     def __init__(self, interface: str, channel: str, **bus_kw: object) -> None:
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = 0.05      # quick disconnect
-        self.network.listeners = [_Received(self.network)]
+        self.log = FrameLog(canopen.network.MessageListener(self.network))
+        self.network.listeners = [self.log]
         try:
             self.network.connect(interface=interface, channel=channel, receive_own_messages=True, **bus_kw)
-            #: own frames come back in bus order (SYNC replies matched by position, see FrameLog)
-            self.own_echo = True
         except can.CanInterfaceNotImplementedError:            # udp_multicast: replies matched by time
             self.network.connect(interface=interface, channel=channel, **bus_kw)
+            #: own frames do not come back: SYNC replies are the frames received after the SYNC was sent
             self.own_echo = False
-        self.log = FrameLog()
-        self.network.notifier.add_listener(self.log)
+        else:
+            self.own_echo = True
+            bus, raw_send = self.network.bus, self.network.bus.send
+
+            def send(msg: can.Message, timeout: float | None = None) -> None:
+                self.log.sending(msg)
+                try:
+                    raw_send(msg, timeout)
+                except BaseException:
+                    self.log.not_sent(msg)
+                    raise
+            bus.send = send                     # every frame sent through the handle (canopen's too)
         self.nodes: dict[int, canopen.RemoteNode] = {}
 
     def close(self) -> None:
