@@ -518,6 +518,8 @@ class SimulatedNode:
             if c.last is not None and not c.lost and now - c.last > c.time_ms / 1000.0 + _CLOCK_EPS:
                 c.lost = True
                 self.counters.heartbeat_losses += 1
+                log.warning("node %d: heartbeat of node %d lost: last at %.4f s, now %.4f s (consumer time %d ms)",
+                            self.id, c.node, c.last, now, c.time_ms)
                 self.error_register |= ERR_COMMUNICATION
                 self.on_heartbeat_lost(c.node)
 

@@ -425,7 +425,7 @@ class PlantSimulator:
             with self.lock:
                 rx = self.listener
                 if mono - awake_since >= STALL_GUARD_S:
-                    now = rx.bus_now(time.monotonic())
+                    now = rx.bus_now(mono)          # to this wake-up: a pause after it (the lock, a GC) not counted
                 else:
                     now = rx.bus_time
                 if now is None:

@@ -48,7 +48,7 @@ def main() -> int:
     except (IndexError, json.JSONDecodeError):
         summary = None
     print(json.dumps({"run_rc": r.returncode, "summary": summary, "run_stderr": r.stderr[-1500:],
-                      "plant_rc": prc, "plant_stderr": lines[-3:], "wall_s": time.monotonic() - t0}))
+                      "plant_rc": prc, "plant_stderr": lines[-12:], "wall_s": time.monotonic() - t0}))
     return 0
 
 

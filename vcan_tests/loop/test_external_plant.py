@@ -50,12 +50,35 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
 RATE, SECONDS, MISSING = (20, 4, 10) if os.environ.get("FIVEBAR_VM") else (100, 2, 3)
 
 
+def _heartbeat_gaps(run_dir):
+    """From the run's can.log: the longest gaps between the master's heartbeats, and the EMCYs (s, bus time)."""
+    import can
+    log = next(run_dir.rglob("can.log"), None)
+    if log is None:
+        return "no can.log"
+    beats, emcys, syncs = [], [], []
+    for m in can.LogReader(str(log)):
+        if m.arbitration_id == 0x77F:
+            beats.append(m.timestamp)
+        elif 0x81 <= m.arbitration_id <= 0x84:
+            emcys.append((round(m.timestamp, 4), hex(m.arbitration_id), bytes(m.data).hex()))
+        elif m.arbitration_id == 0x080:
+            syncs.append(m.timestamp)
+    gaps = sorted(((b - a, round(a, 4)) for a, b in zip(beats, beats[1:])), reverse=True)[:5]
+    sync_gaps = sorted(((b - a, round(a, 4)) for a, b in zip(syncs, syncs[1:])), reverse=True)[:5]
+    return {"heartbeats": len(beats), "first": beats[:1], "longest_gaps": gaps, "emcys": emcys,
+            "syncs": len(syncs), "longest_sync_gaps": sync_gaps}
+
+
 def test_run_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
     out = _external_run(can_interface, can_channel, cross_process, "--rate", str(RATE), "--duration", str(SECONDS),
                         "--trajectory", "hold", "--log-dir", str(tmp_path / "run"),
                         "--max-missing-cycles", str(MISSING))
     s = out["summary"]
     assert s is not None, out
+    if out["run_rc"] != 0 or s["stopped_by"] != "completed":
+        print(json.dumps({"plant_stderr": out["plant_stderr"], "run_stderr": out["run_stderr"][-600:],
+                          "can.log": _heartbeat_gaps(tmp_path / "run")}, indent=1))
     assert out["run_rc"] == 0 and s["stopped_by"] == "completed", out
     assert s["cycles"] == RATE * SECONDS
     # holding still against gravity, over the bus, from another process
