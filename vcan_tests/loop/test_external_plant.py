@@ -48,6 +48,10 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
 #: the emulated VM (vcan_tests/vm/run) runs Python ~20x slower: a slower loop there (20 Hz: the slowest
 #: rate the loop accepts on the default robot is 4 x its first mode, 16.6 Hz)
 RATE, SECONDS, MISSING = (20, 4, 10) if os.environ.get("FIVEBAR_VM") else (100, 2, 3)
+#: the timing suite measures what a loaded machine does to the loop: its run stops only after a whole second
+#: of missing feedback (with 3, a full host beside a running VM stopped it: 2026-12-21), and the report counts
+#: every miss
+TIMING_MISSING = RATE
 
 
 def _heartbeat_gaps(run_dir):
@@ -92,7 +96,7 @@ def test_timing_against_plant_process(can_interface, can_channel, cross_process,
     """`fivebar-hil timing -i/-c` measures the loop against a plant in its own process (no embedded-only option)."""
     out = _external_run(can_interface, can_channel, cross_process, "--command", "timing",
                         "--plant-args", "--late-rpdo-limit 0", "--rate", str(RATE), "--duration", str(SECONDS),
-                        "--report", str(tmp_path / "timing"), "--max-missing-cycles", str(MISSING))
+                        "--report", str(tmp_path / "timing"), "--max-missing-cycles", str(TIMING_MISSING))
     rep = out["summary"]
     assert rep is not None, out
     assert out["run_rc"] in (0, 1), out            # the verdict depends on the machine; the measurement runs
