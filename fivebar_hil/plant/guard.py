@@ -15,15 +15,17 @@ instead of canopen's own listener.  It
 * keeps the **bus clock** of the heartbeat supervision (:meth:`GuardedListener.bus_now`):
   the arrival time of the last frame it processed (``msg.timestamp``: the kernel's receive
   time on SocketCAN, the send time on python-can's virtual bus; :func:`time.time` where an
-  interface gives no plausible stamp), plus the time since it processed that frame.  A
-  receive thread that is behind (frames waiting in the socket) keeps processing, so that
-  clock runs no faster than the frames it has seen, and it stands still while a frame's
-  handler runs or waits for the plant's lock: a heartbeat waiting in the queue is never
-  judged missing.  An idle receive thread lets it run on with the wall clock.
+  interface gives no plausible stamp).  That clock runs on with the wall clock only while
+  the receive thread waits for a frame (:class:`WatchedReceive`) and no frame waits for it
+  (:func:`frames_waiting`); otherwise it stands still.  A receive thread that is behind, a
+  frame whose handler runs or waits for the plant's lock, a thread that was woken but has
+  not run yet: a heartbeat that is on its way to the devices is never judged missing, and
+  a silent bus (the master gone) still is.
 """
 from __future__ import annotations
 
 import logging
+import select
 import threading
 import time
 from dataclasses import dataclass
@@ -48,6 +50,52 @@ def frame_time(msg: can.Message) -> float:
     return ts if abs(ts - now) < _PLAUSIBLE_STAMP_S else now
 
 
+def frames_waiting(bus: can.BusABC) -> bool:
+    """Whether received frames wait on ``bus`` for its reader now: its socket is readable (interfaces with a
+    file descriptor: SocketCAN, udp_multicast) or its queue is not empty (python-can's virtual bus).  False
+    where the interface shows neither."""
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, OSError, ValueError):
+        fd = -1
+    if fd >= 0:
+        try:
+            return bool(select.select([fd], [], [], 0)[0])
+        except (OSError, ValueError):
+            return False
+    q = getattr(bus, "queue", None)
+    empty = getattr(q, "empty", None)
+    return callable(empty) and not empty()
+
+
+class WatchedReceive:
+    """``bus`` as the receive thread of a :class:`can.Notifier` reads it, recording whether that thread is
+    waiting in :meth:`recv` now (``waiting``).  Sending goes to the bus itself, not through this."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.waiting = False
+
+    @property
+    def channel_info(self) -> str:
+        return self.bus.channel_info
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        self.waiting = True
+        try:
+            return self.bus.recv(timeout)
+        finally:
+            self.waiting = False
+
+    def fileno(self) -> int:
+        raise NotImplementedError("read by the notifier's thread")     # so that can.Notifier uses one
+
+    def idle(self) -> bool:
+        """The receive thread waits for a frame and none waits for it: every frame that has arrived was handled
+        (but one being taken off the socket in this instant)."""
+        return self.waiting and not frames_waiting(self.bus)
+
+
 @dataclass
 class FrameCounters:
     """Frame statistics of the plant's receiver (all counts since start)."""
@@ -63,27 +111,25 @@ class GuardedListener(can.Listener):
     """Feeds received frames to a :class:`canopen.Network`'s subscribers, under a lock, guarded.
 
     ``lock`` serialises the devices' handlers with the plant's other threads
-    (heartbeat supervision, the harness reading the true state).
+    (heartbeat supervision, the harness reading the true state).  ``receiver`` is how the
+    notifier's thread reads the bus (None: the bus clock never runs on by itself).
     """
 
-    def __init__(self, network: canopen.Network, lock: threading.RLock) -> None:
+    def __init__(self, network: canopen.Network, lock: threading.RLock,
+                 receiver: WatchedReceive | None = None) -> None:
         self.network = network
         self.lock = lock
+        self.receiver = receiver
         self.counters = FrameCounters()
         #: arrival (s, the bus clock: see the module docstring) of the latest frame processed; None before
         self.bus_time: float | None = None
         #: when that frame's processing ended (s, time.monotonic())
         self.processed_at = 0.0
-        #: frames being processed now (a handler running or waiting for the lock)
-        self._in_progress = 0
-        self._progress_lock = threading.Lock()       # frames also come from the fault injector's thread
 
     def on_message_received(self, msg: can.Message) -> None:
         c = self.counters
         c.frames += 1
         ts = frame_time(msg)
-        with self._progress_lock:
-            self._in_progress += 1
         try:
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
                 c.ignored += 1
@@ -104,14 +150,13 @@ class GuardedListener(can.Listener):
             # after the handlers: a supervisor (under the lock) never sees a frame's time before its effect
             if self.bus_time is None or ts > self.bus_time:
                 self.bus_time = ts
-            with self._progress_lock:
-                self.processed_at = time.monotonic()
-                self._in_progress -= 1
+            self.processed_at = time.monotonic()
 
     def bus_now(self, mono: float) -> float | None:
-        """The bus clock at ``mono`` (s, :func:`time.monotonic`): the last processed frame's arrival, plus the
-        time since its processing when no frame is being processed (None before the first frame)."""
-        if self.bus_time is None or self._in_progress:
+        """The bus clock at ``mono`` (s, :func:`time.monotonic`, a moment just passed): the last processed frame's
+        arrival, plus the time since its processing while the receive thread is idle (:meth:`WatchedReceive.idle`);
+        None before the first frame."""
+        if self.bus_time is None or self.receiver is None or not self.receiver.idle():
             return self.bus_time
         return self.bus_time + max(0.0, mono - self.processed_at)
 

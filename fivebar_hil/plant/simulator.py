@@ -63,7 +63,7 @@ from ..config import RobotConfig
 from .drive import SimulatedDrive
 from .faults import FaultInjector, FaultSpec, check_targets
 from .gauge import SimulatedGauge
-from .guard import GuardedListener
+from .guard import GuardedListener, WatchedReceive
 from .node import SimulatedNode, counters_sum
 from .physics import make_mechanics
 
@@ -165,7 +165,8 @@ class PlantSimulator:
         self.lock = threading.RLock()
         self.network = canopen.Network(bus)
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE
-        self.listener = GuardedListener(self.network, self.lock)
+        self._receiver = WatchedReceive(bus)
+        self.listener = GuardedListener(self.network, self.lock, self._receiver)
         listeners: list[Any] = [self.listener]
         self.network.listeners = listeners
         self.rng = np.random.default_rng(seed)
@@ -212,7 +213,9 @@ class PlantSimulator:
         if self._state != "created":
             raise RuntimeError(f"plant simulator already {self._state}")
         self._state = "running"
-        self.network.connect()
+        # canopen's Network.connect(), with the notifier reading through the receive watch (the bus clock)
+        self.network.notifier = can.Notifier(self._receiver, self.network.listeners,  # type: ignore[arg-type]
+                                             self.network.NOTIFIER_CYCLE)
         with self.lock:
             for n in self.nodes:
                 n.power_on()
@@ -413,9 +416,9 @@ class PlantSimulator:
         """Every SUPERVISION_PERIOD: the nodes' heartbeat consumers against the bus clock.
 
         The bus clock (:meth:`.guard.GuardedListener.bus_now`) is the latest processed frame's arrival, plus the
-        time since, while this thread has been awake on schedule for STALL_GUARD_S; after a stall of the whole
-        process (this thread woke late: a busy or emulated machine) only the frames' own arrival times count
-        until the receive thread has had the time to catch up."""
+        time since while the receive thread waits on an empty bus.  After a stall of the whole process (this
+        thread woke late: a busy or emulated machine) only the frames' own arrival times count for STALL_GUARD_S,
+        the time the receive thread needs to catch up where the interface cannot show frames waiting."""
         last_wake = awake_since = time.monotonic()
         while not self._stop.wait(SUPERVISION_PERIOD):
             mono = time.monotonic()

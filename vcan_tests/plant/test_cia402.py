@@ -1,6 +1,7 @@
 """The simulated drive's CiA 402 behaviour: power state machine, CST torque, quick stop, faults, heartbeat loss."""
 from __future__ import annotations
 
+import threading
 import time
 
 import can
@@ -161,21 +162,38 @@ def test_heartbeat_supervision_starts_with_the_first_heartbeat(rig):
     assert m.log.since(0, TPDO1 + 1)
 
 
-def test_a_heartbeat_waiting_behind_a_slow_handler_is_not_lost():
+#: how the plant's receive thread is held up for 1 s: in a device's handler (the plant's lock free: released
+#: and taken back), in a listener after the devices' (the thread neither reading the bus nor in a handler),
+#: or inside the bus's recv() before it takes the frames waiting (a thread woken but not run yet)
+STALLS = ("handler", "listener", "recv")
+
+
+@pytest.mark.parametrize("stall", STALLS)
+def test_a_heartbeat_waiting_behind_a_stalled_receive_thread_is_not_lost(stall):
     """Heartbeats are timed by their arrival on the bus: a receive thread that is behind loses none.
 
-    A handler that keeps the receive thread busy for 1 s (what a slow step of the physics does on an emulated
-    machine), with the plant's lock free for the supervision all the while, as the master keeps beating every
-    20 ms against a consumer time of 200 ms: no EMCY 0x8130, no loss.
+    The receive thread is held for 1 s (what a slow step of the physics, a stalled virtual CPU or a garbage
+    collection does on an emulated machine), with the plant's lock free for the supervision all the while,
+    as the master keeps beating every 20 ms against a consumer time of 200 ms: no EMCY 0x8130, no loss.
     Then the heartbeat stops for real and the bus goes silent: the loss is still seen.  (The plant is built
     here on the in-process bus: the test reaches into its receive path.)
     """
     from fivebar_hil.config import load_config
     from fivebar_hil.plant.simulator import PlantSimulator
 
-    channel = f"slow-handler-{time.monotonic_ns()}"
+    channel = f"slow-{stall}-{time.monotonic_ns()}"
     plant_bus = can.Bus(interface="virtual", channel=channel)
     sim = PlantSimulator(plant_bus, load_config("single_link"), late_rpdo_limit=0)
+    held = threading.Event()
+    if stall == "recv":
+        recv = plant_bus.recv
+
+        def slow_recv(timeout=None):
+            if held.is_set():
+                held.clear()
+                time.sleep(1.0)
+            return recv(timeout)
+        plant_bus.recv = slow_recv                                # type: ignore[method-assign]
     sim.start()
     m = Master("virtual", channel)
     try:
@@ -186,7 +204,12 @@ def test_a_heartbeat_waiting_behind_a_slow_handler_is_not_lost():
             can.Message(arbitration_id=HEARTBEAT + MASTER, data=b"\x05", is_extended_id=False), 0.02)
         time.sleep(0.3)                                           # supervision armed by the first heartbeat
         mark = m.log.mark()
-        sim.network.subscribe(SLOW_COB_ID, _slow_handler(sim.lock))
+        if stall == "handler":
+            sim.network.subscribe(SLOW_COB_ID, _slow_handler(sim.lock))
+        elif stall == "listener":
+            sim.network.notifier.add_listener(_SlowListener())
+        else:
+            sim.network.subscribe(SLOW_COB_ID, lambda *_: held.set())
         m.send(SLOW_COB_ID, b"")
         time.sleep(1.6)                                           # the 1 s hold, then the backlog drains
         assert m.emcys(1, mark) == [] and sim.counters().heartbeat_losses == 0
@@ -212,3 +235,11 @@ def _slow_handler(lock):
         finally:
             lock.acquire()
     return handle
+
+
+class _SlowListener(can.Listener):
+    """A listener of the plant's notifier that takes 1 s over the slow COB-ID's frame."""
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.arbitration_id == SLOW_COB_ID:
+            time.sleep(1.0)
