@@ -524,7 +524,11 @@ def test_bus_error_burst_and_every_node_still_answers(rig):
 
 def test_babble_does_not_stop_any_node(rig):
     r = rig("babble:rate=3000:at=0.02:until=0.3")
-    r.wait_injected("babble", 2, pace=P)
+    # cycled without settling: each cycle waiting for the master to take every babbled frame off the bus would
+    # stretch the babble's 0.28 s of run clock without bound where the master receives slower than 3000 frames/s
+    # (an emulated machine): the babble is wall-clock, the longer a cycle the more frames it puts in the next
+    r.wait_injected("babble", 2, pace=P, settle=False)
+    r.cycle(cw=CW_ENABLE_OPERATION)                 # settled: the master has taken what was babbled
     rec = r.sim.injected()[-1]
     n_sent = int(rec["detail"].split()[1])
     assert n_sent > 0
