@@ -596,6 +596,16 @@ def _late_cycle(r: Rig, late: float, cw: int = CW_ENABLE_OPERATION) -> State:
     return state(int(fb.statusword[0]))
 
 
+def _arrivals(r: Rig, start: int, n: int, timeout: float = 10.0) -> list[float]:
+    """The drive's RPDO arrivals from ``start`` on, once it has taken ``n`` (the last RPDO goes out after its
+    SYNC, so it can still wait in the plant's socket when the feedback is in), or what it has after
+    ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while len(got := r.sim.rpdo_arrivals_us()[start:]) < n and time.monotonic() < end:
+        time.sleep(0.002)
+    return got
+
+
 def _states_by_the_rule(arrivals_us: list[float], window_us: float, limit: int, run: int = 0) -> list[State]:
     """What drive 1 must show at each cycle's SYNC given when its RPDOs arrived: FAULT from the SYNC after
     the ``limit``-th late one in a row on (an independent statement of the sync-window rule); ``run``: late
@@ -621,7 +631,7 @@ def test_late_rpdos_in_a_row_fault_the_drive_with_0x8250(rig):
             + [_late_cycle(r, 0.08) for _ in range(10)] + [_late_cycle(r, 0.0)])
     # judged against when the RPDOs really arrived (a busy machine can delay even the one sent right after
     # its SYNC past the window): the rule applied to the drive's own arrival times
-    arrivals = r.sim.rpdo_arrivals_us()[n_before:]
+    arrivals = _arrivals(r, n_before, len(seen))
     assert len(arrivals) == len(seen)
     assert sum(a > 80_000 for a in arrivals) >= 19               # the late ones are late whatever the load
     assert seen == _states_by_the_rule(arrivals, 40_000, 10, run_before), (run_before, arrivals)

@@ -48,6 +48,23 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
 #: the emulated VM (vcan_tests/vm/run) runs Python ~20x slower: a slower loop there (20 Hz: the slowest
 #: rate the loop accepts on the default robot is 4 x its first mode, 16.6 Hz)
 RATE, SECONDS, MISSING = (20, 4, 10) if os.environ.get("FIVEBAR_VM") else (100, 2, 3)
+#: heartbeat consumer time of master and drives (ms).  Under emulation a virtual CPU of the VM can stand still
+#: for a second or more while the other runs on: on 2026-12-21 the master's kernel-timed heartbeat (SocketCAN
+#: broadcast manager) stopped for 0.84 s and its SYNCs for 1.66 s seven cycles into a run, while the plant's
+#: supervision ran on time on the other CPU and rightly saw the heartbeat missing; the default 300 ms
+#: supervises a real machine
+CONSUMER_MS = 4000 if os.environ.get("FIVEBAR_VM") else None
+
+
+def _config_args(tmp_path) -> list[str]:
+    """``--config FILE`` for the run: the default robot with the consumer time above (none: the default)."""
+    if CONSUMER_MS is None:
+        return []
+    p = tmp_path / "robot.toml"
+    p.write_text(f'base = "fivebar"\n[bus]\nheartbeat_consumer_ms = {CONSUMER_MS}\n')
+    return ["--config", str(p)]
+
+
 #: the timing suite measures what a loaded machine does to the loop: its run stops only after a whole second
 #: of missing feedback (with 3, a full host beside a running VM stopped it: 2026-12-21), and the report counts
 #: every miss
@@ -77,7 +94,7 @@ def _heartbeat_gaps(run_dir):
 def test_run_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
     out = _external_run(can_interface, can_channel, cross_process, "--rate", str(RATE), "--duration", str(SECONDS),
                         "--trajectory", "hold", "--log-dir", str(tmp_path / "run"),
-                        "--max-missing-cycles", str(MISSING))
+                        "--max-missing-cycles", str(MISSING), *_config_args(tmp_path))
     s = out["summary"]
     assert s is not None, out
     if out["run_rc"] != 0 or s["stopped_by"] != "completed":
@@ -96,7 +113,8 @@ def test_timing_against_plant_process(can_interface, can_channel, cross_process,
     """`fivebar-hil timing -i/-c` measures the loop against a plant in its own process (no embedded-only option)."""
     out = _external_run(can_interface, can_channel, cross_process, "--command", "timing",
                         "--plant-args", "--late-rpdo-limit 0", "--rate", str(RATE), "--duration", str(SECONDS),
-                        "--report", str(tmp_path / "timing"), "--max-missing-cycles", str(TIMING_MISSING))
+                        "--report", str(tmp_path / "timing"), "--max-missing-cycles", str(TIMING_MISSING),
+                        *_config_args(tmp_path))
     rep = out["summary"]
     assert rep is not None, out
     assert out["run_rc"] in (0, 1), out            # the verdict depends on the machine; the measurement runs

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from fivebar_hil.cli import main
-from fivebar_hil.timing import Budget, default_budget, evaluate, load_budget, stats
+from fivebar_hil.timing import Budget, default_budget, evaluate, format_table, load_budget, stats
 from fivebar_hil.errors import UserError
 from fivebar_hil.realtime import cpu_times, steal_fraction
 
@@ -129,3 +129,16 @@ def test_stats_and_evaluate_against_numpy():
     assert rep.verdict == "fail" and rep.violations == [f"compute_us p99 {s['p99']:.0f} us > budget 10 us"]
     assert evaluate(cols, 3, 500.0, Budget(1e9, 1e9, 1e9, 1e9, 1e9, 2), {}).violations == \
         ["deadline misses 3 > budget 2"]
+
+
+def test_a_run_stopped_before_its_first_cycle_still_gets_its_plot(tmp_path):
+    """No cycle measured (the run stopped at once): the report and its figure say so instead of failing."""
+    from fivebar_hil.timing import plot_histograms
+
+    empty = np.array([], dtype=float)
+    cols = {"sync_lateness_us": empty, "feedback_latency_us": empty, "compute_us": empty, "command_latency_us": empty}
+    rep = evaluate(cols, 0, 500.0, Budget(1e9, 1e9, 1e9, 1e9, 1e9, 0), {})
+    assert rep.samples == 0 and all(v is None for v in rep.metrics.values())
+    path = plot_histograms(cols, rep, tmp_path / "timing.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "0 cycles" in format_table(rep) or "0 samples" in format_table(rep), format_table(rep)
