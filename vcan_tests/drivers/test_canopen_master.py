@@ -97,7 +97,8 @@ def test_fault_needs_a_request_and_resets_on_a_rising_edge(rig):
 
 
 def test_stuck_fault_times_out_with_repeated_edges(rig):
-    m, fakes, _ = started(rig, transition_timeout=0.1)
+    # lockstep: the timeout counts SYNC periods (on the wall clock a stalled machine fits fewer cycles into it)
+    m, fakes, _ = started(rig, transition_timeout=0.1, lockstep=True)
     fakes[0].stuck_in_fault = True
     fakes[0].fault(0x7121)
     rig.sniffer.clear()
@@ -106,7 +107,8 @@ def test_stuck_fault_times_out_with_repeated_edges(rig):
         m.run_power_sequence(timeout=5.0, feedback_budget=BUDGET)
     cws = steps(controlwords(rig, 0x201, 2))
     # fault reset edges for as many cycles as fitted in the timeout: 0x80, 0x00, 0x80, ...
-    assert len(cws) >= 2 and cws == [0x0080 if k % 2 == 0 else 0x0000 for k in range(len(cws))]
+    assert cws == [0x0080 if k % 2 == 0 else 0x0000 for k in range(len(cws))]
+    assert len(cws) >= round(0.1 / m.period) - 2                  # one edge a cycle over the whole timeout
 
 
 def test_quick_stop_and_disable(rig):
