@@ -529,6 +529,8 @@ def test_babble_does_not_stop_any_node(rig):
     # (an emulated machine): the babble is wall-clock, the longer a cycle the more frames it puts in the next
     r.wait_injected("babble", 2, pace=P, settle=False)
     r.cycle(cw=CW_ENABLE_OPERATION)                 # settled: the master has taken what was babbled
+    for n in (1, 2, 3, 4):      # what is asked is an answer, not its speed (the master's 0.5 s failed in the VM)
+        r.network[n].sdo.RESPONSE_TIMEOUT = 5.0
     rec = r.sim.injected()[-1]
     n_sent = int(rec["detail"].split()[1])
     assert n_sent > 0
