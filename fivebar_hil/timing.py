@@ -174,15 +174,10 @@ def plot_histograms(columns: dict[str, np.ndarray], rep: TimingReport, path: Pat
     import matplotlib.pyplot as plt
 
     shown = [m for m in METRICS if rep.metrics.get(m) is not None]
-    if not shown:                   # the run stopped before its first measured cycle: say so, do not fail
-        fig, ax = plt.subplots(figsize=(8, 2.2))
-        ax.axis("off")
-        ax.text(0.5, 0.5, f"no cycle measured ({rep.samples} cycles)", ha="center", va="center")
-        fig.suptitle(f"{rep.rate_hz:g} Hz: {rep.verdict.upper()}", fontsize=10)
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        return path
-    fig, axes = plt.subplots(len(shown), 1, figsize=(8, 2.2 * len(shown)), squeeze=False)
+    fig, axes = plt.subplots(max(1, len(shown)), 1, figsize=(8, 2.2 * max(1, len(shown))), squeeze=False)
+    if not shown:                   # the run stopped before its first measured cycle: the figure says so
+        axes[0, 0].axis("off")
+        axes[0, 0].text(0.5, 0.5, "no cycle measured", ha="center", va="center")
     for ax, m in zip(axes[:, 0], shown):
         x = np.asarray(columns[m], dtype=float)
         x = x[np.isfinite(x)]

@@ -50,14 +50,20 @@ def frame_time(msg: can.Message) -> float:
     return ts if abs(ts - now) < _PLAUSIBLE_STAMP_S else now
 
 
-def frames_waiting(bus: can.BusABC) -> bool:
-    """Whether received frames wait on ``bus`` for its reader now: its socket is readable (interfaces with a
-    file descriptor: SocketCAN, udp_multicast) or its queue is not empty (python-can's virtual bus).  False
-    where the interface shows neither."""
+def _reader_fd(bus: can.BusABC) -> int:
+    """The file descriptor received frames wait on, or -1 (an interface without one)."""
     try:
-        fd = bus.fileno()
+        return bus.fileno()
     except (NotImplementedError, OSError, ValueError):
-        fd = -1
+        return -1
+
+
+def frames_waiting(bus: can.BusABC, fd: int | None = None) -> bool:
+    """Whether received frames wait on ``bus`` for its reader now: its socket is readable (interfaces with a
+    file descriptor: SocketCAN, udp_multicast; ``fd``: that descriptor if known) or its queue is not empty
+    (python-can's virtual bus).  False where the interface shows neither."""
+    if fd is None:
+        fd = _reader_fd(bus)
     if fd >= 0:
         try:
             return bool(select.select([fd], [], [], 0)[0])
@@ -75,6 +81,7 @@ class WatchedReceive:
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
         self.waiting = False
+        self._fd = _reader_fd(bus)          # looked up once, not at every supervision wake-up
 
     @property
     def channel_info(self) -> str:
@@ -93,7 +100,7 @@ class WatchedReceive:
     def idle(self) -> bool:
         """The receive thread waits for a frame and none waits for it: every frame that has arrived was handled
         (but one being taken off the socket in this instant)."""
-        return self.waiting and not frames_waiting(self.bus)
+        return self.waiting and not frames_waiting(self.bus, self._fd)
 
 
 @dataclass
