@@ -317,7 +317,8 @@ def replay(run_dir: Path, *, controller: str | None = None, controller_params: d
     csv_held = csv["held"] if csv is not None and "held" in csv else None
     for k, c in enumerate(loop_cycles):
         fb = decode(c)
-        if csv_held is not None and k < len(csv_held) and csv_held[k] == 0 and fb.missing:
+        if csv_held is not None and k < len(csv_held) and csv_held[k] == 0 and \
+                (fb.missing or not _same_feedback(csv, k, fb.q, fb.qd)):
             ambiguous.append(k)
         for j, ((cid, codec, pos), _) in enumerate(torque_rpdo):
             rec_t[k, j] = codec.decode(bytes(c.rpdo[cid].data))[pos] * scale[j]
@@ -349,8 +350,8 @@ def replay(run_dir: Path, *, controller: str | None = None, controller_params: d
                        ambiguous=ambiguous)
     if ambiguous:
         notes.append(f"{len(ambiguous)} cycle(s) from cycle {ambiguous[0]} on: cycles.csv records complete feedback "
-                     "the trace does not hold before the next SYNC (answers logged late); the replay differs from "
-                     "there")
+                     "the trace does not hold before the next SYNC, or other values than the trace's (answers "
+                     "logged late); the replay differs from there")
     if csv is not None and all(f"tau{j + 1}" in csv for j in range(n)):
         m = min(len(raw_t), len(csv["t"]))
         rows = np.column_stack([csv[f"tau{j + 1}"][:m] for j in range(n)])
@@ -358,6 +359,23 @@ def replay(run_dir: Path, *, controller: str | None = None, controller_params: d
         if ok.any():
             res.csv_max_abs_diff_nm = float(np.max(np.abs(rows[ok] - raw_t[:m][ok])))
     return res
+
+
+def _same_feedback(csv: dict, k: int, q, qd) -> bool:
+    """Whether cycle ``k``'s decoded ``q`` (rad) and ``qd`` (rad/s) are those ``cycles.csv`` recorded.
+
+    The columns carry 9 significant digits; one encoder count is far larger than that, so a trace
+    frame that is not the one the loop decoded (a late answer of the cycle before, logged in this
+    cycle's window) differs.  A column the file does not have, or an empty cell, is not compared.
+    """
+    for j in range(len(q)):
+        for name, v in ((f"q{j + 1}", q[j]), (f"qd{j + 1}", qd[j])):
+            col = csv.get(name)
+            if col is None or k >= len(col) or not np.isfinite(col[k]):
+                continue
+            if abs(float(v) - float(col[k])) > 1e-8 * max(1.0, abs(float(col[k]))):
+                return False
+    return True
 
 
 def _missing_from_csv(cycles: list[_Cycle], csv: dict, io) -> None:

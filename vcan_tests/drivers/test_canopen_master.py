@@ -19,9 +19,12 @@ from drivers.objects import SHARED_RPDO_COB_ID
 from fake_canopen_devices import make_bus
 from fivebar_hil.config import load_config
 from fivebar_hil.devices import joint_scaling, master_setup
+from vcan_tests.emulation import answer_timeout_s
 
 CFG = load_config("fivebar_classic")   # the tests decode the classic layout's frames
-FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
+#: start-up timeouts for answers that come (a test of a timeout sets its own)
+FAST = StartupOptions(bootup_timeout=answer_timeout_s(2.0), sdo_timeout=answer_timeout_s(0.3),
+                      mode_timeout=answer_timeout_s(0.5))
 
 
 def started(rig, cfg=CFG, **kw):

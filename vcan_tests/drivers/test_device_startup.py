@@ -14,9 +14,12 @@ from drivers.gauge import StrainGauge
 from drivers.objects import DUMMY_INT16, SHARED_RPDO_COB_ID, Obj, drive_tpdos, gauge_tpdos
 from fivebar_hil.config import load_config
 from fivebar_hil.devices import drive_setup, gauge_setup
+from vcan_tests.emulation import answer_timeout_s
 
 CFG = load_config("fivebar_classic")   # the tests check the classic layout's SDO sequence
-FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
+#: start-up timeouts for answers that come (a test of a timeout sets its own)
+FAST = StartupOptions(bootup_timeout=answer_timeout_s(2.0), sdo_timeout=answer_timeout_s(0.3),
+                      mode_timeout=answer_timeout_s(0.5))
 
 
 def drive_for(rig, joint: int = 1, options: StartupOptions = FAST, cfg=CFG, **overrides) -> Cia402Drive:

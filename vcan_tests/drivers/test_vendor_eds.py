@@ -16,10 +16,13 @@ from drivers.master import Master
 from drivers.objects import drive_rpdos, drive_tpdos
 from fivebar_hil.config import load_config
 from fivebar_hil.devices import master_setup
+from vcan_tests.emulation import answer_timeout_s
 
 VENDOR_EDS = Path(__file__).with_name("vendor_drive.eds")
 CFG = load_config("single_link")     # one drive (node 1, rated 0.3 N*m like the vendor drive) + gauge (node 4)
-FAST = StartupOptions(bootup_timeout=2.0, sdo_timeout=0.3, mode_timeout=0.5)
+#: start-up timeouts for answers that come (a test of a timeout sets its own)
+FAST = StartupOptions(bootup_timeout=answer_timeout_s(2.0), sdo_timeout=answer_timeout_s(0.3),
+                      mode_timeout=answer_timeout_s(0.5))
 
 
 def vendor_master(rig, options=FAST, **drive_kw):

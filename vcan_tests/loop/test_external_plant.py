@@ -13,6 +13,8 @@ import sys
 
 import pytest
 
+from vcan_tests.emulation import EMULATED, consumer_ms, late_rpdo_limit
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCRIPT = os.path.join(HERE, "external_run.py")
 GROUP = "239.74.163.3"
@@ -45,15 +47,19 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-#: the emulated VM (vcan_tests/vm/run) runs Python ~20x slower: a slower loop there (20 Hz: the slowest
+#: the emulated VM (vcan_tests/emulation.py) runs Python ~20x slower: a slower loop there (20 Hz: the slowest
 #: rate the loop accepts on the default robot is 4 x its first mode, 16.6 Hz)
-RATE, SECONDS, MISSING = (20, 4, 10) if os.environ.get("FIVEBAR_VM") else (100, 2, 3)
-#: heartbeat consumer time of master and drives (ms).  Under emulation a virtual CPU of the VM can stand still
-#: for a second or more while the other runs on: on 2026-12-21 the master's kernel-timed heartbeat (SocketCAN
-#: broadcast manager) stopped for 0.84 s and its SYNCs for 1.66 s seven cycles into a run, while the plant's
-#: supervision ran on time on the other CPU and rightly saw the heartbeat missing; the default 300 ms
-#: supervises a real machine
-CONSUMER_MS = 4000 if os.environ.get("FIVEBAR_VM") else None
+RATE, SECONDS, MISSING = (20, 4, 10) if EMULATED else (100, 2, 3)
+#: heartbeat consumer time of master and drives (ms): the default 300 ms supervises a real machine; in the VM
+#: as long as a virtual CPU of the emulator may stand still while the other runs on
+CONSUMER_MS = consumer_ms()
+
+
+def plant_args(rate_hz: float) -> list[str]:
+    """``--plant-args`` for a real-time run at ``rate_hz``: in the VM the drives' late-RPDO fault waits out a
+    stall of the emulator (the sync window is checked on the host and in the fault tests)."""
+    limit = late_rpdo_limit(rate_hz)
+    return [] if limit is None else ["--plant-args", f"--late-rpdo-limit {limit}"]
 
 
 def _config_args(tmp_path) -> list[str]:
@@ -94,7 +100,7 @@ def _heartbeat_gaps(run_dir):
 def test_run_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
     out = _external_run(can_interface, can_channel, cross_process, "--rate", str(RATE), "--duration", str(SECONDS),
                         "--trajectory", "hold", "--log-dir", str(tmp_path / "run"),
-                        "--max-missing-cycles", str(MISSING), *_config_args(tmp_path))
+                        "--max-missing-cycles", str(MISSING), *_config_args(tmp_path), *plant_args(RATE))
     s = out["summary"]
     assert s is not None, out
     if out["run_rc"] != 0 or s["stopped_by"] != "completed":

@@ -24,8 +24,10 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from canopen_master import Master, parse_summary, plant_command  # noqa: E402
 
-#: how long the plant process may take to print its ready line (the emulated VM of vcan_tests/vm/run is ~20x slower)
-READY_TIMEOUT = 240.0 if os.environ.get("FIVEBAR_VM") else 30.0
+from vcan_tests.emulation import timeout_s  # noqa: E402
+
+#: how long the plant process may take to print its ready line (the emulated VM is slower: vcan_tests/emulation.py)
+READY_TIMEOUT = timeout_s(30.0)
 
 
 @dataclass

@@ -95,6 +95,26 @@ def test_a_candump_trace_from_another_writer(lockstep_run, capsys, tmp_path) -> 
     assert out["cycles"] == out2["cycles"] == 750
 
 
+def test_a_cycle_whose_feedback_is_not_the_recorded_one_is_named(lockstep_run, capsys, tmp_path) -> None:
+    """cycles.csv holds the feedback the loop decoded: a trace frame with other values marks its cycle ambiguous."""
+    import shutil
+    run_dir, _ = lockstep_run
+    other = tmp_path / "run"
+    shutil.copytree(run_dir, other)
+    lines = (other / "cycles.csv").read_text().splitlines()
+    cols = lines[0].split(",")
+    row = lines[1 + 300].split(",")
+    i = cols.index("q2")
+    row[i] = f"{float(row[i]) + 1e-4:.9g}"          # about two encoder counts
+    lines[1 + 300] = ",".join(row)
+    (other / "cycles.csv").write_text("\n".join(lines) + "\n")
+    rc, out = _replay(capsys, other, "--no-plot")
+    assert out["ambiguous_cycles"] == [300] and out["first_ambiguous_cycle"] == 300
+    # the trace itself still replays exactly: the torques are the recorded ones
+    assert rc == 0 and out["max_abs_diff_nm"] == 0.0
+    assert any("cycle 300" in n for n in out["notes"])
+
+
 def test_bad_inputs_are_one_line_errors(tmp_path, capsys) -> None:
     assert main(["replay", str(tmp_path / "none")]) == 2
     (tmp_path / "can.log").write_text("(1.0) can0 080#\n(1.1) can0 1\n")
@@ -106,12 +126,12 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys) -> None:
 def test_a_run_against_the_plant_process(tmp_path, capsys, can_interface, can_channel, cross_process) -> None:
     """The trace of `run -i/-c` against `fivebar-hil plant` as its own process (real-time paced)."""
     sys.path.insert(0, os.path.join(HERE, "..", "loop"))
-    from test_external_plant import _external_run
+    from test_external_plant import _external_run, plant_args
 
     run_dir = tmp_path / "run"
     out = _external_run(can_interface, can_channel, cross_process, "--rate", "50", "--duration", "2",
                         "--trajectory", "hold", "--config", _robot(tmp_path), "--log-dir", str(run_dir),
-                        "--max-missing-cycles", "10")
+                        "--max-missing-cycles", "10", *plant_args(50))
     s = out["summary"]
     assert s is not None and s["cycles"] > 0, out
     rc, res = _replay(capsys, run_dir, "--no-plot")
@@ -120,7 +140,10 @@ def test_a_run_against_the_plant_process(tmp_path, capsys, can_interface, can_ch
     assert res["loop_start_sync"] == start and res["cycles"] >= 0.8 * s["cycles"], res
     # real-time over udp_multicast on a loaded machine: the devices' late answers and the master's own frames
     # echoed through the network can reach the trace in another order than the loop saw them, so that a
-    # cycle's feedback is not always the loop's; exact on the cycles before the first such cycle
-    first = res["first_exceed_cycle"]
-    assert first is None or first >= min(10, res["cycles"]), res
+    # cycle's feedback is not always the loop's
+    # cycle, and replay says which (the feedback decoded from the trace is not what cycles.csv recorded);
+    # exact on every cycle before the first such cycle
+    first, unsure = res["first_exceed_cycle"], res["first_ambiguous_cycle"]
+    assert first is None or (unsure is not None and first >= unsure), res
+    assert len(res["ambiguous_cycles"]) < res["cycles"] // 2, res
     assert np.isfinite(res["csv_max_abs_diff_nm"])
