@@ -164,6 +164,33 @@ class SafetyLimits:
         return None
 
 
+class SaturationWatch:
+    """Cycles in a row each joint's command has been at its drive's limit (``SafetyLimits.saturation_cycles`` stop).
+
+    Counted in cycles, so a lockstep run stops on the same cycle every time.
+    """
+
+    def __init__(self, lim: SafetyLimits) -> None:
+        self.lim = lim
+        self._limit = [0.999999 * t for t in lim.torque_max]
+        self._run = [0] * len(lim.torque_max)
+
+    def check(self, tau: list[float]) -> Fault | None:
+        """Count this cycle's torques ``tau`` (N*m); a SATURATION fault once a joint has been at its limit too long."""
+        lim, run, fault = self.lim, self._run, None
+        for j in range(len(run)):
+            if abs(tau[j]) >= self._limit[j]:
+                run[j] += 1
+                if run[j] >= lim.saturation_cycles:
+                    fault = Fault(FaultKind.SATURATION,
+                                  f"joint {j + 1} (node {lim.node(j)}): torque at the drive's limit "
+                                  f"{lim.torque_max[j]:g} N*m for {run[j]} cycles ({run[j] * lim.period:g} s) in a row",
+                                  lim.node(j))
+            else:
+                run[j] = 0
+        return fault
+
+
 @dataclass
 class LoopResult:
     """What a run produced, for the summary.
@@ -256,8 +283,7 @@ class ControlLoop:
         i_held, i_strain = cols["held"], cols["strain"]
         i_epoch = cols.get("t_epoch")
         refill = getattr(self.mgr, "refill", None)
-        tau_lim = [0.999999 * t for t in lim.torque_max]
-        sat_run = [0] * n
+        saturation = SaturationWatch(lim)
         if getattr(self, "_prepared", None) != n_cycles:
             self.prepare(n_cycles)
         s0 = int(getattr(self.hw, "syncs_sent", 0))   # SYNCs of the start-up: the run clock's offset
@@ -348,20 +374,9 @@ class ControlLoop:
                         res.traceback = e.traceback
                         res.stop(Fault(kind, e.reason, t=t_run))
                         break
-                    tl = out.tau.tolist()
-                    for j in range(n):
-                        if abs(tl[j]) >= tau_lim[j]:
-                            sat_run[j] += 1
-                            if sat_run[j] >= lim.saturation_cycles:
-                                fault = Fault(FaultKind.SATURATION,
-                                              f"joint {j + 1} (node {lim.node(j)}): torque at the "
-                                              f"drive's limit {lim.torque_max[j]:g} N*m for "
-                                              f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
-                                              lim.node(j), t=t_run)
-                        else:
-                            sat_run[j] = 0
+                    fault = saturation.check(out.tau.tolist())
                     if fault is not None:
-                        res.stop(fault)
+                        res.stop(_at(fault, t_run))
                         break
                 t_cmp = time.monotonic()
                 t_cmd = self.hw.write(out.tau)

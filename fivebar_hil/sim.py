@@ -49,7 +49,7 @@ from .config import RobotConfig, load_config
 from .devices import gauge_scaling, joint_scaling
 from .errors import UserError
 from .hardware import Fault, FaultKind
-from .loop import LoopResult, SafetyLimits, log_columns
+from .loop import LoopResult, SafetyLimits, SaturationWatch, log_columns
 from .plant.physics import make_mechanics
 from .plant.sensors import Encoder, StrainGauge, TorqueStage
 from .session import rigid_torque_check, with_rate
@@ -246,8 +246,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     res.loop_start_s = s0 * P
     zero = np.zeros(n)
     last_fb = None
-    sat_run = [0] * n
-    tau_lim = [0.999999 * t for t in lim.torque_max]
+    saturation = SaturationWatch(lim)
     last_q: list[float] | None = None
     last_tau = np.zeros(n)
     bad_run = 0
@@ -340,18 +339,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
                         fault = Fault(FaultKind.ESTIMATE if e.reason.startswith("estimate") else FaultKind.COMMAND,
                                       e.reason)
                 if fault is None:
-                    tl = out.tau.tolist()
-                    for j in range(n):
-                        if abs(tl[j]) >= tau_lim[j]:
-                            sat_run[j] += 1
-                            if sat_run[j] >= lim.saturation_cycles:
-                                fault = Fault(FaultKind.SATURATION,
-                                              f"joint {j + 1} (node {lim.node(j)}): torque at the "
-                                              f"drive's limit {lim.torque_max[j]:g} N*m for "
-                                              f"{sat_run[j]} cycles ({sat_run[j] * P:g} s) in a row",
-                                              lim.node(j))
-                        else:
-                            sat_run[j] = 0
+                    fault = saturation.check(out.tau.tolist())
             if fault is not None:
                 res.stop(dataclasses.replace(fault, t=t_run))
                 break

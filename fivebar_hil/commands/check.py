@@ -229,24 +229,19 @@ def check_drive(dev: Cia402Drive, setup: DriveSetup, role: str) -> dict[str, Any
             c.problem(f"motor rated torque 0x6076:00: expected {sc.rated_torque_mnm} mN*m (rated_torque = "
                       f"{sc.rated_torque:g}), found {rated} mN*m")
         scaling: dict[str, Any] = {"encoder_increments": sc.encoder_increments, "gear_ratio": sc.gear_ratio}
-        if dev.has(ENCODER_RESOLUTION, 1) and dev.has(ENCODER_RESOLUTION, 2):
-            inc, revs = c.read(ENCODER_RESOLUTION, 1), c.read(ENCODER_RESOLUTION, 2)
-            if inc is not None and revs:
-                scaling["encoder_found"] = inc / revs
-                if abs(inc / revs - sc.encoder_increments) > 1e-9 * sc.encoder_increments:
-                    c.problem(f"position encoder resolution 0x608F: expected {sc.encoder_increments} increments "
-                              f"per motor turn (encoder_increments), found {inc}/{revs}")
-        else:
-            c.notes.append("position encoder resolution 0x608F not in the EDS: encoder_increments not checked")
-        if dev.has(GEAR_RATIO, 1) and dev.has(GEAR_RATIO, 2):
-            motor, shaft = c.read(GEAR_RATIO, 1), c.read(GEAR_RATIO, 2)
-            if motor is not None and shaft:
-                scaling["gear_ratio_found"] = motor / shaft
-                if abs(motor / shaft - sc.gear_ratio) > 1e-9 * sc.gear_ratio:
-                    c.problem(f"gear ratio 0x6091: expected {sc.gear_ratio:g} motor turns per joint turn "
-                              f"(gear_ratio), found {motor}/{shaft}")
-        else:
-            c.notes.append("gear ratio 0x6091 not in the EDS: gear_ratio not checked")
+        for index, key, expected, what, unit in (
+                (ENCODER_RESOLUTION, "encoder", sc.encoder_increments, "position encoder resolution",
+                 "increments per motor turn (encoder_increments)"),
+                (GEAR_RATIO, "gear_ratio", sc.gear_ratio, "gear ratio", "motor turns per joint turn (gear_ratio)")):
+            name = f"{what} 0x{index:04X}"
+            if not (dev.has(index, 1) and dev.has(index, 2)):
+                c.notes.append(f"{name} not in the EDS: {unit.rsplit('(', 1)[1][:-1]} not checked")
+                continue
+            num, den = c.read(index, 1), c.read(index, 2)     # a ratio of two subindices
+            if num is not None and den:
+                scaling[f"{key}_found"] = num / den
+                if abs(num / den - expected) > 1e-9 * expected:
+                    c.problem(f"{name}: expected {expected:.10g} {unit}, found {num}/{den}")
         c.out["scaling"] = scaling
         c.written("heartbeat_ms", Obj.PRODUCER_HEARTBEAT, 0, setup.heartbeat_ms, "ms")
         c.heartbeat()

@@ -270,3 +270,41 @@ def test_gauge_node_identity_from_the_toml(rig, tmp_path, capsys):
     d, g = json.loads(out)["nodes"]
     assert rc == 1 and d["ok"]
     assert g["problems"] == ["node 4 (gauge): vendor ID 0x1018:01: expected 0x00001234, found 0x00000FB5"]
+
+
+def _ratio_record(index: int, name: str, num: int, den: int) -> str:
+    """An EDS record ``index`` of two UNSIGNED32 subindices (CiA 402 0x608F/0x6091 shape) holding num/den."""
+    out = [f"[{index:04X}]", f"ParameterName={name}", "ObjectType=0x9", "SubNumber=3", "",
+           f"[{index:04X}sub0]", "ParameterName=Highest sub-index supported", "ObjectType=0x7", "DataType=0x0005",
+           "AccessType=const", "DefaultValue=0x02", "PDOMapping=0", ""]
+    for sub, value in ((1, num), (2, den)):
+        out += [f"[{index:04X}sub{sub}]", f"ParameterName={name} {sub}", "ObjectType=0x7", "DataType=0x0007",
+                "AccessType=rw", f"DefaultValue={value}", "PDOMapping=0", ""]
+    return "\n".join(out) + "\n"
+
+
+@pytest.mark.parametrize("increments, ratio, problems", [
+    ((16384, 1), (10, 1), []),
+    ((32768, 2), (50, 5), []),                          # the same ratios as two other numbers
+    ((4096, 1), (25, 2), ["node 1 (drive 1): position encoder resolution 0x608F: expected 16384 increments per "
+                          "motor turn (encoder_increments), found 4096/1",
+                          "node 1 (drive 1): gear ratio 0x6091: expected 10 motor turns per joint turn "
+                          "(gear_ratio), found 25/2"]),
+])
+def test_encoder_resolution_and_gear_ratio_against_the_toml(rig, tmp_path, capsys, increments, ratio, problems):
+    motor, shaft = ratio
+    eds = tmp_path / "scaled_drive.eds"
+    eds.write_text(VENDOR_EDS.read_text() + "\n" + _ratio_record(0x608F, "Position encoder resolution", *increments)
+                   + _ratio_record(0x6091, "Gear ratio", motor, shaft))
+    rig.drive(1, eds=eds)
+    rig.gauge(4)
+    power_on(rig, (1, 4))
+    toml = tmp_path / "scaled.toml"
+    toml.write_text('base = "single_link"\n[[drives]]\neds = "scaled_drive.eds"\nvendor_id = 0xACED\n'
+                    'product_code = 0x00A20200\nmapping = "write"\n')
+    rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", str(toml), "--json")
+    d = json.loads(out)["nodes"][0]
+    assert d["problems"] == problems and rc == (1 if problems else 0), d
+    assert d["scaling"]["encoder_found"] == increments[0] / increments[1]
+    assert d["scaling"]["gear_ratio_found"] == motor / shaft
+    assert not any("0x608F" in n or "0x6091" in n for n in d["notes"])

@@ -253,3 +253,41 @@ def test_timing_takes_the_controller_option(tmp_path, monkeypatch, capsys):
     rc = main(["timing", "--controller", "no_such_module:X", "--report", str(tmp_path / "t")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("fivebar-hil timing: error: --controller"), err
+
+
+BANG = '''
+import numpy as np
+from controllers.interface import ControllerBase
+
+
+class Bang(ControllerBase):
+    """Gravity, and from cycle 100 on joint 1 at its drive's torque limit, the sign alternating each cycle."""
+
+    def prepare(self, setup):
+        super().prepare(setup)
+        self.limit = np.asarray(setup.torque_max, dtype=float)
+
+    def step(self, cycle):
+        tau = np.clip(self.setup.model.gravity(cycle.q), -0.5 * self.limit, 0.5 * self.limit)
+        if cycle.k >= 100:
+            tau[0] = self.limit[0] * (1 if cycle.k % 2 else -1)
+        return tau
+'''
+
+
+def test_torque_at_the_limit_too_long_stops_on_the_same_cycle_with_and_without_the_bus(tmp_path, monkeypatch):
+    """0.2 s (100 cycles at 500 Hz) at a drive's limit stops the run: in `run` over the CAN stack and in the
+    bus-less simulation of sweeps, on cycle 100 + 99."""
+    from fivebar_hil.sim import simulate
+
+    (tmp_path / "bang.py").write_text(BANG)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    rc, s, err, d = _run(tmp_path, "bang", "--controller", "bang:Bang", "--duration", "1.0")
+    assert rc != 0 and s is not None, err
+    assert re.fullmatch(r"joint 1 \(node 1\): torque at the drive's limit [0-9.]+ N\*m for 100 cycles "
+                        r"\(0\.2 s\) in a row", s["stopped_by"]), s["stopped_by"]
+    assert s["stop_time_s"] == pytest.approx(s["loop_start_s"] + 199 * P, abs=1e-9)
+    sim = simulate(controller="bang:Bang", duration=1.0, seed=7)
+    assert sim.summary["stopped_by"] == s["stopped_by"]
+    assert sim.summary["stop_time_s"] == pytest.approx(s["stop_time_s"], abs=1e-9)
