@@ -108,7 +108,7 @@ class SimulatedDrive(SimulatedNode):
     @property
     def period(self) -> float:
         """Communication cycle period 0x1006 (s); the configured one when 0x1006 = 0."""
-        us = self._od_read(Obj.COMM_CYCLE_PERIOD)
+        us = self._comm_read(Obj.COMM_CYCLE_PERIOD)
         return us * 1e-6 if us > 0 else self.commissioning[_KEY["COMM_CYCLE_PERIOD"]] * 1e-6
 
     @property

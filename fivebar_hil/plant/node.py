@@ -104,6 +104,8 @@ MAX_MAPPED = 8
 APPLICATION_AREA = 0x2000
 #: first index after the communication profile area (reset communication restores below it)
 COMM_AREA_END = 0x2000
+#: communication objects read every cycle (0x1006 cycle period, 0x1007 sync window): cached between writes
+_CACHED = (Obj.COMM_CYCLE_PERIOD, Obj.SYNC_WINDOW)
 
 #: 11-bit COB-IDs a PDO may not use (CiA 301 table of restricted identifiers)
 _RESTRICTED = ((0x000, 0x000), (0x001, 0x07F), (0x101, 0x180), (0x581, 0x5FF), (0x601, 0x67F),
@@ -258,6 +260,8 @@ class SimulatedNode:
         #: called after a synchronous RPDO was latched (the plant integrates its pending step then)
         self.on_sync_rpdo: Callable[[], None] | None = None
         self.values: dict[Key, int] = {}
+        #: the cycle's communication parameters read per SYNC / RPDO (:data:`_CACHED`), until the dictionary changes
+        self._cached: dict[Key, int] = {}
         self._rpdos: list[_Pdo] = []
         self._tpdos: list[_Pdo] = []
         self._latched: dict[int, tuple[tuple[Key, ...], tuple[int, ...]]] = {}
@@ -348,8 +352,16 @@ class SimulatedNode:
     def _od_read(self, index: int, subindex: int = 0) -> int:
         return int(self.entry(index, subindex).decode_raw(self.node.get_data(index, subindex)))
 
+    def _comm_read(self, index: int) -> int:
+        """``_od_read(index, 0)`` of one of :data:`_CACHED`, kept until the next write to the dictionary."""
+        v = self._cached.get((index, 0))
+        if v is None:
+            v = self._cached[(index, 0)] = self._od_read(index)
+        return v
+
     def _store(self, index: int, subindex: int, value: int) -> None:
         """Write a communication object directly into the dictionary (no SDO rules, no hooks)."""
+        self._cached.clear()
         self.node.data_store.setdefault(index, {})[subindex] = self.entry(index, subindex).encode_raw(value)
 
     def _read_value(self, index: int, subindex: int, od: odict.ODVariable, **_: object) -> int | None:
@@ -408,6 +420,7 @@ class SimulatedNode:
         self.nmt_state = NmtState.PRE_OPERATIONAL
 
     def _reset_dictionary(self, comm_only: bool) -> None:
+        self._cached.clear()
         store = self.node.data_store
         for index in list(store):
             if not comm_only or index < COMM_AREA_END:
@@ -646,6 +659,7 @@ class SimulatedNode:
 
     def _after_write(self, index: int, subindex: int, data: bytes) -> None:
         """A value was stored by an SDO download: make it take effect."""
+        self._cached.clear()
         if self._pdo_kind(index) is not None:
             self._configure_pdos()
         elif index == Obj.CONSUMER_HEARTBEAT:
@@ -692,7 +706,7 @@ class SimulatedNode:
 
     def sync_window_us(self) -> int:
         """The sync window 0x1007 (us, 0 = none)."""
-        return self._od_read(Obj.SYNC_WINDOW) if Obj.SYNC_WINDOW in self.od else 0
+        return self._comm_read(Obj.SYNC_WINDOW) if Obj.SYNC_WINDOW in self.od else 0
 
     def tpdo_frames(self, now: float = 0.0) -> list[tuple[int, bytes]]:
         """The TPDOs due at this SYNC, as ``(cob_id, data)``; none unless OPERATIONAL (or when crashed).

@@ -9,7 +9,7 @@ import can
 import numpy as np
 import pytest
 
-from canopen_master import NMT_START, RPDO1, TPDO1, TPDO2, Master, rpdo1, sw_state, tpdo1, tpdo2
+from canopen_master import NMT_RESET_COMM, NMT_START, RPDO1, TPDO1, TPDO2, Master, rpdo1, sw_state, tpdo1, tpdo2
 from fivebar_hil.config import load_config
 from fivebar_hil.plant.simulator import EMCY_SIMULATION_DIVERGED, PlantSimulator
 
@@ -127,6 +127,24 @@ def test_inject_fault_and_divergence(sim_and_master):
 
 
 @pytest.mark.parametrize("sim_and_master", [FIVEBAR], indirect=True)
+def test_cycle_period_and_sync_window_follow_the_dictionary(sim_and_master):
+    """The drive's 0x1006 / 0x1007 as its SYNC path reads them: an SDO write takes effect, a reset restores them."""
+    make, m = sim_and_master
+    sim = make()
+    d, drive = m.node(1), sim.drives[0]
+    assert drive.period == pytest.approx(1.0 / SINGLE.bus.rate_hz)
+    assert drive.sync_window_us() == SINGLE.bus.sync_window_us
+    d.sdo[0x1006].raw = 4000
+    d.sdo[0x1007].raw = 1500
+    assert drive.period == pytest.approx(0.004) and drive.sync_window_us() == 1500
+    d.sdo[0x1006].raw = 0                        # 0: the configured period
+    assert drive.period == pytest.approx(1.0 / SINGLE.bus.rate_hz) and drive.sync_window_us() == 1500
+    d.sdo[0x1006].raw = 4000
+    m.reset_and_wait_bootups([1], NMT_RESET_COMM)
+    assert drive.period == pytest.approx(1.0 / SINGLE.bus.rate_hz)
+    assert drive.sync_window_us() == SINGLE.bus.sync_window_us
+
+
 def test_fivebar_nodes(sim_and_master):
     make, m = sim_and_master
     sim = make()
