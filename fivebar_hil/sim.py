@@ -385,24 +385,7 @@ def _hold(manager, fb) -> np.ndarray:
 
 def _readouts(mech) -> tuple:
     """(tip deflection, surface strain at the gauge) of a mechanics state list, as its properties compute them."""
-    from .plant.physics import FiveBarMechanics
-
-    if isinstance(mech, FiveBarMechanics):
-        model, a, th = mech.model, mech.cfg.beam.gauge_position, mech.cfg.beam.thickness
-        tip = model.modes.tip
-        sv = model.modes.surface_strain(a, th)
-        N = mech.n
-
-        def tip_of(x):
-            return float(tip @ np.asarray(x[3:N], float))
-
-        def strain_of(x):
-            return float(np.asarray(x[3:N], float) @ sv)
-
-        return tip_of, strain_of
-    N = mech.n
-    tipv, gv = mech._tip, mech._gauge
-    return (lambda x: float(tipv @ np.asarray(x[1:N]))), (lambda x: float(gv @ np.asarray(x[1:N])))
+    return mech.tip_of, mech.strain_of
 
 
 def _frame_owners(io: CyclicIO) -> list[tuple[PdoCodec, int]]:

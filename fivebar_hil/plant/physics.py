@@ -91,6 +91,15 @@ class Mechanics(Protocol):
     def root_strain(self) -> float:
         """Surface strain at the gauge (``cfg.beam.gauge_position`` from the root), dimensionless."""
 
+    def joint_sample(self) -> tuple[list[float], list[float]]:
+        """Joint angles (rad) and velocities (rad/s) as plain floats."""
+
+    def strain_of(self, x: Sequence[float]) -> float:
+        """Surface strain at the gauge (-) of a state list ``x``."""
+
+    def tip_of(self, x: Sequence[float]) -> float:
+        """Elastic tip deflection (m) of a state list ``x``."""
+
     @property
     def state(self) -> np.ndarray:
         """The full state vector (implementation-defined layout, for save/restore)."""
@@ -197,6 +206,11 @@ class _Rk4Mechanics:
     def generalised_q(self) -> np.ndarray:
         return np.array(self._x[:self.n])
 
+    def joint_sample(self) -> tuple[list[float], list[float]]:
+        """Joint angles (rad) and velocities (rad/s) as plain floats (what the encoders sample each SYNC)."""
+        x, nj = self._x, self.n_joints
+        return x[:nj], x[self.n:self.n + nj]
+
 
 class FiveBarMechanics(_Rk4Mechanics):
     """The 5-bar linkage with the flexible link 4 (:class:`~fivebar_hil.model.flexible.FlexibleFiveBar`)."""
@@ -216,17 +230,25 @@ class FiveBarMechanics(_Rk4Mechanics):
 
     @property
     def root_strain(self) -> float:
-        """Surface strain at the gauge (-): the modal coordinates times each mode's strain there (cached row)."""
+        """Surface strain at the gauge (-): the modal coordinates times each mode's strain there."""
+        return self.strain_of(self._x)
+
+    def strain_of(self, x: Sequence[float]) -> float:
+        """Surface strain at the gauge (-) of a state list ``x`` ([q1 q2 q3 eta..., velocities])."""
         row = getattr(self, "_strain_row", None)
         if row is None:
             modes = self.model.modes
-            row = (np.zeros(0) if modes is None
-                   else np.asarray(modes.surface_strain(self.cfg.beam.gauge_position, self.cfg.beam.thickness)))
+            row = (() if modes is None else
+                   tuple(float(v) for v in modes.surface_strain(self.cfg.beam.gauge_position, self.cfg.beam.thickness)))
             self._strain_row = row
-        if not row.size:
-            return 0.0
-        _, eta = self.model._split(self.generalised_q)
-        return float(np.dot(eta, row))
+        strain = 0.0                        # plain floats: read every SYNC
+        for i, r in enumerate(row):
+            strain += r * x[3 + i]
+        return strain
+
+    def tip_of(self, x: Sequence[float]) -> float:
+        """Elastic tip deflection (m) of a state list ``x``, as :attr:`tip_deflection`."""
+        return float(self.model.modes.tip @ np.asarray(x[3:self.n], float))
 
 
 class SingleLinkMechanics(_Rk4Mechanics):
@@ -258,11 +280,19 @@ class SingleLinkMechanics(_Rk4Mechanics):
 
     @property
     def tip_deflection(self) -> float:
-        return float(self._tip @ np.asarray(self._x[1:self.n]))
+        return self.tip_of(self._x)
 
     @property
     def root_strain(self) -> float:
-        return float(self._gauge @ np.asarray(self._x[1:self.n]))
+        return self.strain_of(self._x)
+
+    def tip_of(self, x: Sequence[float]) -> float:
+        """Elastic tip deflection (m) of a state list ``x`` ([q1 eta..., velocities])."""
+        return float(self._tip @ np.asarray(x[1:self.n]))
+
+    def strain_of(self, x: Sequence[float]) -> float:
+        """Surface strain at the gauge (-) of a state list ``x``."""
+        return float(self._gauge @ np.asarray(x[1:self.n]))
 
 
 def make_mechanics(cfg: RobotConfig) -> FiveBarMechanics | SingleLinkMechanics:

@@ -327,9 +327,9 @@ class PlantSimulator:
             n.on_sync(timestamp)
         m = self.mechanics
         tau = np.array([d.applied_torque for d in self.drives])
-        q, qd = m.q, m.qd
+        q, qd = m.joint_sample()
         for i, d in enumerate(self.drives):
-            d.sample(float(q[i]), float(qd[i]))
+            d.sample(q[i], qd[i])
         self.gauge.sample(m.root_strain)
         self.injector.after_sample()
         by_delay: dict[float, list[tuple[int, bytes]]] = {}

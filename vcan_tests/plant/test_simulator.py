@@ -126,7 +126,6 @@ def test_inject_fault_and_divergence(sim_and_master):
     assert sim.counters().callback_errors == 0
 
 
-@pytest.mark.parametrize("sim_and_master", [FIVEBAR], indirect=True)
 def test_cycle_period_and_sync_window_follow_the_dictionary(sim_and_master):
     """The drive's 0x1006 / 0x1007 as its SYNC path reads them: an SDO write takes effect, a reset restores them."""
     make, m = sim_and_master
@@ -145,6 +144,7 @@ def test_cycle_period_and_sync_window_follow_the_dictionary(sim_and_master):
     assert drive.sync_window_us() == SINGLE.bus.sync_window_us
 
 
+@pytest.mark.parametrize("sim_and_master", [FIVEBAR], indirect=True)
 def test_fivebar_nodes(sim_and_master):
     make, m = sim_and_master
     sim = make()
