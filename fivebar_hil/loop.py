@@ -385,8 +385,8 @@ class ControlLoop:
                     refill(k)                      # references of later cycles, after the commands are out
                 if pacer is None and flush is not None:
                     flush()
-                if pacer and t_cmd > pacer.due(k + 1):
-                    miss = 1
+                if pacer and t_cmd > pacer.due(k + 1) and not miss:
+                    miss = 1                       # a cycle is one miss, however many of its deadlines it missed
                     res.deadline_misses += 1
                 row[0] = t
                 row[1] = k

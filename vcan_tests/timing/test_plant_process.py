@@ -119,3 +119,22 @@ def test_a_realtime_start_in_a_large_process_loses_no_heartbeat(capsys, tmp_path
         del junk
     assert out["stopped_by"] == "completed", out["stopped_by"]
     assert rc == 0
+
+
+def test_a_cycle_is_one_deadline_miss_however_many_deadlines_it_missed(capsys, tmp_path):
+    """Dropped TPDOs in real time: the loop waits out the cycle for them (feedback missing) and so also sends its
+    commands after the next SYNC was due; each such cycle counts once, as its ``miss`` column in cycles.csv."""
+    import csv
+
+    rc = main(["run", "--config", _robot(tmp_path), "--realtime", "--rate", "100", "--trajectory", "hold",
+               "--duration", "1.5", "--max-missing-cycles", "10",
+               "--fault", "tpdo-drop:node=2:rate=1:at=0.6:until=0.65",
+               "--log-dir", str(tmp_path / "r"), "--json", "--no-plots"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and out["stopped_by"] == "completed", out
+    with open(tmp_path / "r" / "cycles.csv") as f:
+        rows = list(csv.DictReader(f))
+    missing = [r for r in rows if r["feedback_latency_us"] == "" or r["held"] == "1"]
+    assert len(missing) >= 4, len(missing)                 # 5 SYNCs of dropped TPDOs (a late answer may fill one)
+    assert out["deadline_misses"] == sum(int(r["miss"]) for r in rows) <= len(rows)
+    assert all(r["miss"] == "1" for r in missing)
