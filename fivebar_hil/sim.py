@@ -256,7 +256,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
                        for c, s in (("q", ""), ("qd", ""), ("q", "_ref"), ("tau", ""), ("tau", "_actual"),
                                     ("q", "_true"), ("tau", "_plant"))] + ["strain", "tip_est", "tip_true"]
     order = None if mine == cols else [mine.index(c) if c in mine else -1 for c in cols]
-    tip_of, strain_of = _readouts(mech)
+    tip_of, strain_of = mech.tip_of, mech.strain_of     # of a state list, as the plant's readouts
     N = mech.n
     substeps = mech.substeps(P)
     h_sub = P / substeps
@@ -381,11 +381,6 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
 def _hold(manager, fb) -> np.ndarray:
     q = np.asarray(fb.q, dtype=float)
     return manager.holding_torque(q) if np.all(np.isfinite(q)) else np.zeros(len(q))
-
-
-def _readouts(mech) -> tuple:
-    """(tip deflection, surface strain at the gauge) of a mechanics state list, as its properties compute them."""
-    return mech.tip_of, mech.strain_of
 
 
 def _frame_owners(io: CyclicIO) -> list[tuple[PdoCodec, int]]:

@@ -229,19 +229,20 @@ def check_drive(dev: Cia402Drive, setup: DriveSetup, role: str) -> dict[str, Any
             c.problem(f"motor rated torque 0x6076:00: expected {sc.rated_torque_mnm} mN*m (rated_torque = "
                       f"{sc.rated_torque:g}), found {rated} mN*m")
         scaling: dict[str, Any] = {"encoder_increments": sc.encoder_increments, "gear_ratio": sc.gear_ratio}
-        for index, key, expected, what, unit in (
-                (ENCODER_RESOLUTION, "encoder", sc.encoder_increments, "position encoder resolution",
-                 "increments per motor turn (encoder_increments)"),
-                (GEAR_RATIO, "gear_ratio", sc.gear_ratio, "gear ratio", "motor turns per joint turn (gear_ratio)")):
+        for index, found, key, expected, what, unit in (
+                (ENCODER_RESOLUTION, "encoder_found", "encoder_increments", sc.encoder_increments,
+                 "position encoder resolution", "increments per motor turn"),
+                (GEAR_RATIO, "gear_ratio_found", "gear_ratio", sc.gear_ratio, "gear ratio",
+                 "motor turns per joint turn")):
             name = f"{what} 0x{index:04X}"
             if not (dev.has(index, 1) and dev.has(index, 2)):
-                c.notes.append(f"{name} not in the EDS: {unit.rsplit('(', 1)[1][:-1]} not checked")
+                c.notes.append(f"{name} not in the EDS: {key} not checked")
                 continue
             num, den = c.read(index, 1), c.read(index, 2)     # a ratio of two subindices
             if num is not None and den:
-                scaling[f"{key}_found"] = num / den
+                scaling[found] = num / den
                 if abs(num / den - expected) > 1e-9 * expected:
-                    c.problem(f"{name}: expected {expected:.10g} {unit}, found {num}/{den}")
+                    c.problem(f"{name}: expected {expected:.10g} {unit} ({key}), found {num}/{den}")
         c.out["scaling"] = scaling
         c.written("heartbeat_ms", Obj.PRODUCER_HEARTBEAT, 0, setup.heartbeat_ms, "ms")
         c.heartbeat()

@@ -104,8 +104,6 @@ MAX_MAPPED = 8
 APPLICATION_AREA = 0x2000
 #: first index after the communication profile area (reset communication restores below it)
 COMM_AREA_END = 0x2000
-#: communication objects read every cycle (0x1006 cycle period, 0x1007 sync window): cached between writes
-_CACHED = (Obj.COMM_CYCLE_PERIOD, Obj.SYNC_WINDOW)
 
 #: 11-bit COB-IDs a PDO may not use (CiA 301 table of restricted identifiers)
 _RESTRICTED = ((0x000, 0x000), (0x001, 0x07F), (0x101, 0x180), (0x581, 0x5FF), (0x601, 0x67F),
@@ -260,7 +258,7 @@ class SimulatedNode:
         #: called after a synchronous RPDO was latched (the plant integrates its pending step then)
         self.on_sync_rpdo: Callable[[], None] | None = None
         self.values: dict[Key, int] = {}
-        #: the cycle's communication parameters read per SYNC / RPDO (:data:`_CACHED`), until the dictionary changes
+        #: 0x1006 / 0x1007, read every SYNC / RPDO (:meth:`_comm_read`), until the dictionary changes
         self._cached: dict[Key, int] = {}
         self._rpdos: list[_Pdo] = []
         self._tpdos: list[_Pdo] = []
@@ -353,7 +351,7 @@ class SimulatedNode:
         return int(self.entry(index, subindex).decode_raw(self.node.get_data(index, subindex)))
 
     def _comm_read(self, index: int) -> int:
-        """``_od_read(index, 0)`` of one of :data:`_CACHED`, kept until the next write to the dictionary."""
+        """``_od_read(index, 0)``, kept until the next write to the dictionary (an SDO download, a store, a reset)."""
         v = self._cached.get((index, 0))
         if v is None:
             v = self._cached[(index, 0)] = self._od_read(index)

@@ -223,6 +223,10 @@ class FiveBarMechanics(_Rk4Mechanics):
         if q0 is None:
             q0 = [j.initial_position for j in cfg.joints]
         super().__init__(self.model.rhs_list, self.model.n, 3, q0, step_list=self.model.step_list)
+        modes = self.model.modes
+        #: each mode's surface strain at the gauge (-)
+        self._strain_row: tuple[float, ...] = (() if modes is None else tuple(
+            float(v) for v in modes.surface_strain(cfg.beam.gauge_position, cfg.beam.thickness)))
 
     @property
     def tip_deflection(self) -> float:
@@ -235,14 +239,8 @@ class FiveBarMechanics(_Rk4Mechanics):
 
     def strain_of(self, x: Sequence[float]) -> float:
         """Surface strain at the gauge (-) of a state list ``x`` ([q1 q2 q3 eta..., velocities])."""
-        row = getattr(self, "_strain_row", None)
-        if row is None:
-            modes = self.model.modes
-            row = (() if modes is None else
-                   tuple(float(v) for v in modes.surface_strain(self.cfg.beam.gauge_position, self.cfg.beam.thickness)))
-            self._strain_row = row
         strain = 0.0                        # plain floats: read every SYNC
-        for i, r in enumerate(row):
+        for i, r in enumerate(self._strain_row):
             strain += r * x[3 + i]
         return strain
 

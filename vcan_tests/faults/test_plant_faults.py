@@ -37,6 +37,7 @@ from fivebar_hil.plant.faults import FaultSpec, parse_fault, parse_faults
 from fivebar_hil.plant.physics import make_mechanics
 from fivebar_hil.plant.simulator import PlantSimulator
 from fivebar_hil.devices import gauge_scaling, joint_scaling, master_setup
+from vcan_tests.emulation import answer_timeout_s
 
 # identifiers written out (CiA 301 predefined connection set)
 SYNC, EMCY, TPDO1, TPDO2, RPDO1, SDO_TX, SDO_RX, HEARTBEAT = 0x080, 0x080, 0x180, 0x280, 0x200, 0x580, 0x600, 0x700
@@ -530,7 +531,7 @@ def test_babble_does_not_stop_any_node(rig):
     r.wait_injected("babble", 2, pace=P, settle=False)
     r.cycle(cw=CW_ENABLE_OPERATION)                 # settled: the master has taken what was babbled
     for n in (1, 2, 3, 4):      # what is asked is an answer, not its speed (the master's 0.5 s failed in the VM)
-        r.network[n].sdo.RESPONSE_TIMEOUT = 5.0
+        r.network[n].sdo.RESPONSE_TIMEOUT = answer_timeout_s(0.5)
     rec = r.sim.injected()[-1]
     n_sent = int(rec["detail"].split()[1])
     assert n_sent > 0
