@@ -91,10 +91,16 @@ def _write_all(fd: int, data: bytes) -> None:
 
 
 class ExactSum:
-    """A sum of floats kept exactly (Shewchuk's partials, as :func:`math.fsum`), whatever the blocks it comes in.
+    """A sum of floats kept exactly, whatever the blocks it comes in; :attr:`value` is its correctly rounded value.
 
-    The value is the correctly rounded sum of everything added, so a run's statistics do not
-    depend on how the writer thread happened to cut its rows into blocks.
+    The exact sum is held as a few floats whose exact sum it is: adding a block takes
+    ``s = fsum(partials + block)`` (correctly rounded, :func:`math.fsum`), then the correctly
+    rounded value of what is left (the same numbers with ``-s`` added), and so on until
+    nothing is left.  A float sum is a whole multiple of the smallest subnormal, so a
+    remainder that rounds to zero is zero; each round leaves at most half an ulp of the
+    last, so a block takes a few rounds (about 40 at the very most).  A sum that leaves the
+    float range on the way is +-inf (or nan) from then on.  A run's statistics
+    then do not depend on how the writer thread happened to cut its rows into blocks.
     """
 
     __slots__ = ("partials",)
@@ -103,19 +109,21 @@ class ExactSum:
         self.partials: list[float] = []
 
     def add_many(self, values: Iterable[float]) -> None:
-        partials = self.partials
-        for x in values:
-            i = 0
-            for y in partials:
-                if abs(x) < abs(y):
-                    x, y = y, x
-                hi = x + y
-                lo = y - (hi - x)
-                if lo:
-                    partials[i] = lo
-                    i += 1
-                x = hi
-            partials[i:] = [x]
+        vals = self.partials + list(values)
+        parts: list[float] = []
+        while True:
+            try:
+                s = math.fsum(vals)
+            except OverflowError:               # beyond the float range on the way: +-inf from now on
+                s = math.copysign(math.inf, sum(vals))
+            if s == 0.0:
+                break
+            parts.append(s)
+            if not math.isfinite(s):            # inf or nan: the sum is that from now on
+                parts = [s]
+                break
+            vals.append(-s)
+        self.partials = parts
 
     @property
     def value(self) -> float:

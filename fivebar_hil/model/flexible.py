@@ -47,10 +47,14 @@ class FlexibleFiveBar:
     ``friction``, ``damping``, ``cfg``, ``mode_vectors`` (3, N): ``int_rho_phi``,
     ``gamma - Jp tip_slope``, ``tip_slope``; ``modal_stiffness`` omega_i^2 (1/s^2),
     ``modal_damping`` 2 zeta omega_i (1/s).  State vectors are ``x = [q, qd]`` (2 n,).
+
+    ``compiled``: :meth:`step_list` runs the numba-compiled stepper of :mod:`.jit` (the same
+    numbers, bit for bit, some twenty times faster) when numba is there and not turned off;
+    the plant's mechanics ask for it, other users (design, analysis) keep the Python kernel.
     """
 
     def __init__(self, cfg: RobotConfig, n_modes: int | None = None, *, simplified: bool = False,
-                 friction: bool = True, damping: bool = True) -> None:
+                 friction: bool = True, damping: bool = True, compiled: bool = False) -> None:
         self.cfg = cfg
         self.params = linkage_parameters(cfg)
         nm = cfg.beam.n_modes if n_modes is None else n_modes
@@ -90,6 +94,14 @@ class FlexibleFiveBar:
         self._terms = getattr(_gen, f"make_terms_{variant}")(self.params)
         modal = (c0, d1, s, w2, damp)
         self._accel, self._rhs, self._step = build_kernels(variant, self.params, gram, modal, fr + (COULOMB_EPS,))
+        #: whether :meth:`step_list` is the compiled stepper
+        self.compiled = False
+        if compiled:
+            from .jit import jit_stepper
+
+            fast = jit_stepper(variant, self.params, gram, modal, fr + (COULOMB_EPS,))
+            if fast is not None:
+                self._step, self.compiled = fast, True
         self._potential = _gen.make_rigid(self.params)[3]
         self._fric = np.array(fr)
         self._jp = jp

@@ -219,6 +219,7 @@ class FiveBarMechanics(_Rk4Mechanics):
         from ..model.flexible import FlexibleFiveBar
 
         self.cfg = cfg
+        model_options.setdefault("compiled", True)       # the compiled stepper when numba is there (.model.jit)
         self.model = FlexibleFiveBar(cfg, **model_options)
         if q0 is None:
             q0 = [j.initial_position for j in cfg.joints]
