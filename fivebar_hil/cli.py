@@ -55,8 +55,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     #: the command line as given (for the run's summary)
     args.argv = ["fivebar-hil", *(sys.argv[1:] if argv is None else argv)]
+    from .blas import one_blas_thread
+
     try:
-        return int(args._run(args) or 0)
+        with one_blas_thread():              # the harness's matrices are tiny: spinning BLAS threads only cost
+            return int(args._run(args) or 0)
     except INPUT_ERRORS as e:
         print(f"fivebar-hil {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -17,6 +17,9 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
+
+from .blas import one_blas_thread
 
 
 @dataclass
@@ -34,6 +37,8 @@ class RealtimeConditions:
     other_threads: list[int] = field(default_factory=list)
     #: the CPUs the thread could use before it was pinned (restored by :func:`leave_realtime`)
     previous_affinity: list[int] = field(default_factory=list)
+    #: the BLAS libraries held at one thread for the loop (:mod:`.blas`), released by :func:`leave_realtime`
+    blas: Any = None
 
     def as_dict(self) -> dict:
         return {"policy": self.policy, "priority": self.priority, "affinity": self.affinity,
@@ -101,6 +106,9 @@ def enter_realtime(priority: int = 80, cpu: int | None = None, lock_memory: bool
     # wakes up waits for the GIL up to the switch interval (5 ms by default) -- make that 50 us
     rc.switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # the estimator's small products must not wake BLAS threads that then spin beside the loop
+    rc.blas = one_blas_thread()
+    rc.blas.__enter__()
     return rc
 
 
@@ -173,6 +181,9 @@ def leave_realtime(rc: RealtimeConditions) -> None:
         gc.unfreeze()
     if rc.switch_interval:
         sys.setswitchinterval(rc.switch_interval)
+    if rc.blas is not None:
+        rc.blas.__exit__(None, None, None)
+        rc.blas = None
     if rc.previous_affinity and hasattr(os, "sched_setaffinity"):
         try:
             os.sched_setaffinity(0, rc.previous_affinity)

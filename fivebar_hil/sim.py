@@ -45,6 +45,7 @@ from drivers.cyclic_io import CyclicIO
 from drivers.pdo_codec import PdoCodec
 from drivers.units import GaugeScaling, JointScaling
 
+from .blas import with_one_blas_thread
 from .config import RobotConfig, load_config
 from .devices import gauge_scaling, joint_scaling
 from .errors import UserError
@@ -190,6 +191,7 @@ def resolve(config: str | RobotConfig | None, rate: float | None) -> RobotConfig
     return with_rate(cfg, rate)
 
 
+@with_one_blas_thread
 def simulate(config: str | RobotConfig | None = None, *, plant_config: str | RobotConfig | None = None,
              rate: float | None = None, trajectory: str = "pick-and-place", duration: float | None = None,
              damping: bool = True, seed: int = 0, estimator: str = "fast",

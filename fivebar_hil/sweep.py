@@ -26,6 +26,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .blas import with_one_blas_thread
 from .config import RobotConfig, load_config
 from .errors import UserError
 
@@ -124,6 +125,7 @@ def plant_for(base: RobotConfig, params: dict[str, float]) -> RobotConfig:
     return dataclasses.replace(base, beam=beam, joints=joints, gauge=gauge)
 
 
+@with_one_blas_thread
 def run_point(params: dict[str, float], seed: int, config: str | None = None, trajectory: str = "pick-and-place",
               duration: float | None = None, baseline: bool = True, matched: bool = False) -> dict[str, Any]:
     """One point: the summary with damping (as ``run --json``), the ``--no-damping`` baseline, the reduction.

@@ -14,9 +14,10 @@ from fivebar_hil.sweep import parse_param, points_of, run_sweep
 @pytest.mark.benchmark
 def test_sweep_throughput() -> None:
     distributed = pytest.importorskip("distributed")
-    pts = points_of([parse_param("payload_mass=0:0.5:4"), parse_param("ei_scale=0.7:1.3:3")], None, 0)
+    pts = points_of([parse_param("payload_mass=0:0.5:6"), parse_param("ei_scale=0.7:1.3:4")], None, 0)
     load = os.getloadavg()
-    one = run_sweep(pts[:4], 0, workers=1)
+    run_sweep(pts[:1], 0, workers=1)        # this process's first simulation loads the compiled kernel, designs
+    one = run_sweep(pts[:6], 0, workers=1)
     pool = run_sweep(pts, 0, workers=2)
     out = [f"load average {load[0]:.1f}; {len(pts)} points x 2 simulations (damping, baseline)",
            f"one process: {one.runs_per_min:.0f} simulations/min",

@@ -1,0 +1,43 @@
+"""One BLAS thread for the harness's own work: its matrices are tiny, and idle BLAS threads spin.
+
+Every matrix the harness multiplies or factors is small (the estimator's 7 x 7, a design's
+Riccati equations of a few dozen rows).  OpenBLAS, which numpy and scipy ship, still starts a
+thread per CPU, and its threads spin for a while after each call waiting for the next one: on
+this kind of machine that spinning takes CPU from the loop, the plant and the other workers of
+a sweep.  One thread does the same arithmetic without them (measured with
+``pytest -m benchmark -s vcan_tests/sweep``: a simulation about a quarter faster, a pool of two
+workers about 30 % more simulations a minute).
+
+:func:`one_blas_thread` limits the BLAS libraries that are loaded (through threadpoolctl)
+for the duration of a ``with`` block and restores them after; the command line runs every
+sub-command inside it; :func:`with_one_blas_thread` marks the library's entry points that do
+the same (:func:`fivebar_hil.sim.simulate`, a sweep's point).
+"""
+from __future__ import annotations
+
+import functools
+from contextlib import AbstractContextManager, nullcontext
+from typing import Any, Callable, ParamSpec, TypeVar
+
+__all__ = ["one_blas_thread", "with_one_blas_thread"]
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def one_blas_thread() -> AbstractContextManager[Any]:
+    """A context in which the loaded BLAS libraries use one thread (nothing happens without threadpoolctl)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:                     # a dependency; without it everything still works, only slower
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def with_one_blas_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+    """``fn`` run inside :func:`one_blas_thread` (about 1 ms a call: for whole simulations, not cycles)."""
+    @functools.wraps(fn)
+    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        with one_blas_thread():
+            return fn(*args, **kwargs)
+    return wrapper
