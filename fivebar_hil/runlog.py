@@ -19,7 +19,9 @@ the exact running statistics of the summary (:class:`RunStats`: sums of squares,
 counts, peaks), a decimated copy for the plots (:class:`Decimator`: at most
 ``2 * plot_points`` rows, every ``stride``-th cycle, the stride doubling as the run
 grows), and only the columns a caller asks to ``keep`` in full (the timing suite's
-four latency columns).  A writer that falls :data:`RING_ROWS` rows behind (a disk
+four latency columns).  The CAN trace's lines wait in a list for the same writer,
+which also wakes as soon as :data:`WAKE_LINES` of them wait (a lockstep run logs
+frames many times faster than real time).  A writer that falls :data:`RING_ROWS` rows behind (a disk
 stalled that long) drops the rows it cannot take rather than stall the loop, and
 says so (``dropped``).
 
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import collections
 import json
+import itertools
 import math
 import os
 import sys
@@ -51,6 +54,10 @@ import numpy as np
 RING_ROWS = 16384
 #: rows formatted and written at a time (a writer that fell behind catches up in blocks of this size)
 DRAIN_ROWS = 1024
+#: blocks the plots' copy and the residual window's tail keep before they are joined into one array
+MAX_BLOCKS = 16
+#: CAN trace lines that wake the writer before its interval (a lockstep run logs frames much faster than real time)
+WAKE_LINES = 1024
 #: the plots keep at most twice this many rows (every stride-th cycle)
 PLOT_POINTS = 10000
 #: columns written with a fixed number of decimals instead of 9 significant digits
@@ -60,12 +67,16 @@ FIXED_FORMATS = {"t_epoch": "{:.6f}"}
 class _LineBuffer:
     """The text sink of python-can's log writer: keeps whole lines until the writer thread takes them."""
 
-    def __init__(self) -> None:
+    def __init__(self, wake: threading.Event | None = None) -> None:
         self.lines: list[str] = []
         self.closed = False
+        #: set when :data:`WAKE_LINES` lines are waiting
+        self.wake = wake
 
     def write(self, text: str) -> int:
         self.lines.append(text)
+        if len(self.lines) == WAKE_LINES and self.wake is not None:
+            self.wake.set()
         return len(text)
 
     def take(self) -> list[str]:
@@ -109,20 +120,22 @@ class ExactSum:
         self.partials: list[float] = []
 
     def add_many(self, values: Iterable[float]) -> None:
-        vals = self.partials + list(values)
+        block = values if isinstance(values, list) else list(values)    # read a few times, not copied
+        old = self.partials
         parts: list[float] = []
+        negs: list[float] = []
         while True:
             try:
-                s = math.fsum(vals)
+                s = math.fsum(itertools.chain(old, block, negs))
             except OverflowError:               # beyond the float range on the way: +-inf from now on
-                s = math.copysign(math.inf, sum(vals))
+                s = math.copysign(math.inf, sum(itertools.chain(old, block, negs)))
             if s == 0.0:
                 break
             parts.append(s)
             if not math.isfinite(s):            # inf or nan: the sum is that from now on
                 parts = [s]
                 break
-            vals.append(-s)
+            negs.append(-s)
         self.partials = parts
 
     @property
@@ -190,6 +203,11 @@ class RunStats:
                 self.win_ss.add_many((tt[w] * tt[w]).tolist())
                 self.win_n += int(w.sum())
         self._tail.append((t.copy(), tt.copy()))
+        if len(self._tail) > MAX_BLOCKS:        # many small blocks: one array of what the window needs
+            ts = np.concatenate([b[0] for b in self._tail])
+            xs = np.concatenate([b[1] for b in self._tail])
+            keep = ts >= self.t_last - self.window_s
+            self._tail = collections.deque([(ts[keep], xs[keep])])
         while len(self._tail) > 1 and self._tail[1][0][0] <= self.t_last - self.window_s:
             self._tail.popleft()
 
@@ -252,6 +270,8 @@ class Decimator:
         if len(take):
             self._blocks.append(take)
             self._count += len(take)
+            if len(self._blocks) > MAX_BLOCKS:      # many small blocks: one array (memory not by block count)
+                self._blocks = [np.concatenate(self._blocks)]
         if self._count >= 2 * self.points:
             data = np.concatenate(self._blocks)[::2]
             self._blocks, self._count = [data], len(data)
@@ -297,10 +317,11 @@ class CycleLog:
         self._lock = threading.Lock()
         self._io_lock = threading.Lock()
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._closed = False
         self.flush_interval = flush_interval
         self._can = os.open(self.dir / "can.log", flags, 0o644)
-        self._lines = _LineBuffer()
+        self._lines = _LineBuffer(self._wake)
         self.can_writer = can.CanutilsLogWriter(cast(TextIO, self._lines), channel="can0")
         #: frames written to can.log
         self.frames = 0
@@ -367,7 +388,11 @@ class CycleLog:
         return "\n".join(out) + "\n"
 
     def _writer(self) -> None:
-        while not self._stop.wait(self.flush_interval):
+        while True:
+            self._wake.wait(self.flush_interval)     # the interval, or earlier when the CAN trace piles up
+            self._wake.clear()
+            if self._stop.is_set():
+                return
             try:
                 self._drain()
             except OSError as e:  # a full disk: say so once
@@ -379,6 +404,7 @@ class CycleLog:
         if self._stop.is_set():
             return
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=2.0)
         try:
             self._drain()

@@ -220,3 +220,48 @@ def test_run_of_1e9_seconds_starts_streams_and_stops_on_sigint(tmp_path):
     assert s["cycles"] == _lines(d / "cycles.csv")
     # 6000 cycles more, no more memory (the old preallocated table alone was 116 TiB)
     assert rss1 - rss0 < 8_000, (rss0, rss1)
+
+
+def test_small_blocks_are_joined_and_give_the_same_plot_copy_and_tail():
+    """Row by row (the writer woken often) or in one block: the same decimated rows and the same residual."""
+    cols = log_columns(3)
+    index = {c: i for i, c in enumerate(cols)}
+    rng = np.random.default_rng(5)
+    data = rng.normal(size=(1_500, len(cols)))
+    data[:, index["t"]] = np.arange(len(data)) * 0.002
+    one, many = runlog.Decimator(index, plot_columns(3), 400), runlog.Decimator(index, plot_columns(3), 400)
+    s_one, s_many = RunStats(index, 3, window_start=None), RunStats(index, 3, window_start=None)
+    one.update(data)
+    s_one.update(data)
+    for k in range(len(data)):
+        many.update(data[k:k + 1])
+        s_many.update(data[k:k + 1])
+        assert len(many._blocks) <= runlog.MAX_BLOCKS and len(s_many._tail) <= runlog.MAX_BLOCKS + 1
+    a, b = one.data(), many.data()
+    assert one.stride == many.stride and all(np.array_equal(a[c], b[c]) for c in a)
+    # the run ended before its window: the residual is the RMS of the last second, however it came
+    last = data[data[:, index["t"]] >= data[-1, index["t"]] - 1.0, index["tip_true"]]
+    want = math.sqrt(math.fsum(last ** 2) / len(last))
+    assert s_one.tip()["residual_vibration_rms_m"] == s_many.tip()["residual_vibration_rms_m"] == want
+
+
+def test_a_piling_can_trace_wakes_the_writer_before_its_interval(tmp_path):
+    """An hour's flush interval: the writer still writes can.log once WAKE_LINES frames wait."""
+    import can
+
+    cols = log_columns(3)
+    log = CycleLog(tmp_path, cols, flush_interval=3600.0)
+    try:
+        for k in range(runlog.WAKE_LINES - 1):
+            log.on_message(can.Message(arbitration_id=0x181, data=bytes(8), timestamp=k * 1e-3))
+        time.sleep(0.2)
+        assert log.frames == 0                  # below the mark: the writer sleeps on
+        log.on_message(can.Message(arbitration_id=0x181, data=bytes(8), timestamp=1.0))
+        for _ in range(500):                    # polled, no time asserted: the writer's wake-up on a busy machine
+            if log.frames:
+                break
+            time.sleep(0.02)
+        assert log.frames == runlog.WAKE_LINES
+    finally:
+        log.close()
+    assert (tmp_path / "can.log").read_text().count("\n") == runlog.WAKE_LINES
