@@ -74,6 +74,10 @@ class StepResult:
 
 # ---------------------------------------------------------------------- registry
 
+#: registered controllers already loaded in this process, by name
+_LOADED: dict[str, Callable[..., Any]] = {}
+
+
 def registered_controllers() -> dict[str, metadata.EntryPoint]:
     """The controllers registered in :data:`ENTRY_POINT_GROUP` by the installed distributions."""
     return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
@@ -125,6 +129,9 @@ def resolve_controller(spec: str) -> Callable[..., Any]:
         if not callable(obj):
             raise InputError(f"--controller {spec!r}: {attr!r} is not a class or factory")
         return obj
+    known = _LOADED.get(spec)
+    if known is not None:                # scanning the installed distributions costs ~10 ms a time: kept
+        return known
     eps = registered_controllers()
     if spec not in eps:
         if not eps:
@@ -133,10 +140,12 @@ def resolve_controller(spec: str) -> Callable[..., Any]:
         raise InputError(f"--controller {spec!r}: not a registered controller ({', '.join(sorted(eps))}) "
                          "nor module:Class")
     try:
-        return eps[spec].load()
+        factory = eps[spec].load()
     except Exception as e:  # noqa: BLE001 - a broken registration: one line
         raise InputError(f"--controller {spec!r}: loading {eps[spec].value!r} failed: {type(e).__name__}: "
                          f"{' '.join(str(e).split())}") from None
+    _LOADED[spec] = factory
+    return factory
 
 
 def load_controller(spec: str, params: Mapping[str, Any] | None = None) -> Any:

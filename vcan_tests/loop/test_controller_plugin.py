@@ -291,3 +291,20 @@ def test_torque_at_the_limit_too_long_stops_on_the_same_cycle_with_and_without_t
     sim = simulate(controller="bang:Bang", duration=1.0, seed=7)
     assert sim.summary["stopped_by"] == s["stopped_by"]
     assert sim.summary["stop_time_s"] == pytest.approx(s["stop_time_s"], abs=1e-9)
+
+
+def test_a_registered_controller_is_looked_up_once_per_process(monkeypatch):
+    """The entry-point scan (~10 ms) runs for the first lookup of a name, not for every run of a sweep."""
+    import fivebar_hil.control as control
+    from controllers.standard import JointPDController
+
+    monkeypatch.setattr(control, "_LOADED", {})
+    calls = []
+    real = control.registered_controllers
+    monkeypatch.setattr(control, "registered_controllers", lambda: calls.append(1) or real())
+    assert control.resolve_controller("pd-gravity") is JointPDController
+    assert control.resolve_controller(" pd-gravity ") is JointPDController
+    assert calls == [1]
+    with pytest.raises(control.InputError, match="not a registered controller"):
+        control.resolve_controller("no-such-controller")
+    assert calls == [1, 1]                           # an unknown name is looked up again (it may be installed)
