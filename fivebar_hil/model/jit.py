@@ -10,7 +10,8 @@ with another payload or stiffness only brings another ``K``.
 The expressions, and the order they are evaluated in, are the Python kernel's; numba is
 used without ``fastmath`` (IEEE arithmetic, no reassociation, no fused multiply-add), so the
 compiled stepper gives the Python stepper's numbers bit for bit
-(``vcan_tests/model/test_jit.py`` checks it on long runs of both robots).
+(``vcan_tests/model/test_jit.py`` checks it on long runs of each variant: full with 3 and 2 modes,
+simplified, rigid; and on a whole simulation against the Python kernel).
 
 The generated module is written once, under a name that is the hash of its source, to
 ``$XDG_CACHE_HOME/fivebar-hil/kernels`` (default ``~/.cache``; the system's temporary
