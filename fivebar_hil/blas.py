@@ -16,8 +16,8 @@ the same (:func:`fivebar_hil.sim.simulate`, a sweep's point).
 from __future__ import annotations
 
 import functools
-from contextlib import AbstractContextManager, nullcontext
-from typing import Any, Callable, ParamSpec, TypeVar
+from contextlib import AbstractContextManager, contextmanager, nullcontext
+from typing import Any, Callable, Iterator, ParamSpec, TypeVar
 
 __all__ = ["one_blas_thread", "with_one_blas_thread"]
 
@@ -25,13 +25,32 @@ _P = ParamSpec("_P")
 _R = TypeVar("_R")
 
 
-def one_blas_thread() -> AbstractContextManager[Any]:
-    """A context in which the loaded BLAS libraries use one thread (nothing happens without threadpoolctl)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:                     # a dependency; without it everything still works, only slower
-        return nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
+_depth = 0      # one_blas_thread blocks entered and not left (a nested one has nothing to do)
+
+
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """A block in which the loaded BLAS libraries use one thread (nothing happens without threadpoolctl).
+
+    Only the outermost block calls threadpoolctl (about 1 ms); blocks inside it (the CLI runs a
+    sweep whose points are marked too) cost nothing.
+    """
+    global _depth
+    if _depth:
+        limits: AbstractContextManager[Any] = nullcontext()
+    else:
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:                 # a dependency; without it everything still works, only slower
+            limits = nullcontext()
+        else:
+            limits = threadpool_limits(limits=1, user_api="blas")
+    with limits:
+        _depth += 1
+        try:
+            yield
+        finally:
+            _depth -= 1
 
 
 def with_one_blas_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:

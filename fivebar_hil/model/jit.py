@@ -36,7 +36,7 @@ from math import cos, sin, tanh
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from .kernels import kernel_source
+from .kernels import kernel_source, make_arguments
 
 __all__ = ["ENV", "enabled", "jit_stepper", "jit_source"]
 
@@ -149,8 +149,7 @@ def jit_stepper(variant: str, p: Sequence[float], P: Sequence[float], modal: Seq
     n = len(modal[0])
     try:
         make, names = _constants_maker(variant, n)
-        values = make(tuple(float(v) for v in p), tuple(float(v) for v in P),
-                      tuple(tuple(float(v) for v in arr) for arr in modal), tuple(float(v) for v in fric))
+        values = make(*make_arguments(p, P, modal, fric))
         K = np.array([float(values[k]) for k in names], dtype=np.float64)
         K.flags.writeable = False
         fn = _module(variant, n).step

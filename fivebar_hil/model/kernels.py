@@ -22,7 +22,7 @@ from typing import Any, Callable, Sequence
 
 from . import _generated_fivebar as _gen
 
-__all__ = ["kernel_source", "build_kernels"]
+__all__ = ["kernel_source", "build_kernels", "make_arguments"]
 
 
 def _sum(terms: list[str]) -> str:
@@ -150,7 +150,12 @@ def build_kernels(variant: str, p: Sequence[float], P: Sequence[float],
     * ``rhs(x, tau1, tau2, tau3)`` -> list dx/dt for the state list ``x = [q, qd]``;
     * ``step(x, tau1, tau2, tau3, h, nsteps)`` -> list: ``nsteps`` RK4 steps of ``h`` (s).
     """
-    n = len(modal[0])
-    make = _compiled(variant, n)
-    return make(tuple(float(v) for v in p), tuple(float(v) for v in P),
-                tuple(tuple(float(v) for v in arr) for arr in modal), tuple(float(v) for v in fric))
+    make = _compiled(variant, len(modal[0]))
+    return make(*make_arguments(p, P, modal, fric))
+
+
+def make_arguments(p: Sequence[float], P: Sequence[float], modal: Sequence[Any],
+                   fric: Sequence[float]) -> tuple[tuple, tuple, tuple, tuple]:
+    """:func:`build_kernels`'s arguments as the generated ``make`` takes them (tuples of floats)."""
+    return (tuple(float(v) for v in p), tuple(float(v) for v in P),
+            tuple(tuple(float(v) for v in arr) for arr in modal), tuple(float(v) for v in fric))

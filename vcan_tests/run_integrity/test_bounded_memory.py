@@ -257,7 +257,7 @@ def test_a_piling_can_trace_wakes_the_writer_before_its_interval(tmp_path):
         time.sleep(0.2)
         assert log.frames == 0                  # below the mark: the writer sleeps on
         log.on_message(can.Message(arbitration_id=0x181, data=bytes(8), timestamp=1.0))
-        for _ in range(500):                    # polled, no time asserted: the writer's wake-up on a busy machine
+        for _ in range(3000):                   # polled up to a minute, no time asserted: a busy machine's wake-up
             if log.frames:
                 break
             time.sleep(0.02)

@@ -1,0 +1,40 @@
+"""One BLAS thread inside the harness's work (fivebar_hil/blas.py), the caller's setting back after it."""
+from __future__ import annotations
+
+import numpy as np  # noqa: F401 - loads numpy's BLAS
+import pytest
+import scipy.linalg  # noqa: F401 - and scipy's
+
+from fivebar_hil import blas
+
+threadpoolctl = pytest.importorskip("threadpoolctl")
+
+
+def _threads() -> list[int]:
+    return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_one_thread_inside_nested_blocks_and_the_setting_restored():
+    with threadpoolctl.threadpool_limits(limits=2, user_api="blas"):
+        assert _threads() and set(_threads()) == {2}
+        with blas.one_blas_thread():
+            assert set(_threads()) == {1}
+            with blas.one_blas_thread():
+                assert set(_threads()) == {1} and blas._depth == 2
+            assert set(_threads()) == {1}
+        assert set(_threads()) == {2} and blas._depth == 0
+
+
+def test_marked_functions_and_the_realtime_loop_run_with_one_thread():
+    from fivebar_hil.realtime import enter_realtime, leave_realtime
+
+    seen = []
+    probe = blas.with_one_blas_thread(lambda: seen.append(set(_threads())) or "done")
+    with threadpoolctl.threadpool_limits(limits=2, user_api="blas"):
+        assert probe() == "done" and seen == [{1}]
+        rc = enter_realtime(lock_memory=False)
+        try:
+            assert set(_threads()) == {1}
+        finally:
+            leave_realtime(rc)
+        assert set(_threads()) == {2}
