@@ -37,6 +37,7 @@ from fivebar_hil.plant.faults import FaultSpec, parse_fault, parse_faults
 from fivebar_hil.plant.physics import make_mechanics
 from fivebar_hil.plant.simulator import PlantSimulator
 from fivebar_hil.devices import gauge_scaling, joint_scaling, master_setup
+from drivers.device import StartupOptions
 from vcan_tests.emulation import answer_timeout_s
 
 # identifiers written out (CiA 301 predefined connection set)
@@ -188,6 +189,13 @@ class Rig:
             b.shutdown()
 
 
+#: the drivers' start-up waits, each with the emulator's stall added in the VM (vcan_tests/emulation.py)
+_STARTUP = StartupOptions(bootup_timeout=answer_timeout_s(StartupOptions.bootup_timeout),
+                          sdo_timeout=answer_timeout_s(StartupOptions.sdo_timeout),
+                          mode_timeout=answer_timeout_s(StartupOptions.mode_timeout),
+                          start_timeout=answer_timeout_s(StartupOptions.start_timeout))
+
+
 @pytest.fixture
 def rig(can_interface: str, can_channel: str) -> Iterator[Callable[..., Rig]]:
     """``start(*specs, config="fivebar_classic", late_rpdo_limit=0, enable=True, seed=0, lockstep=False) -> Rig``:
@@ -205,7 +213,8 @@ def rig(can_interface: str, can_channel: str) -> Iterator[Callable[..., Rig]]:
         network = open_network(can.Bus(interface=can_interface, channel=can_channel, receive_own_messages=True))
         log = FrameLog()
         network.notifier.add_listener(log)
-        r = Rig(cfg, sim, Master(network, master_setup(cfg), lockstep=lockstep), network, log, plant_bus, can_interface,
+        r = Rig(cfg, sim, Master(network, master_setup(cfg), _STARTUP, lockstep=lockstep), network, log, plant_bus,
+                can_interface,
                 can.Bus(interface=can_interface, channel=can_channel))
         rigs.append(r)
         r.master.startup()
