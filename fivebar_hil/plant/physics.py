@@ -168,6 +168,18 @@ class _Rk4Mechanics:
             n = self._substeps[dt] = substeps_for(self.rates, dt)
         return n
 
+    @property
+    def step_kernel(self):
+        """``(x, t1, t2, t3, h, n) -> x``: ``n`` RK4 steps of ``h`` (s) from the state list ``x`` with the joint
+        torques (N*m, padded to 3); the fused kernel when the model has one, else :func:`rk4_list`."""
+        if self._step_list is not None:
+            return self._step_list
+        f = self._f
+
+        def kernel(x: list[float], t1: float, t2: float, t3: float, h: float, n: int) -> list[float]:
+            return rk4_list(f, x, [t1, t2, t3], h, n)
+        return kernel
+
     def step(self, tau_joint: np.ndarray, dt: float) -> None:
         tau = [float(v) for v in tau_joint] + [0.0] * (3 - self.n_joints)
         if len(tau) != 3 or not all(math.isfinite(v) for v in tau):

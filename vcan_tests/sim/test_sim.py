@@ -78,3 +78,14 @@ def test_a_stop_by_the_loop_checks_same_as_the_can_path(tmp_path) -> None:
     if res.stopped_by == "completed":
         pytest.fail("the soft strip was expected to trip a check; pick a plant that does")
     _compare(session, summary, sim)
+
+
+def test_single_link_rig_same_as_the_can_path(tmp_path) -> None:
+    """The single flexible-link rig (one drive, no linkage kernel): the same record as on the CAN stack."""
+    path = tmp_path / "rig.toml"
+    path.write_text('base = "single_link"\n[bus]\nheartbeat_consumer_ms = 10000\n')
+    session, res, summary = _can_run(tmp_path, config=str(path), seed=5, duration=2.0)
+    assert res.stopped_by == "completed"
+    sim = simulate(str(path), seed=5, duration=2.0)
+    assert sim.summary["stopped_by"] == "completed" and len(sim.summary["tracking_rms_rad"]) == 1
+    _compare(session, summary, sim)
