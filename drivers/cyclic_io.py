@@ -327,6 +327,9 @@ class CyclicIO:
                        [d.scaling.rad_per_increment for d in self.drives],
                        [d.scaling.velocity_divisor * d.scaling.rad_per_increment for d in self.drives],
                        [d.scaling.nm_per_permille for d in self.drives]]
+        # per frame, per value: (position in the unpacked tuple, code, joint, SI per device unit)
+        self._frame_ops = [tuple((slots[pos], code, j, 1.0 if code in (_SW, _STRAIN) else self._scale[code][j])
+                                 for pos, code, j in op) for op, slots in zip(ops, self._value_slots)]
 
     def _build_tx(self) -> None:
         n = self.n_joints
@@ -430,19 +433,19 @@ class CyclicIO:
         sw_stale = list(self._sw_missing)
         gauge_fresh = gauge_stale = False
         missing = []
+        unpack, frame_ops = self._unpack, self._frame_ops
         for k in range(len(got)):
             if got[k]:
-                raw = self._unpack[k](data[k])
-                slots = self._value_slots[k]
-                for pos, code, j in self._ops[k]:
-                    v = raw[slots[pos]]
+                raw = unpack[k](data[k])
+                for slot, code, j, si in frame_ops[k]:
+                    v = raw[slot]
                     if code == _SW:
                         vals[_SW][j] = v
                     elif code == _STRAIN:
                         self._strain_counts = v
                         gauge_fresh = True
                     else:
-                        vals[code][j] = v * scale[code][j]
+                        vals[code][j] = v * si
             else:
                 missing.append(self.frames[k])
                 j = self._frame_joint[k]

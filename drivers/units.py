@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 INT16_MIN, INT16_MAX = -(1 << 15), (1 << 15) - 1
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
@@ -31,12 +32,12 @@ class JointScaling:
     max_torque_permille: int = 1000
     velocity_divisor: int = 1
 
-    @property
+    @cached_property                   # read on every conversion: computed once (the dataclass is frozen)
     def rad_per_increment(self) -> float:
         """Joint angle of one encoder increment (rad)."""
         return 2.0 * math.pi / (self.encoder_increments * self.gear_ratio)
 
-    @property
+    @cached_property
     def nm_per_permille(self) -> float:
         """Joint torque of one per-mille of rated motor torque (N*m)."""
         return self.rated_torque * self.gear_ratio / 1000.0

@@ -165,6 +165,11 @@ def load_controller(spec: str, params: Mapping[str, Any] | None = None) -> Any:
 
 # ---------------------------------------------------------------------- what controllers see of the robot
 
+def _floats(v: Any) -> list[float]:
+    """A joint vector as Python floats."""
+    return v.tolist() if isinstance(v, np.ndarray) and v.dtype == np.float64 else [float(x) for x in v]
+
+
 class RigidModel:
     """The rigid-body model of :mod:`controllers.interface` (``RobotModel``) for a robot description.
 
@@ -186,21 +191,26 @@ class RigidModel:
             self.rigid = None
             self._j1 = float(design.joint1_inertia.at(0.0, 0.0)[0])
 
+    # read by the controllers every cycle: the generated terms of the rigid model, called directly
+
     def gravity(self, q: np.ndarray) -> np.ndarray:
         if self.rigid is None:
             return np.zeros(self.n)
-        return self.rigid.gravity(float(q[1]), float(q[2]))
+        ql = _floats(q)
+        return np.array(self.rigid._grav(ql[1], ql[2]))
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         if self.rigid is None:
             return np.array([[self._j1]])
-        return self.rigid.mass_matrix(float(q[1]), float(q[2]))      # hub inertias included
+        ql = _floats(q)
+        return np.array(self.rigid._mass(ql[1], ql[2]))      # hub inertias included
 
     def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Coriolis and centrifugal torques C(q, qd) qd (N*m)."""
         if self.rigid is None:
             return np.zeros(self.n)
-        return self.rigid.coriolis(q, qd)
+        ql, qdl = _floats(q), _floats(qd)
+        return np.array(self.rigid._cor(ql[1], ql[2], qdl[0], qdl[1], qdl[2]))
 
     def friction(self, qd: np.ndarray) -> np.ndarray:
         from .model.rigid import COULOMB_EPS
@@ -408,7 +418,8 @@ class ControllerHost:
         sched = self._tables.bank_at(q2, q3)
         y = np.array([ql[0], strain])
         s_hat = self.estimator.correct_with(y, sched["gain"]) if fast else self.estimator.correct(y, q2, q3)
-        if not math.isfinite(s_hat.sum()) or abs(s_hat[0] - ql[0]) > 0.5:
+        sl = s_hat.tolist()
+        if not all(map(math.isfinite, sl)) or abs(sl[0] - ql[0]) > 0.5:
             raise UnsafeCommand("estimate diverged (not finite or joint-1 estimate 0.5 rad off the encoder)")
         est = None
         if self.wants_estimate:

@@ -60,6 +60,8 @@ from .session import rigid_torque_check, with_rate
 START_SYNCS = 4
 #: the SYNC (1-based) from which the drives are OPERATION ENABLED
 ENABLE_SYNC = 4
+#: a drive's TPDO fields the plant fills: index into (statusword, position, velocity, torque actual)
+_DRIVE_VALUE = {(0x6041, 0): 0, (0x6064, 0): 1, (0x606C, 0): 2, (0x6077, 0): 3}
 
 
 def startup_syncs(cfg: RobotConfig) -> tuple[int, int]:
@@ -268,11 +270,20 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     sw_off = statusword_for(State.SWITCH_ON_DISABLED)
     cws = [_CW_ENABLE] * n
     tx_cobs = io.tx_cob_ids
+    # per drive: (index in io.encode's payloads, decoder, position of the target torque) of its torque RPDO
+    rx_targets = [(tx_cobs.index(cob_id), codec.struct.unpack, codec.value_slots[pos])
+                  for cob_id, codec, pos in rx_torque]
     pos_of = [e.position for e in enc]
     vel_of = [e.velocity for e in enc]
     to_si = [st.to_si for st in stage]
     commands = [st.command for st in stage]
-    packers = [(codec.keys, codec.encode, j) for codec, j in tx_codecs]
+    # per frame: its encoder, its joint (-1: the gauge) and, per field, which of the drive's
+    # (statusword, position, velocity, torque actual) it carries
+    packers = [(codec.struct.pack if len(codec.value_slots) == len(codec.spec.entries) else codec.encode, j,
+                None if j < 0 else tuple(_DRIVE_VALUE[kk] for kk in codec.keys)) for codec, j in tx_codecs]
+    for codec, j in tx_codecs:
+        if j < 0 and codec.keys != ((0x6401, 1),):
+            raise ValueError(f"the gauge's TPDO {codec.spec.name} maps {codec.keys}, not the strain 0x6401:01 alone")
     from .control import UnsafeCommand
 
     wall0 = time.monotonic()
@@ -292,13 +303,12 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
         counts = gauge.sample(strain_of(x))
         sw = sw_on if enabled else sw_off
         payloads = []
-        for keys, pack, j in packers:
-            if j < 0:
-                vals = {(0x6401, 1): counts}
+        for pack, j, fields in packers:
+            if fields is None:
+                payloads.append(pack(counts))
             else:
-                vals = {(0x6041, 0): sw, (0x6064, 0): pos_of[j](x[j]), (0x606C, 0): vel_of[j](x[N + j]),
-                        (0x6077, 0): applied[j]}
-            payloads.append(pack(*[vals[kk] for kk in keys]))
+                vals = (sw, pos_of[j](x[j]), vel_of[j](x[N + j]), applied[j])
+                payloads.append(pack(*[vals[i] for i in fields]))
         fb = io.decode(got, payloads, rx)
         # 3. master
         if sync <= s0:           # power sequence: holding torque from the previous cycle's feedback
@@ -306,7 +316,6 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
             last_fb = fb
         else:
             k = sync - s0 - 1
-            t_run = round((s0 + k) * P, 9)
             ql, qdl = fb.q.tolist(), fb.qd.tolist()
             bad = None
             fault = None
@@ -343,7 +352,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
                 if fault is None:
                     fault = saturation.check(out.tau.tolist())
             if fault is not None:
-                res.stop(dataclasses.replace(fault, t=t_run))
+                res.stop(dataclasses.replace(fault, t=round((s0 + k) * P, 9)))
                 break
             tl = out.tau.tolist()
             tau_cmd = last_tau = out.tau
@@ -352,13 +361,13 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
             for j in range(n):
                 row += (ql[j], qdl[j], ra[j], ta[j], qa[j], qt[j], tau[j])
             row += (fb.strain, out.tip_estimate, tip_true)
-            rows.append(row if order is None else [row[i] if i >= 0 else nan for i in order])
+            rows.append(row)
             res.cycles = k + 1
             manager.refill(k)           # references of later cycles, in the chunks of the live loop
         # RPDO bytes -> the drives' latched targets
-        frames = dict(zip(tx_cobs, io.encode(tau_cmd, cws)))
-        for j, (cob_id, codec, pos) in enumerate(rx_torque):
-            target[j] = codec.decode(frames[cob_id])[pos]
+        sent = io.encode(tau_cmd, cws)
+        for j, (i, decode, pos) in enumerate(rx_targets):
+            target[j] = decode(sent[i])[pos]
         # 4. mechanics (brakes hold disabled joints)
         t3 = tau + pad
         xn = kernel(x, t3[0], t3[1], t3[2], h_sub, substeps)
@@ -374,7 +383,9 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
         if k == n_cycles - 1:
             break
     res.wall_s = time.monotonic() - wall0
-    data = np.array(rows, dtype=float).reshape(len(rows), len(cols))
+    data = np.array(rows, dtype=float).reshape(len(rows), len(mine))
+    if order is not None:               # cycles.csv's column order (columns this path has no value for: NaN)
+        data = np.concatenate([data, np.full((len(rows), 1), nan)], axis=1)[:, order]
     sim = SimResult(cols, data, res)
     sim.summary = summarize(sim, res, cfg, setup.trajectory, cfg.bus.rate_hz, damping, Path("-"))
     return sim

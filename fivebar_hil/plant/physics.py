@@ -237,6 +237,8 @@ class FiveBarMechanics(_Rk4Mechanics):
             q0 = [j.initial_position for j in cfg.joints]
         super().__init__(self.model.rhs_list, self.model.n, 3, q0, step_list=self.model.step_list)
         modes = self.model.modes
+        #: each mode's tip deflection (m per modal coordinate); none without modes
+        self._tip_row = np.zeros(0) if modes is None else modes.tip
         #: each mode's surface strain at the gauge (-)
         self._strain_row: tuple[float, ...] = (() if modes is None else tuple(
             float(v) for v in modes.surface_strain(cfg.beam.gauge_position, cfg.beam.thickness)))
@@ -259,7 +261,7 @@ class FiveBarMechanics(_Rk4Mechanics):
 
     def tip_of(self, x: Sequence[float]) -> float:
         """Elastic tip deflection (m) of a state list ``x``, as :attr:`tip_deflection`."""
-        return float(self.model.modes.tip @ np.asarray(x[3:self.n], float))
+        return float(self._tip_row @ np.asarray(x[3:self.n], float))
 
 
 class SingleLinkMechanics(_Rk4Mechanics):
