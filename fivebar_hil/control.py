@@ -167,7 +167,7 @@ def load_controller(spec: str, params: Mapping[str, Any] | None = None) -> Any:
 
 def _floats(v: Any) -> list[float]:
     """A joint vector as Python floats."""
-    return v.tolist() if isinstance(v, np.ndarray) and v.dtype == np.float64 else [float(x) for x in v]
+    return v.tolist() if type(v) is np.ndarray and v.dtype.char == "d" else [float(x) for x in v]
 
 
 class RigidModel:

@@ -157,6 +157,15 @@ def run_point(params: dict[str, float], seed: int, config: str | None = None, tr
     return out
 
 
+def prepare_worker(config: str | None = None, trajectory: str = "pick-and-place") -> int:
+    """Make this process ready for sweep points: the controller's design, the trajectory and the compiled plant
+    kernel (a one-cycle simulation); returns the process id.  Run on every Dask worker with ``client.run``."""
+    from .sim import simulate
+
+    simulate(load_config(config), trajectory=trajectory, duration=1e-9, damping=True)
+    return os.getpid()
+
+
 def _point_task(args: tuple) -> dict[str, Any]:
     return run_point(*args)
 

@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from fivebar_hil.sweep import parse_param, points_of, run_sweep
+from fivebar_hil.sweep import parse_param, points_of, prepare_worker, run_sweep
 
 
 @pytest.mark.benchmark
@@ -25,7 +25,8 @@ def test_sweep_throughput() -> None:
     for n in (1, 2):
         with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                       dashboard_address=None) as cluster:
-            run_sweep(pts[:2 * n], 0, scheduler=cluster.scheduler_address)    # warm the workers' caches
+            with distributed.Client(cluster) as client:       # every worker designs and loads the kernel first
+                assert len(client.run(prepare_worker)) == n
             d = run_sweep(pts, 0, scheduler=cluster.scheduler_address)
         out.append(f"dask {n} worker(s): {d.runs_per_min:.0f} simulations/min "
                    f"({d.runs_per_min / one.runs_per_min:.2f}x one process)")
