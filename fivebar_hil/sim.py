@@ -279,11 +279,17 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     commands = [st.command for st in stage]
     # per frame: its encoder, its joint (-1: the gauge) and, per field, which of the drive's
     # (statusword, position, velocity, torque actual) it carries
-    packers = [(codec.struct.pack if len(codec.value_slots) == len(codec.spec.entries) else codec.encode, j,
-                None if j < 0 else tuple(_DRIVE_VALUE[kk] for kk in codec.keys)) for codec, j in tx_codecs]
+    packers = []
     for codec, j in tx_codecs:
-        if j < 0 and codec.keys != ((0x6401, 1),):
-            raise ValueError(f"the gauge's TPDO {codec.spec.name} maps {codec.keys}, not the strain 0x6401:01 alone")
+        known = ((0x6401, 1),) if j < 0 else tuple(_DRIVE_VALUE)
+        other = [f"0x{i:04X}:{sub:02X}" for i, sub in codec.keys if (i, sub) not in known]
+        if other or (j < 0 and len(codec.keys) != 1):
+            raise UserError(f"{codec.spec.name} (COB-ID 0x{codec.spec.cob_id:03X}) maps "
+                            f"{', '.join(other) or 'more than the strain'}: the bus-less simulation fills "
+                            + ("only the strain 0x6401:01" if j < 0 else
+                               "only statusword, position, velocity and torque actual") + " (run it on the CAN stack)")
+        packers.append((codec.struct.pack if len(codec.value_slots) == len(codec.spec.entries) else codec.encode, j,
+                        None if j < 0 else tuple(_DRIVE_VALUE[kk] for kk in codec.keys)))
     from .control import UnsafeCommand
 
     wall0 = time.monotonic()

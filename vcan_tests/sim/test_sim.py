@@ -89,3 +89,21 @@ def test_single_link_rig_same_as_the_can_path(tmp_path) -> None:
     sim = simulate(str(path), seed=5, duration=2.0)
     assert sim.summary["stopped_by"] == "completed" and len(sim.summary["tracking_rms_rad"]) == 1
     _compare(session, summary, sim)
+
+
+def test_a_tpdo_field_the_plant_does_not_fill_is_a_one_line_error(monkeypatch) -> None:
+    """A layout mapping an object the bus-less plant has no value for: UserError naming the frame and object."""
+    import fivebar_hil.runrecord as runrecord
+    from fivebar_hil.errors import UserError
+
+    real = runrecord.default_layout
+
+    def layout(cfg):
+        out = real(cfg)
+        tpdo = out["drives"][1]["tpdos"][-1]
+        tpdo["entries"] = [*tpdo["entries"][:1], [0x6061, 0, 8, True]]     # modes of operation display
+        return out
+
+    monkeypatch.setattr(runrecord, "default_layout", layout)
+    with pytest.raises(UserError, match=r"COB-ID 0x282\) maps 0x6061:00: the bus-less simulation fills only"):
+        simulate(None, seed=0, duration=0.01)
