@@ -85,6 +85,8 @@ class SimResult:
     data: np.ndarray
     result: LoopResult
     summary: dict[str, Any] = field(default_factory=dict)
+    #: cycles of the whole move (the run's length when no check stops it)
+    planned_cycles: int = 0
 
     @property
     def n(self) -> int:
@@ -392,7 +394,7 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     data = np.array(rows, dtype=float).reshape(len(rows), len(mine))
     if order is not None:               # cycles.csv's column order (columns this path has no value for: NaN)
         data = np.concatenate([data, np.full((len(rows), 1), nan)], axis=1)[:, order]
-    sim = SimResult(cols, data, res)
+    sim = SimResult(cols, data, res, planned_cycles=n_cycles)
     sim.summary = summarize(sim, res, cfg, setup.trajectory, cfg.bus.rate_hz, damping, Path("-"))
     return sim
 

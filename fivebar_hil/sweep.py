@@ -144,6 +144,7 @@ def run_point(params: dict[str, float], seed: int, config: str | None = None, tr
     on = simulate(cfg, plant_config=plant, rate=rate, trajectory=trajectory, duration=duration, seed=seed)
     out: dict[str, Any] = {"params": dict(params), "seed": int(seed), "summary": on.summary}
     runs = 1
+    moves = on.summary["cycles"] / on.planned_cycles
     if baseline:
         off = simulate(cfg, plant_config=plant, rate=rate, trajectory=trajectory, duration=duration, seed=seed,
                        damping=False)
@@ -151,7 +152,9 @@ def run_point(params: dict[str, float], seed: int, config: str | None = None, tr
         a, b = on.summary.get("residual_vibration_rms_m"), off.summary.get("residual_vibration_rms_m")
         out["reduction"] = (b / a) if a and b and on.summary["stopped_by"] == "completed" else None
         runs = 2
+        moves += off.summary["cycles"] / off.planned_cycles
     out["runs"] = runs
+    out["moves"] = moves        # whole moves simulated: a run a check stopped counts its share of the move
     out["cpu_s"] = time.process_time() - t0
     out["pid"] = os.getpid()
     return out
@@ -180,7 +183,15 @@ class SweepResult:
 
     @property
     def runs_per_min(self) -> float:
+        """Simulations a minute (each run counts one, also one that a check stopped early)."""
         return 60.0 * self.runs / self.wall_s if self.wall_s > 0 else math.nan
+
+    @property
+    def moves_per_min(self) -> float:
+        """Whole moves simulated a minute: simulated cycles over the cycles of the move (a run stopped halfway
+        counts one half)."""
+        moves = sum(float(p.get("moves", p["runs"])) for p in self.points)
+        return 60.0 * moves / self.wall_s if self.wall_s > 0 else math.nan
 
 
 class Progress:

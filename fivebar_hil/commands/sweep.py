@@ -77,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
                     progress=bar.step)
     files = {"table": str(write_table(res, names, out))}
     doc: dict[str, Any] = {"runs": res.runs, "wall_s": round(res.wall_s, 3), "runs_per_min": res.runs_per_min,
+                           "moves_per_min": res.moves_per_min,
                            "points_count": len(res.points), "where": res.where, "workers": res.workers,
                            "params": [vars(s) for s in specs], "seed": args.seed, "matched": args.matched,
                            "points": [{"params": p["params"], "seed": p["seed"], "summary": p["summary"],
@@ -104,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(doc))
         return 0
     print(f"sweep: {len(res.points)} points, {res.runs} simulations in {res.wall_s:.1f} s "
-          f"({res.runs_per_min:.0f} per minute, {res.where})")
+          f"({res.runs_per_min:.0f} per minute, {res.moves_per_min:.0f} whole moves a minute, {res.where})")
     ok = [p for p in res.points if p["summary"]["stopped_by"] == "completed"]
     print(f"completed: {len(ok)} of {len(res.points)}")
     red = [p["reduction"] for p in ok if p.get("reduction")]

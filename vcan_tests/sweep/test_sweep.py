@@ -6,7 +6,7 @@ import json
 import pytest
 
 from fivebar_hil.cli import main
-from fivebar_hil.sweep import parse_param, plant_for, points_of, run_point, run_sweep
+from fivebar_hil.sweep import SweepResult, parse_param, plant_for, points_of, run_point, run_sweep
 from fivebar_hil.config import load_config
 from fivebar_hil.errors import UserError
 
@@ -107,8 +107,20 @@ def test_sweep_command_writes_table_plots_and_json(tmp_path, capsys) -> None:
                  "--stability-grid", "2", "--out", str(out), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert doc["runs"] == 4 and len(doc["points"]) == 2 and doc["runs_per_min"] > 0
+    assert 0 < doc["moves_per_min"] <= doc["runs_per_min"]
     assert {"params", "summary"} <= set(doc["points"][0])
     for f in ("table", "vibration_plot", "stability_plot"):
         assert (tmp_path / "sweep" / doc["files"][f].split("/")[-1]).stat().st_size > 0
     r = doc["stability"]["radius"]            # [EI scale][payload][q2][q3]
     assert len(r) == 1 and len(r[0]) == 2 and all(0 < v < 10 for p in r[0] for row in p for v in row)
+
+
+def test_a_run_stopped_by_a_check_counts_its_share_of_the_move() -> None:
+    """`moves`: simulated cycles over the move's; the throughput in whole moves counts a stopped run by its share."""
+    stopped = run_point({"ei_scale": 0.03}, 1, duration=2.0)     # a strip 3 % as stiff: a check stops both runs
+    whole = run_point({"payload_mass": 0.1}, 1, duration=0.5)
+    assert stopped["summary"]["stopped_by"] != "completed" and stopped["baseline"]["stopped_by"] != "completed"
+    assert stopped["moves"] == pytest.approx((stopped["summary"]["cycles"] + stopped["baseline"]["cycles"]) / 1000)
+    assert 0 < stopped["moves"] < 2 and whole["moves"] == 2.0
+    res = SweepResult([stopped, whole], 60.0, 4, 1, "test")
+    assert res.runs_per_min == 4.0 and res.moves_per_min == pytest.approx(stopped["moves"] + 2.0)

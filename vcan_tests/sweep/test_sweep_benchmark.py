@@ -17,17 +17,18 @@ def test_sweep_throughput() -> None:
     pts = points_of([parse_param("payload_mass=0:0.5:6"), parse_param("ei_scale=0.7:1.3:4")], None, 0)
     load = os.getloadavg()
     run_sweep(pts[:1], 0, workers=1)        # this process's first simulation loads the compiled kernel, designs
-    one = run_sweep(pts[:6], 0, workers=1)
+    one = run_sweep(pts, 0, workers=1)      # the same points: a point stopped early by a check is cheaper
     pool = run_sweep(pts, 0, workers=2)
     out = [f"load average {load[0]:.1f}; {len(pts)} points x 2 simulations (damping, baseline)",
-           f"one process: {one.runs_per_min:.0f} simulations/min",
-           f"local pool of 2: {pool.runs_per_min:.0f} simulations/min ({pool.runs_per_min / one.runs_per_min:.2f}x)"]
+           f"one process: {one.runs_per_min:.0f} simulations/min ({one.moves_per_min:.0f} whole moves/min)",
+           f"local pool of 2: {pool.runs_per_min:.0f} simulations/min ({pool.moves_per_min:.0f} whole moves/min, "
+           f"{pool.runs_per_min / one.runs_per_min:.2f}x)"]
     for n in (1, 2):
         with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                                       dashboard_address=None) as cluster:
             with distributed.Client(cluster) as client:       # every worker designs and loads the kernel first
                 assert len(client.run(prepare_worker)) == n
             d = run_sweep(pts, 0, scheduler=cluster.scheduler_address)
-        out.append(f"dask {n} worker(s): {d.runs_per_min:.0f} simulations/min "
-                   f"({d.runs_per_min / one.runs_per_min:.2f}x one process)")
+        out.append(f"dask {n} worker(s): {d.runs_per_min:.0f} simulations/min ({d.moves_per_min:.0f} whole moves/min, "
+                   f"{d.runs_per_min / one.runs_per_min:.2f}x one process)")
     print("\n" + "\n".join(out))
