@@ -17,7 +17,9 @@ The generated module is written once, under a name that is the hash of its sourc
 ``$XDG_CACHE_HOME/fivebar-hil/kernels`` (default ``~/.cache``; the system's temporary
 directory when that is not writable), and imported from there so that numba can cache the
 machine code beside it (``cache=True``): the first use on a machine compiles for some
-seconds, later processes load it in milliseconds.
+seconds, later processes load it in milliseconds.  Each use touches a marker beside it; kernels
+whose marker (or file) is older than :data:`PRUNE_AFTER_S` (30 days) are removed with their
+machine code when a kernel is loaded, so the cache holds what is in use, also by other versions.
 
 ``FIVEBAR_HIL_JIT=0`` in the environment turns the compiled stepper off (the Python
 kernel is used); so does a numba that is missing or fails to compile (a one-line warning).
@@ -30,6 +32,7 @@ import os
 import re
 import sys
 import tempfile
+import time
 import warnings
 from functools import lru_cache
 from math import cos, sin, tanh
@@ -44,6 +47,9 @@ __all__ = ["ENV", "enabled", "jit_stepper", "jit_source"]
 ENV = "FIVEBAR_HIL_JIT"
 
 _STRUCTURE = ("p", "P", "modal", "fric", "c0v", "d1v", "sv", "w2v", "dampv")
+#: a kernel in the cache not used for this long (s) is removed with its machine code; another version of the
+#: harness sharing the cache writes kernels of another source and keeps the ones it uses
+PRUNE_AFTER_S = 30 * 86400.0
 
 
 def enabled() -> bool:
@@ -128,12 +134,42 @@ def _module(variant: str, n: int) -> Any:
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(src)
         os.replace(tmp, path)
+    _mark_used(path)
+    _prune(path.parent, keep=name)
     spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     sys.modules[name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+def _mark_used(path: Path) -> None:
+    """Note that the kernel ``path`` is in use (a marker's time: the kernel file's own stamp keys numba's cache)."""
+    try:
+        path.with_suffix(".used").touch()
+    except OSError:
+        pass
+
+
+def _prune(directory: Path, keep: str) -> None:
+    """Remove the kernels (source, marker, machine code) not used for :data:`PRUNE_AFTER_S`, except ``keep``."""
+    now = time.time()
+    for py in directory.glob("fivebar_kernel_*.py"):
+        if py.stem == keep:
+            continue
+        marker = py.with_suffix(".used")
+        try:
+            last = max(py.stat().st_mtime, marker.stat().st_mtime if marker.exists() else 0.0)
+        except OSError:
+            continue
+        if now - last < PRUNE_AFTER_S:
+            continue
+        for f in (py, marker, *(directory / "__pycache__").glob(f"{py.stem}.*")):
+            try:
+                f.unlink()
+            except OSError:
+                pass
 
 
 def jit_stepper(variant: str, p: Sequence[float], P: Sequence[float], modal: Sequence[Any],

@@ -100,3 +100,35 @@ def test_the_generated_module_is_the_kernel_source_with_constants_passed_in():
     assert "inv_eps" in names and "_w2" in names and "p" not in names
     for i, k in enumerate(names):
         assert f"    {k} = K[{i}]\n" in src
+
+
+def test_kernels_unused_for_a_month_are_pruned_from_the_cache(monkeypatch, tmp_path):
+    """Loading a kernel removes the cache's kernels (source, marker, machine code) unused for PRUNE_AFTER_S."""
+    import os
+    import time
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    d = tmp_path / "fivebar-hil" / "kernels"
+    (d / "__pycache__").mkdir(parents=True)
+    old = time.time() - jit.PRUNE_AFTER_S - 86400.0
+
+    def kernel(stem: str, used: float | None) -> list:
+        files = [d / f"{stem}.py", d / "__pycache__" / f"{stem}.step-100.py311.nbi",
+                 d / "__pycache__" / f"{stem}.step-100.py311.1.nbc"]
+        for f in files:
+            f.write_text("# a kernel\n")
+            os.utime(f, (old, old))
+        if used is not None:
+            (d / f"{stem}.used").touch()
+            os.utime(d / f"{stem}.used", (used, used))
+            files.append(d / f"{stem}.used")
+        return files
+
+    stale = kernel("fivebar_kernel_full_3_0000000000000000", None)           # never marked, a month old
+    stale_marked = kernel("fivebar_kernel_full_2_1111111111111111", old)     # marked, last a month ago
+    in_use = kernel("fivebar_kernel_full_3_2222222222222222", time.time())   # another version uses it
+    mod = jit._module.__wrapped__("full", 3)
+    assert all(not f.exists() for f in stale + stale_marked)
+    assert all(f.exists() for f in in_use)
+    mine = d / f"{mod.__name__}.py"
+    assert mine.exists() and mine.with_suffix(".used").exists()
