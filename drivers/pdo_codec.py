@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import Callable
 
 from .objects import DUMMY_INT16, DUMMY_UINT16, DUMMY_UINT32, MapEntry, PdoSpec
 
@@ -85,6 +86,13 @@ class PdoCodec:
         if len(self.value_slots) == len(vals):
             return vals
         return tuple(vals[i] for i in self.value_slots)
+
+    @property
+    def packer(self) -> Callable[..., bytes]:
+        """``packer(*values) -> bytes`` for the non-dummy entries' raw values: ``struct.pack`` itself when the
+        frame has no dummy entries (no checks: for a caller that always passes the right number), else
+        :meth:`encode`."""
+        return self.struct.pack if len(self.value_slots) == len(self.spec.entries) else self.encode
 
     def encode(self, *values: int) -> bytes:
         """Frame bytes from the raw values of the non-dummy entries (dummies are sent as zero)."""

@@ -191,26 +191,26 @@ class RigidModel:
             self.rigid = None
             self._j1 = float(design.joint1_inertia.at(0.0, 0.0)[0])
 
-    # read by the controllers every cycle: the generated terms of the rigid model, called directly
+    # read by the controllers every cycle: the joint vectors go to the rigid model as Python floats
+    # (a float of a list element is cheap, a float of an array element is not)
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         if self.rigid is None:
             return np.zeros(self.n)
         ql = _floats(q)
-        return np.array(self.rigid._grav(ql[1], ql[2]))
+        return self.rigid.gravity(ql[1], ql[2])
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         if self.rigid is None:
             return np.array([[self._j1]])
         ql = _floats(q)
-        return np.array(self.rigid._mass(ql[1], ql[2]))      # hub inertias included
+        return self.rigid.mass_matrix(ql[1], ql[2])      # hub inertias included
 
     def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Coriolis and centrifugal torques C(q, qd) qd (N*m)."""
         if self.rigid is None:
             return np.zeros(self.n)
-        ql, qdl = _floats(q), _floats(qd)
-        return np.array(self.rigid._cor(ql[1], ql[2], qdl[0], qdl[1], qdl[2]))
+        return self.rigid.coriolis(_floats(q), _floats(qd))
 
     def friction(self, qd: np.ndarray) -> np.ndarray:
         from .model.rigid import COULOMB_EPS

@@ -62,6 +62,8 @@ START_SYNCS = 4
 ENABLE_SYNC = 4
 #: a drive's TPDO fields the plant fills: index into (statusword, position, velocity, torque actual)
 _DRIVE_VALUE = {(0x6041, 0): 0, (0x6064, 0): 1, (0x606C, 0): 2, (0x6077, 0): 3}
+#: the gauge's: index into (strain counts,)
+_GAUGE_VALUE = {(0x6401, 1): 0}
 
 
 def startup_syncs(cfg: RobotConfig) -> tuple[int, int]:
@@ -279,19 +281,16 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
     vel_of = [e.velocity for e in enc]
     to_si = [st.to_si for st in stage]
     commands = [st.command for st in stage]
-    # per frame: its encoder, its joint (-1: the gauge) and, per field, which of the drive's
-    # (statusword, position, velocity, torque actual) it carries
+    # per frame: its packer, its joint (-1: the gauge) and, per field, which of the node's values it carries
     packers = []
     for codec, j in tx_codecs:
-        known = ((0x6401, 1),) if j < 0 else tuple(_DRIVE_VALUE)
-        other = [f"0x{i:04X}:{sub:02X}" for i, sub in codec.keys if (i, sub) not in known]
-        if other or (j < 0 and len(codec.keys) != 1):
-            raise UserError(f"{codec.spec.name} (COB-ID 0x{codec.spec.cob_id:03X}) maps "
-                            f"{', '.join(other) or 'more than the strain'}: the bus-less simulation fills "
-                            + ("only the strain 0x6401:01" if j < 0 else
-                               "only statusword, position, velocity and torque actual") + " (run it on the CAN stack)")
-        packers.append((codec.struct.pack if len(codec.value_slots) == len(codec.spec.entries) else codec.encode, j,
-                        None if j < 0 else tuple(_DRIVE_VALUE[kk] for kk in codec.keys)))
+        fills = _GAUGE_VALUE if j < 0 else _DRIVE_VALUE
+        other = [f"0x{i:04X}:{sub:02X}" for i, sub in codec.keys if (i, sub) not in fills]
+        if other:
+            raise UserError(f"{codec.spec.name} (COB-ID 0x{codec.spec.cob_id:03X}) maps {', '.join(other)}: the "
+                            "bus-less simulation fills only " + ("the strain 0x6401:01" if j < 0 else
+                            "statusword, position, velocity and torque actual") + " (run it on the CAN stack)")
+        packers.append((codec.packer, j, tuple(fills[kk] for kk in codec.keys)))
     from .control import UnsafeCommand
 
     wall0 = time.monotonic()
@@ -312,11 +311,8 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
         sw = sw_on if enabled else sw_off
         payloads = []
         for pack, j, fields in packers:
-            if fields is None:
-                payloads.append(pack(counts))
-            else:
-                vals = (sw, pos_of[j](x[j]), vel_of[j](x[N + j]), applied[j])
-                payloads.append(pack(*[vals[i] for i in fields]))
+            vals = (counts,) if j < 0 else (sw, pos_of[j](x[j]), vel_of[j](x[N + j]), applied[j])
+            payloads.append(pack(*[vals[i] for i in fields]))
         fb = io.decode(got, payloads, rx)
         # 3. master
         if sync <= s0:           # power sequence: holding torque from the previous cycle's feedback

@@ -190,7 +190,7 @@ class SweepResult:
     def moves_per_min(self) -> float:
         """Whole moves simulated a minute: simulated cycles over the cycles of the move (a run stopped halfway
         counts one half)."""
-        moves = sum(float(p.get("moves", p["runs"])) for p in self.points)
+        moves = sum(float(p["moves"]) for p in self.points)
         return 60.0 * moves / self.wall_s if self.wall_s > 0 else math.nan
 
 

@@ -146,7 +146,12 @@ class _Rk4Mechanics:
     def __init__(self, rhs_list: RhsList, n: int, n_joints: int, q0: Sequence[float],
                  step_list=None) -> None:
         self._f = rhs_list
-        self._step_list = step_list  # a fused RK4 kernel (x, t1, t2, t3, h, n) -> x, when the model has one
+        f = rhs_list
+
+        def rk4(x: list[float], t1: float, t2: float, t3: float, h: float, n: int) -> list[float]:
+            return rk4_list(f, x, [t1, t2, t3], h, n)
+        # a fused RK4 kernel (x, t1, t2, t3, h, n) -> x when the model has one, else the generic RK4
+        self._kernel = step_list if step_list is not None else rk4
         self.n = n
         self.n_joints = n_joints
         self._substeps: dict[float, int] = {}
@@ -169,26 +174,17 @@ class _Rk4Mechanics:
         return n
 
     @property
-    def step_kernel(self):
+    def step_kernel(self) -> Callable[[list[float], float, float, float, float, int], list[float]]:
         """``(x, t1, t2, t3, h, n) -> x``: ``n`` RK4 steps of ``h`` (s) from the state list ``x`` with the joint
         torques (N*m, padded to 3); the fused kernel when the model has one, else :func:`rk4_list`."""
-        if self._step_list is not None:
-            return self._step_list
-        f = self._f
-
-        def kernel(x: list[float], t1: float, t2: float, t3: float, h: float, n: int) -> list[float]:
-            return rk4_list(f, x, [t1, t2, t3], h, n)
-        return kernel
+        return self._kernel
 
     def step(self, tau_joint: np.ndarray, dt: float) -> None:
         tau = [float(v) for v in tau_joint] + [0.0] * (3 - self.n_joints)
         if len(tau) != 3 or not all(math.isfinite(v) for v in tau):
             raise ValueError(f"joint torques must be {self.n_joints} finite numbers (N*m), got {tau_joint!r}")
         n = self.substeps(dt)
-        if self._step_list is not None:
-            self._x = self._step_list(self._x, tau[0], tau[1], tau[2], dt / n, n)
-        else:
-            self._x = rk4_list(self._f, self._x, tau, dt / n, n)
+        self._x = self._kernel(self._x, tau[0], tau[1], tau[2], dt / n, n)
         self._t += dt
 
     @property

@@ -25,6 +25,10 @@ def test_shared_rpdo_slots_and_dummies():
     frame = struct.pack("<hhh", 100, -200, 300)
     assert [c.decode(frame) for c in codecs] == [(100,), (-200,), (300,)]
     assert codecs[1].encode(-200) == struct.pack("<hhh", 0, -200, 0)
+    # the packer: encode's bytes, with the dummies (zeros) filled in, or struct.pack itself without dummies
+    assert codecs[1].packer(-200) == codecs[1].encode(-200) and codecs[2].packer(300) == struct.pack("<hhh", 0, 0, 300)
+    tpdo = PdoCodec.compile(drive_tpdos(2)[0])
+    assert tpdo.packer == tpdo.struct.pack and tpdo.packer(0x0627, -5, 300) == tpdo.encode(0x0627, -5, 300)
 
 
 def test_mapping_words_and_limits():
