@@ -28,23 +28,37 @@ _R = TypeVar("_R")
 _depth = 0      # one_blas_thread blocks entered and not left (a nested one has nothing to do)
 
 
+@functools.cache
+def _controller() -> Any:
+    """threadpoolctl's view of this process's BLAS libraries, found once (None without threadpoolctl).
+
+    Finding them walks the loaded shared objects (a few ms); the harness's BLAS libraries are
+    numpy's and scipy's, loaded here first so that the view holds them.
+    """
+    try:
+        from threadpoolctl import ThreadpoolController
+    except ImportError:                 # a dependency; without it everything still works, only slower
+        return None
+    import numpy  # noqa: F401
+    import scipy.linalg  # noqa: F401
+
+    return ThreadpoolController()
+
+
 @contextmanager
 def one_blas_thread() -> Iterator[None]:
     """A block in which the loaded BLAS libraries use one thread (nothing happens without threadpoolctl).
 
-    Only the outermost block calls threadpoolctl (about 1 ms); blocks inside it (the CLI runs a
+    Only the outermost block calls threadpoolctl (the libraries are found once a process, then
+    setting and restoring the limit costs tens of microseconds); blocks inside it (the CLI runs a
     sweep whose points are marked too) cost nothing.
     """
     global _depth
     if _depth:
         limits: AbstractContextManager[Any] = nullcontext()
     else:
-        try:
-            from threadpoolctl import threadpool_limits
-        except ImportError:                 # a dependency; without it everything still works, only slower
-            limits = nullcontext()
-        else:
-            limits = threadpool_limits(limits=1, user_api="blas")
+        ctl = _controller()
+        limits = nullcontext() if ctl is None else ctl.limit(limits=1, user_api="blas")
     with limits:
         _depth += 1
         try:
@@ -54,7 +68,7 @@ def one_blas_thread() -> Iterator[None]:
 
 
 def with_one_blas_thread(fn: Callable[_P, _R]) -> Callable[_P, _R]:
-    """``fn`` run inside :func:`one_blas_thread` (about 1 ms a call: for whole simulations, not cycles)."""
+    """``fn`` run inside :func:`one_blas_thread` (for whole simulations, not cycles)."""
     @functools.wraps(fn)
     def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
         with one_blas_thread():

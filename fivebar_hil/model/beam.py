@@ -28,6 +28,7 @@ divided by ``cosh lambda``) and solved by bracketing and Brent's method.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -341,6 +342,7 @@ def _no_payload_coefficients(lam: np.ndarray, rho: float, length: float) -> np.n
     return c * np.stack([-np.ones_like(lam), sigma, 0.5 * (1.0 + sigma), c4], axis=-1)
 
 
+@functools.lru_cache(maxsize=256)
 def clamped_free_modes(length: float, ei: float, rho: float, n_modes: int,
                        payload_mass: float = 0.0, payload_inertia: float = 0.0,
                        thickness: float | None = None) -> BeamModes:

@@ -221,3 +221,16 @@ def test_tip_body_frequencies_match_finite_elements(payload, beam_fe):
     m = clamped_free_modes(L, EI, RHO, 5, *payload)
     ref = beam_fe(L, EI, RHO, 120, payload_mass=payload[0], payload_inertia=payload[1])[:5]
     np.testing.assert_allclose(m.omega, ref, rtol=1e-6)
+
+
+def test_the_same_strip_gives_the_same_read_only_modes_and_another_strip_its_own():
+    a = clamped_free_modes(L, EI, RHO, 3, 0.2, 1e-4, 0.002)
+    assert clamped_free_modes(L, EI, RHO, 3, 0.2, 1e-4, 0.002) is a            # kept for the same arguments
+    for arr in (a.beta, a.coefficients, a.omega, a.tip, a.gamma):
+        assert not arr.flags.writeable                                       # so nobody can change the kept one
+    b = clamped_free_modes(L, 1.1 * EI, RHO, 3, 0.2, 1e-4, 0.002)
+    np.testing.assert_allclose(b.omega, a.omega * math.sqrt(1.1), rtol=1e-12)    # omega ~ sqrt(EI), same shapes
+    with pytest.raises(ValueError, match="ei must be > 0"):
+        clamped_free_modes(L, -EI, RHO, 3)                                    # errors are not kept as results
+    with pytest.raises(ValueError, match="ei must be > 0"):
+        clamped_free_modes(L, -EI, RHO, 3)

@@ -38,3 +38,11 @@ def test_marked_functions_and_the_realtime_loop_run_with_one_thread():
         finally:
             leave_realtime(rc)
         assert set(_threads()) == {2}
+
+
+def test_the_libraries_are_found_once_and_are_every_loaded_blas():
+    ctl = blas._controller()
+    assert ctl is blas._controller()                      # one discovery a process
+    held = sorted(i["filepath"] for i in ctl.info() if i["user_api"] == "blas")
+    loaded = sorted(i["filepath"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas")
+    assert held and held == loaded                        # numpy's and scipy's, nothing missed
