@@ -58,6 +58,9 @@ DRAIN_ROWS = 1024
 MAX_BLOCKS = 16
 #: CAN trace lines that wake the writer before its interval (a lockstep run logs frames much faster than real time)
 WAKE_LINES = 1024
+#: CAN trace lines at which a producer that may wait (a lockstep run's) waits for the writer: its memory stays
+#: bounded however late the machine's load lets the writer run
+TRACE_LINES_MAX = WAKE_LINES + WAKE_LINES // 4
 #: the plots keep at most twice this many rows (every stride-th cycle)
 PLOT_POINTS = 10000
 #: columns written with a fixed number of decimals instead of 9 significant digits
@@ -290,12 +293,15 @@ class CycleLog:
 
     ``keep``: columns kept in full for :meth:`column` (their memory grows with the run);
     ``stats``: a :class:`RunStats` fed with every row; ``plot_columns``: columns of the
-    decimated copy for plots (:meth:`plot_data`).
+    decimated copy for plots (:meth:`plot_data`); ``wait_for_writer``: a frame that finds
+    :data:`TRACE_LINES_MAX` lines waiting waits until the writer has taken them (a lockstep
+    run: no deadline, and its trace then never holds more; a real-time loop does not wait).
     """
 
     def __init__(self, directory: Path, columns: Sequence[str], capacity: int | None = None,
                  flush_interval: float = 0.05, *, keep: Sequence[str] = (), stats: RunStats | None = None,
-                 plot_columns: Iterable[str] = (), plot_points: int | None = None, ring_rows: int | None = None):
+                 plot_columns: Iterable[str] = (), plot_points: int | None = None, ring_rows: int | None = None,
+                 wait_for_writer: bool = False):
         self.dir = Path(directory)
         self.columns = list(columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
@@ -318,6 +324,8 @@ class CycleLog:
         self._io_lock = threading.Lock()
         self._stop = threading.Event()
         self._wake = threading.Event()
+        self._room = threading.Event()      # set by the writer each time it has taken the trace's lines
+        self._wait_for_writer = wait_for_writer
         self._closed = False
         self.flush_interval = flush_interval
         self._can = os.open(self.dir / "can.log", flags, 0o644)
@@ -339,9 +347,20 @@ class CycleLog:
 
     def on_message(self, msg: can.Message) -> None:
         """CAN trace listener (called from the bus notifier thread)."""
+        if self._wait_for_writer and len(self._lines.lines) >= TRACE_LINES_MAX:
+            self._await_room()
         with self._lock:
             if not self._lines.closed:
                 self.can_writer.on_message_received(msg)
+
+    def _await_room(self) -> None:
+        """Wait while the trace holds :data:`TRACE_LINES_MAX` lines and the writer runs (it takes them all)."""
+        while len(self._lines.lines) >= TRACE_LINES_MAX and self._thread.is_alive() and not self._stop.is_set():
+            self._room.clear()
+            self._wake.set()
+            if len(self._lines.lines) < TRACE_LINES_MAX:     # taken between the test and the clear
+                break
+            self._room.wait(0.05)
 
     # ---------------------------------------------------------------- writer
     def _take(self) -> np.ndarray:
@@ -375,6 +394,7 @@ class CycleLog:
                     parts.append(block[:, self.index[c]].copy())
             with self._lock:
                 frames = self._lines.take()
+            self._room.set()
             if frames:
                 _write_all(self._can, "".join(frames).encode())
                 self.frames += len(frames)

@@ -551,14 +551,14 @@ class Session:
         cols = log_columns(cfg.n_joints)
         index = {c: i for i, c in enumerate(cols)}
         stats = RunStats(index, cfg.n_joints, window_start=float(self.trajectory.t_end_of_last_move))
+        realtime = opts.realtime or not opts.embedded
         self.log = log = CycleLog(self.log_dir, cols, keep=opts.keep_columns, stats=stats,
-                                  plot_columns=plot_columns(cfg.n_joints))
+                                  plot_columns=plot_columns(cfg.n_joints), wait_for_writer=not realtime)
         trace = _TraceListener(log)
         if isinstance(network.notifier, BusReceiver):
             network.notifier.add_listener(trace, deferred=True)     # off the cycle's path, in bus order
         else:
             network.notifier.add_listener(trace)
-        realtime = opts.realtime or not opts.embedded
         if realtime:
             # from the start-up on, the threads that produce and consume heartbeats (the bus receiver with
             # the master heartbeat, an embedded plant's) do not lose their CPU to the machine's load

@@ -265,3 +265,40 @@ def test_a_piling_can_trace_wakes_the_writer_before_its_interval(tmp_path):
     finally:
         log.close()
     assert (tmp_path / "can.log").read_text().count("\n") == runlog.WAKE_LINES
+
+
+@pytest.mark.parametrize("wait", [True, False])
+def test_a_lockstep_trace_waits_for_a_late_writer_and_a_realtime_one_does_not(tmp_path, wait):
+    """The writer held up (its file lock taken): a lockstep run's frames stop at TRACE_LINES_MAX lines until the
+    writer has taken them, none lost, in order; a real-time run's trace never waits."""
+    import can
+
+    log = CycleLog(tmp_path, log_columns(3), flush_interval=0.01, wait_for_writer=wait)
+    n = 2 * runlog.TRACE_LINES_MAX
+    done = threading.Event()
+
+    def produce() -> None:
+        for k in range(n):
+            log.on_message(can.Message(arbitration_id=0x181, data=k.to_bytes(8, "little"), timestamp=k * 1e-3))
+        done.set()
+
+    try:
+        with log._io_lock:                                  # the writer cannot write (a disk that stalls)
+            producer = threading.Thread(target=produce, daemon=True)
+            producer.start()
+            if wait:
+                for _ in range(3000):                       # polled, no time asserted
+                    if len(log._lines.lines) >= runlog.TRACE_LINES_MAX:
+                        break
+                    time.sleep(0.02)
+                time.sleep(0.2)                             # time to go past the mark if it could
+                assert len(log._lines.lines) == runlog.TRACE_LINES_MAX and not done.is_set()
+            else:
+                assert done.wait(60) and len(log._lines.lines) == n
+        producer.join(60)
+        assert done.is_set()
+    finally:
+        log.close()
+    lines = (tmp_path / "can.log").read_text().splitlines()
+    assert len(lines) == n
+    assert [int.from_bytes(bytes.fromhex(ln.split("#")[1].split()[0]), "little") for ln in lines] == list(range(n))
