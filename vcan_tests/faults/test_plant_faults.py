@@ -384,7 +384,13 @@ def test_node_crash_goes_silent_and_deaf_then_reboots(rig):
     time.sleep(0.35)                                               # > 3 heartbeat periods of the others
     r.cycles(10, torque_permille=100, budget=0.005)
     frames = r.log.snapshot()
-    assert [m for m in frames[crash_at:] if m.arbitration_id in node2] == []
+    # the crash takes effect when the plant handles the crash SYNC, before it answers it: from its first answer (a
+    # TPDO of another node) on, nothing from node 2; between the SYNC on the bus and that answer only a heartbeat
+    # that node 2's producer (a timer of its own; the kernel's on SocketCAN) sent before the plant got to the SYNC
+    others = {TPDO1 + 1, TPDO2 + 1, TPDO1 + 3, TPDO2 + 3, TPDO1 + 4}
+    answered = next(i for i in range(crash_at + 1, len(frames)) if frames[i].arbitration_id in others)
+    assert {m.arbitration_id for m in frames[crash_at:answered] if m.arbitration_id in node2} <= {HEARTBEAT + 2}
+    assert [m for m in frames[answered:] if m.arbitration_id in node2] == []
     assert len(data_frames(frames[mark:], HEARTBEAT + 1)) >= 2 and r.sdo_int(3, 0x1000) == 0x00020192
     truth = r.sim.truth()
     assert truth.torque[1] == 0.0 and truth.torque[0] == pytest.approx(RATED.torque_to_si(100))  # power stage off
