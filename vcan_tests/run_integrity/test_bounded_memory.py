@@ -169,8 +169,11 @@ def test_lockstep_run_memory_independent_of_its_duration(tmp_path, monkeypatch):
         finally:
             tracemalloc.stop()
         assert res.stopped_by == "completed" and res.cycles == n
-    # 2 500 cycles more: the old preallocated table and references would be 0.9 MB of that
-    assert abs(peaks[3_000] - peaks[500]) < 100_000, peaks
+    # 2 500 cycles more: the old preallocated table and references would be 0.9 MB of that, a row kept per cycle
+    # 0.7 MB.  What does vary is the writer's passing memory (a drained block as floats and text, the plots' copy
+    # while it is halved): its height depends on when the machine let the writer run, and differed by up to
+    # 190 kB between the two runs on a quiet machine (10-40 kB usually), so the bound is 300 kB
+    assert abs(peaks[3_000] - peaks[500]) < 300_000, peaks
 
 
 def _rss_kb(pid: int) -> int:
