@@ -86,6 +86,10 @@ class _LineBuffer:
         lines, self.lines = self.lines, []
         return lines
 
+    def __len__(self) -> int:
+        """Lines waiting for the writer."""
+        return len(self.lines)
+
     def flush(self) -> None:
         pass
 
@@ -347,7 +351,7 @@ class CycleLog:
 
     def on_message(self, msg: can.Message) -> None:
         """CAN trace listener (called from the bus notifier thread)."""
-        if self._wait_for_writer and len(self._lines.lines) >= TRACE_LINES_MAX:
+        if self._wait_for_writer and len(self._lines) >= TRACE_LINES_MAX:
             self._await_room()
         with self._lock:
             if not self._lines.closed:
@@ -355,10 +359,10 @@ class CycleLog:
 
     def _await_room(self) -> None:
         """Wait while the trace holds :data:`TRACE_LINES_MAX` lines and the writer runs (it takes them all)."""
-        while len(self._lines.lines) >= TRACE_LINES_MAX and self._thread.is_alive() and not self._stop.is_set():
+        while len(self._lines) >= TRACE_LINES_MAX and self._thread.is_alive() and not self._stop.is_set():
             self._room.clear()
             self._wake.set()
-            if len(self._lines.lines) < TRACE_LINES_MAX:     # taken between the test and the clear
+            if len(self._lines) < TRACE_LINES_MAX:           # taken between the test and the clear
                 break
             self._room.wait(0.05)
 
