@@ -305,7 +305,8 @@ class ControlLoop:
         wall0 = time.monotonic()
         epoch = time.time() - time.monotonic()      # wall clock - monotonic: t_epoch of a SYNC
         timeout = P if self.realtime else max(1.0, 50 * P)
-        idle = getattr(self.hw, "idle", None)          # serves the bus between cycles (real time)
+        idle = _between_cycles(getattr(self.hw, "idle", None),      # serves the bus between cycles (real time)
+                               getattr(self.log, "background", None) if getattr(self.log, "by_loop", False) else None)
         flush = getattr(self.hw, "flush", None)        # hands the cycle's frames to the trace (lockstep)
         k = 0
         try:
@@ -446,6 +447,31 @@ class ControlLoop:
                 end()
             res.wall_s = time.monotonic() - wall0
         return res
+
+
+def _between_cycles(serve: Callable[[float], None] | None,
+                    write: Callable[[float], bool] | None) -> Callable[[float], None] | None:
+    """What the real-time loop does while it waits for its next slot, until ``until`` (monotonic s).
+
+    ``serve(until)``: the hardware's (hand the trace the cycle's frames, serve the bus until
+    then); ``write(until)``: the run log's writer work (:meth:`CycleLog.background`), done
+    here in the loop's thread so that no writer thread takes the interpreter from a cycle.
+    Order: the trace gets the cycle's frames and the timers run, the log is written while
+    time is left, then the bus is served to the end (the frames that came meanwhile first)."""
+    if write is None:
+        return serve
+
+    def idle(until: float) -> None:
+        if serve is not None:
+            serve(time.monotonic())
+        write(until)
+        if serve is not None:
+            serve(until)
+        else:
+            rest = until - time.monotonic()
+            if rest > 0:
+                time.sleep(rest)
+    return idle
 
 
 def _at(fault: Fault, t: float) -> Fault:

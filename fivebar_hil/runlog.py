@@ -25,6 +25,16 @@ frames many times faster than real time).  A writer that falls :data:`RING_ROWS`
 stalled that long) drops the rows it cannot take rather than stall the loop, and
 says so (``dropped``).
 
+Real-time runs (``by_loop``).  A writer thread shares the interpreter with the loop: while it
+formats a flush interval's rows (about 15 us a row), the loop's thread gets the interpreter
+only every other switch interval, and the cycles of that stretch run late.  So in a real-time
+run the loop's own thread does the writer's work between cycles (:meth:`CycleLog.background`,
+called while the loop waits for its next slot), in slices sized by their measured cost so
+that each ends before the next SYNC is due.  The writer thread then only writes when the loop
+has fallen :data:`RING_ROWS` / 2 rows (or :data:`BY_LOOP_WAKE_LINES` trace lines) behind, or when
+rows or lines have waited a whole flush interval with no write by the loop (after its last cycle, or
+a loop with no time to spare).
+
 Data safety.  Each drain goes to the file as whole lines with one ``os.write``
 per file (unbuffered file descriptors; the loop repeats a short write), so the
 files only ever hold whole lines: python-can's ``CanutilsLogReader`` raises
@@ -44,6 +54,7 @@ import math
 import os
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Iterable, Sequence, TextIO, cast
 
@@ -61,6 +72,15 @@ WAKE_LINES = 1024
 #: CAN trace lines at which a producer that may wait (a lockstep run's) waits for the writer: its memory stays
 #: bounded however late the machine's load lets the writer run
 TRACE_LINES_MAX = WAKE_LINES + WAKE_LINES // 4
+#: CAN trace lines that wake the writer thread of a log the loop writes itself (``by_loop``: it fell behind)
+BY_LOOP_WAKE_LINES = 16384
+#: rows a log the loop writes itself gathers before they go to the statistics and the plots' copy in one block
+FEED_ROWS = 256
+#: first guesses of the loop's slices (s): formatting and writing one row; one feed of :data:`FEED_ROWS` rows
+ROW_COST_S = 30e-6
+FEED_COST_S = 400e-6
+#: time a slice leaves before its end (s)
+SLICE_MARGIN_S = 20e-6
 #: the plots keep at most twice this many rows (every stride-th cycle)
 PLOT_POINTS = 10000
 #: columns written with a fixed number of decimals instead of 9 significant digits
@@ -70,15 +90,16 @@ FIXED_FORMATS = {"t_epoch": "{:.6f}"}
 class _LineBuffer:
     """The text sink of python-can's log writer: keeps whole lines until the writer thread takes them."""
 
-    def __init__(self, wake: threading.Event | None = None) -> None:
+    def __init__(self, wake: threading.Event | None = None, wake_at: int = WAKE_LINES) -> None:
         self.lines: list[str] = []
         self.closed = False
-        #: set when :data:`WAKE_LINES` lines are waiting
+        #: set when ``wake_at`` lines are waiting
         self.wake = wake
+        self.wake_at = wake_at
 
     def write(self, text: str) -> int:
         self.lines.append(text)
-        if len(self.lines) == WAKE_LINES and self.wake is not None:
+        if len(self.lines) == self.wake_at and self.wake is not None:
             self.wake.set()
         return len(text)
 
@@ -299,13 +320,15 @@ class CycleLog:
     ``stats``: a :class:`RunStats` fed with every row; ``plot_columns``: columns of the
     decimated copy for plots (:meth:`plot_data`); ``wait_for_writer``: a frame that finds
     :data:`TRACE_LINES_MAX` lines waiting waits until the writer has taken them (a lockstep
-    run: no deadline, and its trace then never holds more; a real-time loop does not wait).
+    run: no deadline, and its trace then never holds more; a real-time loop does not wait);
+    ``by_loop``: the loop's thread does the writer's work between cycles (:meth:`background`), the
+    writer thread only when the loop falls behind or stops writing, and at :meth:`close` (a real-time run).
     """
 
     def __init__(self, directory: Path, columns: Sequence[str], capacity: int | None = None,
                  flush_interval: float = 0.05, *, keep: Sequence[str] = (), stats: RunStats | None = None,
                  plot_columns: Iterable[str] = (), plot_points: int | None = None, ring_rows: int | None = None,
-                 wait_for_writer: bool = False):
+                 wait_for_writer: bool = False, by_loop: bool = False):
         self.dir = Path(directory)
         self.columns = list(columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
@@ -330,10 +353,16 @@ class CycleLog:
         self._wake = threading.Event()
         self._room = threading.Event()      # set by the writer each time it has taken the trace's lines
         self._wait_for_writer = wait_for_writer
+        self.by_loop = by_loop
+        self._unfed: list[np.ndarray] = []     # rows in cycles.csv not yet in the statistics and the plots' copy
+        self._unfed_rows = 0
+        self._progress = 0                      # writes so far (by_loop: the writer thread sees the loop's)
+        self._row_cost = ROW_COST_S
+        self._feed_cost = FEED_COST_S
         self._closed = False
         self.flush_interval = flush_interval
         self._can = os.open(self.dir / "can.log", flags, 0o644)
-        self._lines = _LineBuffer(self._wake)
+        self._lines = _LineBuffer(self._wake, BY_LOOP_WAKE_LINES if by_loop else WAKE_LINES)
         self.can_writer = can.CanutilsLogWriter(cast(TextIO, self._lines), channel="can0")
         #: frames written to can.log
         self.frames = 0
@@ -348,6 +377,8 @@ class CycleLog:
             return
         self.data[self.n % self._ring] = row
         self.n += 1
+        if self.by_loop and self.n - self._taken == self._ring // 2:
+            self._wake.set()                # the loop has had no time to write for half a ring: the thread does
 
     def on_message(self, msg: can.Message) -> None:
         """CAN trace listener (called from the bus notifier thread)."""
@@ -367,9 +398,9 @@ class CycleLog:
             self._room.wait(0.05)
 
     # ---------------------------------------------------------------- writer
-    def _take(self) -> np.ndarray:
-        """A copy of the rows recorded since the last take, at most :data:`DRAIN_ROWS` (frees their ring slots)."""
-        end = min(self.n, self._taken + DRAIN_ROWS)
+    def _take(self, most: int = DRAIN_ROWS) -> np.ndarray:
+        """A copy of the rows recorded since the last take, at most ``most`` (frees their ring slots)."""
+        end = min(self.n, self._taken + most)
         a, b = self._taken % self._ring, end % self._ring
         if end - self._taken == 0:
             return self.data[:0].copy()
@@ -380,6 +411,36 @@ class CycleLog:
         self._taken = end
         return block
 
+    def _write_rows(self, block: np.ndarray) -> None:
+        """``block``'s rows to cycles.csv; they wait in ``_unfed`` for :meth:`_feed`."""
+        _write_all(self._csv, self._csv_lines(block).encode())
+        self._written += len(block)
+        self._progress += 1
+        self._unfed.append(block)
+        self._unfed_rows += len(block)
+
+    def _feed(self) -> None:
+        """The rows written since the last feed to the statistics, the plots' copy and the kept columns."""
+        if not self._unfed:
+            return
+        block = self._unfed[0] if len(self._unfed) == 1 else np.concatenate(self._unfed)
+        self._unfed, self._unfed_rows = [], 0
+        if self.stats is not None:
+            self.stats.update(block)
+        if self.decimator is not None:
+            self.decimator.update(block)
+        for c, parts in self._keep.items():
+            parts.append(block[:, self.index[c]].copy())
+
+    def _write_trace(self) -> None:
+        with self._lock:
+            frames = self._lines.take()
+        self._room.set()
+        if frames:
+            _write_all(self._can, "".join(frames).encode())
+            self.frames += len(frames)
+            self._progress += 1
+
     def _drain(self) -> None:
         with self._io_lock:
             if self._closed:
@@ -388,20 +449,48 @@ class CycleLog:
                 block = self._take()
                 if not len(block):
                     break
-                _write_all(self._csv, self._csv_lines(block).encode())
-                self._written += len(block)
-                if self.stats is not None:
-                    self.stats.update(block)
-                if self.decimator is not None:
-                    self.decimator.update(block)
-                for c, parts in self._keep.items():
-                    parts.append(block[:, self.index[c]].copy())
-            with self._lock:
-                frames = self._lines.take()
-            self._room.set()
-            if frames:
-                _write_all(self._can, "".join(frames).encode())
-                self.frames += len(frames)
+                self._write_rows(block)
+                self._feed()
+            self._feed()
+            self._write_trace()
+
+    def background(self, until: float) -> bool:
+        """The writer's work in the calling thread, in slices that end before ``until`` (monotonic s).
+
+        The real-time loop calls it while it waits for its next slot (``by_loop``): the CAN
+        trace's waiting lines, then rows to cycles.csv, and every :data:`FEED_ROWS` rows one feed
+        of the statistics and the plots' copy, each slice only when its cost as measured so far
+        fits before ``until``.  Returns True when work is left (none is lost: the next call, the
+        writer thread or :meth:`close` does it)."""
+        mono = time.monotonic
+        if not self._io_lock.acquire(blocking=False):       # the writer thread is at it
+            return True
+        try:
+            if self._closed:
+                return False
+            if len(self._lines) and mono() + SLICE_MARGIN_S < until:
+                self._write_trace()
+            while True:
+                t = mono()
+                left = until - t - SLICE_MARGIN_S
+                if self._unfed_rows >= FEED_ROWS:
+                    if left < self._feed_cost:
+                        self._feed_cost *= 0.95         # a cost measured in a stalled slice must not block for good
+                        return True
+                    self._feed()
+                    self._feed_cost = 0.5 * (self._feed_cost + (mono() - t))
+                    continue
+                pending = self.n - self._taken
+                if pending <= 0:
+                    return bool(len(self._lines))
+                rows = min(pending, DRAIN_ROWS, FEED_ROWS - self._unfed_rows, int(left / self._row_cost))
+                if rows < 1:
+                    self._row_cost *= 0.95
+                    return True
+                self._write_rows(self._take(rows))
+                self._row_cost = 0.5 * (self._row_cost + (mono() - t) / rows)
+        finally:
+            self._io_lock.release()
 
     def _csv_lines(self, block: np.ndarray) -> str:
         fmts = self._fmts
@@ -412,11 +501,18 @@ class CycleLog:
         return "\n".join(out) + "\n"
 
     def _writer(self) -> None:
+        last = -1           # by_loop: the loop's writing progress at the last wake
         while True:
-            self._wake.wait(self.flush_interval)     # the interval, or earlier when the CAN trace piles up
+            woken = self._wake.wait(self.flush_interval)  # the interval, or earlier when the trace or rows pile up
             self._wake.clear()
             if self._stop.is_set():
                 return
+            if self.by_loop and not woken:
+                # the loop writes: only what has waited a whole interval with no progress (the run's end, a
+                # loop with no time to spare) is the thread's
+                before, last = last, self._progress
+                if before != last or not (self.n > self._taken or len(self._lines)):
+                    continue
             try:
                 self._drain()
             except OSError as e:  # a full disk: say so once

@@ -553,7 +553,8 @@ class Session:
         stats = RunStats(index, cfg.n_joints, window_start=float(self.trajectory.t_end_of_last_move))
         realtime = opts.realtime or not opts.embedded
         self.log = log = CycleLog(self.log_dir, cols, keep=opts.keep_columns, stats=stats,
-                                  plot_columns=plot_columns(cfg.n_joints), wait_for_writer=not realtime)
+                                  plot_columns=plot_columns(cfg.n_joints), wait_for_writer=not realtime,
+                                  by_loop=realtime)
         trace = _TraceListener(log)
         if isinstance(network.notifier, BusReceiver):
             network.notifier.add_listener(trace, deferred=True)     # off the cycle's path, in bus order
