@@ -243,9 +243,18 @@ def floor_responder(bus, tpdos, stop) -> None:
                 bus.send(m)
 
 
+#: untimed round trips of the floor master before its schedule starts (the first frames on a bus are slow)
+FLOOR_WARMUP = 20
+
+
 def floor_master(bus, tpdos, rpdo, rate: float, seconds: float, compute_s: float = 60e-6) -> dict:
     """One thread: SYNC on an absolute schedule, wait for the cycle's TPDOs with ``bus.recv``, spin
-    ``compute_s``, send the RPDO(s); feedback and command latency (us) per cycle."""
+    ``compute_s``, send the RPDO(s); feedback and command latency (us) per cycle.
+
+    :data:`FLOOR_WARMUP` round trips come first, untimed and unpaced: the first frames on a bus
+    between processes can take tens of ms (the bus's connections, the pages mlockall faults in),
+    and on an absolute schedule the cycles after such a stall would run back to back and count as
+    misses; the harness has its devices' start-up before its first cycle."""
     import can
 
     from .realtime import Pacer, enter_realtime, leave_realtime
@@ -259,6 +268,16 @@ def floor_master(bus, tpdos, rpdo, rate: float, seconds: float, compute_s: float
     misses = 0
     rc = enter_realtime()
     try:
+        for _ in range(FLOOR_WARMUP):
+            bus.send(sync)
+            got_w: set[int] = set()
+            end = time.monotonic() + 0.5
+            while len(got_w) < len(want) and time.monotonic() < end:
+                m = bus.recv(max(0.0, end - time.monotonic()))
+                if m is not None and m.arbitration_id in want:
+                    got_w.add(m.arbitration_id)
+            for m in rpdo:
+                bus.send(m)
         pacer = Pacer(period)
         for k in range(n):
             pacer.wait(k)
