@@ -61,7 +61,7 @@ import math
 import time
 import traceback
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -305,8 +305,7 @@ class ControlLoop:
         wall0 = time.monotonic()
         epoch = time.time() - time.monotonic()      # wall clock - monotonic: t_epoch of a SYNC
         timeout = P if self.realtime else max(1.0, 50 * P)
-        idle = _between_cycles(getattr(self.hw, "idle", None),      # serves the bus between cycles (real time)
-                               getattr(self.log, "background", None) if getattr(self.log, "by_loop", False) else None)
+        idle = _between_cycles(getattr(self.hw, "idle", None), self.log)   # serves the bus (and writes the log)
         flush = getattr(self.hw, "flush", None)        # hands the cycle's frames to the trace (lockstep)
         k = 0
         try:
@@ -449,21 +448,23 @@ class ControlLoop:
         return res
 
 
-def _between_cycles(serve: Callable[[float], None] | None,
-                    write: Callable[[float], bool] | None) -> Callable[[float], None] | None:
+def _between_cycles(serve: Callable[[float], None] | None, log: Any) -> Callable[[float], None] | None:
     """What the real-time loop does while it waits for its next slot, until ``until`` (monotonic s).
 
     ``serve(until)``: the hardware's (hand the trace the cycle's frames, serve the bus until
-    then); ``write(until)``: the run log's writer work (:meth:`CycleLog.background`), done
-    here in the loop's thread so that no writer thread takes the interpreter from a cycle.
-    Order: the trace gets the cycle's frames and the timers run, the log is written while
-    time is left, then the bus is served to the end (the frames that came meanwhile first)."""
-    if write is None:
+    then); ``log``: a run log the loop writes itself (``by_loop``: :meth:`CycleLog.background`),
+    done here in the loop's thread so that no writer thread takes the interpreter from a cycle.
+    The log's work goes last, in the stretch its pending work was measured to need: the bus is
+    served first, and the process's other threads (an embedded plant in-process integrates its
+    cycle once the command is in) have the interpreter while the loop only waits for frames."""
+    if log is None or not getattr(log, "by_loop", False):
         return serve
+    write = log.background
+    cost = log.pending_cost
 
     def idle(until: float) -> None:
         if serve is not None:
-            serve(time.monotonic())
+            serve(min(until, max(time.monotonic(), until - cost())))
         write(until)
         if serve is not None:
             serve(until)

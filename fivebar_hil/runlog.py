@@ -79,6 +79,8 @@ FEED_ROWS = 256
 #: first guesses of the loop's slices (s): formatting and writing one row; one feed of :data:`FEED_ROWS` rows
 ROW_COST_S = 30e-6
 FEED_COST_S = 400e-6
+#: a CAN trace line's share of a slice (s: the lines are formatted already, they are joined and written)
+LINE_COST_S = 1e-6
 #: time a slice leaves before its end (s)
 SLICE_MARGIN_S = 20e-6
 #: the plots keep at most twice this many rows (every stride-th cycle)
@@ -453,6 +455,12 @@ class CycleLog:
                 self._feed()
             self._feed()
             self._write_trace()
+
+    def pending_cost(self) -> float:
+        """What :meth:`background` would take now to write everything waiting (s), by the costs measured so far."""
+        rows = self.n - self._taken
+        feed = self._feed_cost if self._unfed_rows + rows >= FEED_ROWS else 0.0
+        return rows * self._row_cost + feed + len(self._lines) * LINE_COST_S + 2 * SLICE_MARGIN_S
 
     def background(self, until: float) -> bool:
         """The writer's work in the calling thread, in slices that end before ``until`` (monotonic s).

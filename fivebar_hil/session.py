@@ -169,6 +169,13 @@ class SessionOptions:
             return not os.environ.get(EMBEDDED_CHANNEL_ENV)
         return bool(self.plant_process)
 
+    @property
+    def loop_writes_log(self) -> bool:
+        """The loop's thread writes the run log between cycles (``CycleLog(by_loop=True)``): a real-time run,
+        unless the embedded plant shares the loop's interpreter (its work after the command needs that time)."""
+        realtime = self.realtime or not self.embedded
+        return realtime and not (self.embedded and not self.uses_plant_process)
+
 
 def with_rate(cfg: RobotConfig, rate: float | None) -> RobotConfig:
     """``cfg`` at another loop rate; the sync window keeps its fraction of the period (at most 90 % of it)."""
@@ -554,7 +561,7 @@ class Session:
         realtime = opts.realtime or not opts.embedded
         self.log = log = CycleLog(self.log_dir, cols, keep=opts.keep_columns, stats=stats,
                                   plot_columns=plot_columns(cfg.n_joints), wait_for_writer=not realtime,
-                                  by_loop=realtime)
+                                  by_loop=opts.loop_writes_log)
         trace = _TraceListener(log)
         if isinstance(network.notifier, BusReceiver):
             network.notifier.add_listener(trace, deferred=True)     # off the cycle's path, in bus order

@@ -4,7 +4,8 @@ What is checked: the files and the summary's statistics are the same as the writ
 for the same rows and frames; the writer thread does not write while the loop may; a slice
 that does not fit before its end is not started (and a stalled slice's cost does not block
 later ones); a loop that falls behind or stops writing hands the work back to the thread; the
-loop calls the log's work between serving the bus, in that order.
+loop serves the bus, then writes the log in the stretch its pending work needs; a plant in the
+loop's process keeps the writer thread (the loop's idle time is the plant's).
 """
 from __future__ import annotations
 
@@ -158,13 +159,36 @@ def test_rows_the_loop_leaves_for_an_interval_are_the_threads(tmp_path):
     assert len((tmp_path / "log" / "cycles.csv").read_text().splitlines()) == 6
 
 
-def test_between_cycles_serves_the_bus_then_writes_then_serves_to_the_end():
-    calls = []
-    until = time.monotonic() + 1e-3
-    idle = _between_cycles(lambda u: calls.append(("serve", u)), lambda u: calls.append(("write", u)) or False)
+class _FakeLog:
+    by_loop = True
+
+    def __init__(self, calls: list, cost: float):
+        self.calls, self.cost = calls, cost
+
+    def pending_cost(self) -> float:
+        return self.cost
+
+    def background(self, until: float) -> bool:
+        self.calls.append(("write", until))
+        return False
+
+
+def test_between_cycles_serves_the_bus_writes_the_log_last_then_serves_to_the_end():
+    """The bus is served until the log's pending work is due, the log is written, the bus served to the end."""
+    calls: list = []
+    until = time.monotonic() + 0.5
+    idle = _between_cycles(lambda u: calls.append(("serve", u)), _FakeLog(calls, 0.2))
     idle(until)
     assert [c[0] for c in calls] == ["serve", "write", "serve"]
-    assert calls[0][1] <= until and calls[1][1] == until and calls[2][1] == until
+    assert calls[0][1] == until - 0.2 and calls[1][1] == until and calls[2][1] == until
+    calls.clear()
+    _between_cycles(lambda u: calls.append(("serve", u)), _FakeLog(calls, 5.0))(until)
+    assert calls[0][1] <= time.monotonic() and calls[1:] == [("write", until), ("serve", until)]   # no time: now
+
+
+def test_a_log_the_loop_does_not_write_leaves_the_hardwares_idle_as_it_was():
     def serve(u: float) -> None:
         pass
-    assert _between_cycles(serve, None) is serve        # no log work: the hardware's idle as it was
+    log = _FakeLog([], 0.0)
+    log.by_loop = False
+    assert _between_cycles(serve, log) is serve and _between_cycles(serve, None) is serve

@@ -26,6 +26,17 @@ def test_which_runs_have_the_plant_process(monkeypatch):
     assert not SessionOptions(realtime=True).uses_plant_process, "a named virtual channel is in-process"
 
 
+def test_which_runs_have_their_log_written_by_the_loop(monkeypatch):
+    """Real time with the plant elsewhere (its own process, a bus): the loop's thread; lockstep and a plant in the
+    loop's process: the writer thread."""
+    monkeypatch.delenv("FIVEBAR_HIL_EMBEDDED_CHANNEL", raising=False)
+    assert SessionOptions(realtime=True).loop_writes_log
+    assert SessionOptions(interface="socketcan", channel="vcan0").loop_writes_log
+    assert SessionOptions(realtime=True, interface="local", channel="/tmp/bus").loop_writes_log
+    assert not SessionOptions(realtime=False).loop_writes_log
+    assert not SessionOptions(realtime=True, plant_process=False).loop_writes_log
+
+
 def test_the_plant_process_takes_the_cpus_the_loop_does_not():
     cpus = sorted(os.sched_getaffinity(0))
     got = plant_cpus()
