@@ -123,6 +123,12 @@ class _LineBuffer:
         self.closed = True
 
 
+def _mean_of(estimate: float, measured: float) -> float:
+    """A slice's cost estimate after one more measurement (s): the mean of the two, the measurement taken at most
+    4x the estimate (a slice the machine stalled says little of the next one)."""
+    return 0.5 * (estimate + min(measured, 4.0 * estimate))
+
+
 def _write_all(fd: int, data: bytes) -> None:
     """``os.write`` until all of ``data`` is written (a regular file takes it in one call but on a full disk)."""
     view = memoryview(data)
@@ -486,7 +492,7 @@ class CycleLog:
                         self._feed_cost *= 0.95         # a cost measured in a stalled slice must not block for good
                         return True
                     self._feed()
-                    self._feed_cost = 0.5 * (self._feed_cost + (mono() - t))
+                    self._feed_cost = _mean_of(self._feed_cost, mono() - t)
                     continue
                 pending = self.n - self._taken
                 if pending <= 0:
@@ -496,7 +502,7 @@ class CycleLog:
                     self._row_cost *= 0.95
                     return True
                 self._write_rows(self._take(rows))
-                self._row_cost = 0.5 * (self._row_cost + (mono() - t) / rows)
+                self._row_cost = _mean_of(self._row_cost, (mono() - t) / rows)
         finally:
             self._io_lock.release()
 

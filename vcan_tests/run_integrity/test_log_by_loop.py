@@ -192,3 +192,9 @@ def test_a_log_the_loop_does_not_write_leaves_the_hardwares_idle_as_it_was():
     log = _FakeLog([], 0.0)
     log.by_loop = False
     assert _between_cycles(serve, log) is serve and _between_cycles(serve, None) is serve
+
+
+def test_a_stalled_slice_moves_the_cost_estimate_by_at_most_2_5x():
+    """The machine stalls one slice for a second: the next estimate is 2.5x the last, not half a second."""
+    assert runlog._mean_of(30e-6, 1.0) == 0.5 * (30e-6 + 120e-6)
+    assert runlog._mean_of(30e-6, 10e-6) == 20e-6
