@@ -568,6 +568,8 @@ class CycleLog:
         parts = self._keep.get(name)
         if parts is not None:
             with self._io_lock:
+                self._feed()                        # rows already written, not yet fed (by_loop)
+                parts = self._keep[name]
                 arr = np.concatenate(parts) if parts else np.empty(0)
                 self._keep[name] = [arr]
             return arr
@@ -578,6 +580,7 @@ class CycleLog:
         if self.decimator is None:
             return {}, 1
         with self._io_lock:
+            self._feed()
             return self.decimator.data(), self.decimator.stride
 
 

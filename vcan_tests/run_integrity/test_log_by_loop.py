@@ -198,3 +198,18 @@ def test_a_stalled_slice_moves_the_cost_estimate_by_at_most_2_5x():
     """The machine stalls one slice for a second: the next estimate is 2.5x the last, not half a second."""
     assert runlog._mean_of(30e-6, 1.0) == 0.5 * (30e-6 + 120e-6)
     assert runlog._mean_of(30e-6, 10e-6) == 20e-6
+
+
+def test_columns_and_plots_include_rows_written_but_not_yet_fed(tmp_path):
+    """Fewer than FEED_ROWS rows written by the loop: a kept column and the plots' copy have them all."""
+    log = _log(tmp_path / "log", True, flush_interval=3600.0)
+    rows = _rows(40)
+    try:
+        for r in rows:
+            log.record(r)
+        assert log.background(time.monotonic() + 60.0) is False and log._unfed_rows == 40
+        assert np.array_equal(log.column("compute_us"), rows[:, INDEX["compute_us"]])
+        data, stride = log.plot_data()
+        assert stride == 1 and np.array_equal(data["t"], rows[:, INDEX["t"]])
+    finally:
+        log.close()
