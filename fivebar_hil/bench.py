@@ -247,6 +247,31 @@ def floor_responder(bus, tpdos, stop) -> None:
 FLOOR_WARMUP = 20
 
 
+def _round_trip(bus, sync, want: set[int], rpdo, window: float, compute_s: float) -> tuple[float, float, float, bool]:
+    """One floor cycle: send SYNC, ``bus.recv`` until every id in ``want`` is in or ``window`` (s) after the
+    SYNC has passed, spin ``compute_s``, send the RPDO(s). Returns the times (monotonic s) of the SYNC, the
+    last wanted TPDO (nan: none came) and the command, and whether every wanted TPDO came."""
+    bus.send(sync)
+    t_sync = time.monotonic()
+    end = t_sync + window
+    got: set[int] = set()
+    t_last = math.nan
+    while len(got) < len(want):
+        left = end - time.monotonic()
+        if left <= 0:
+            break
+        m = bus.recv(left)
+        if m is not None and m.arbitration_id in want:
+            got.add(m.arbitration_id)
+            t_last = time.monotonic()
+    t_end = time.monotonic() + compute_s
+    while time.monotonic() < t_end:
+        pass
+    for m in rpdo:
+        bus.send(m)
+    return t_sync, t_last, time.monotonic(), len(got) == len(want)
+
+
 def floor_master(bus, tpdos, rpdo, rate: float, seconds: float, compute_s: float = 60e-6) -> dict:
     """One thread: SYNC on an absolute schedule, wait for the cycle's TPDOs with ``bus.recv``, spin
     ``compute_s``, send the RPDO(s); feedback and command latency (us) per cycle.
@@ -269,38 +294,12 @@ def floor_master(bus, tpdos, rpdo, rate: float, seconds: float, compute_s: float
     rc = enter_realtime()
     try:
         for _ in range(FLOOR_WARMUP):
-            bus.send(sync)
-            got_w: set[int] = set()
-            end = time.monotonic() + 0.5
-            while len(got_w) < len(want) and time.monotonic() < end:
-                m = bus.recv(max(0.0, end - time.monotonic()))
-                if m is not None and m.arbitration_id in want:
-                    got_w.add(m.arbitration_id)
-            for m in rpdo:
-                bus.send(m)
+            _round_trip(bus, sync, want, rpdo, 0.5, 0.0)
         pacer = Pacer(period)
         for k in range(n):
             pacer.wait(k)
-            bus.send(sync)
-            t_sync = time.monotonic()
-            got: set[int] = set()
-            deadline = t_sync + period
-            t_last = math.nan
-            while len(got) < len(want):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                m = bus.recv(left)
-                if m is not None and m.arbitration_id in want:
-                    got.add(m.arbitration_id)
-                    t_last = time.monotonic()
-            t_end = time.monotonic() + compute_s
-            while time.monotonic() < t_end:
-                pass
-            for m in rpdo:
-                bus.send(m)
-            t_cmd = time.monotonic()
-            if t_cmd > pacer.due(k + 1) or len(got) < len(want):
+            t_sync, t_last, t_cmd, complete = _round_trip(bus, sync, want, rpdo, period, compute_s)
+            if t_cmd > pacer.due(k + 1) or not complete:
                 misses += 1
             fb[k] = (t_last - t_sync) * 1e6
             cmd[k] = (t_cmd - t_sync) * 1e6

@@ -129,6 +129,12 @@ def _mean_of(estimate: float, measured: float) -> float:
     return 0.5 * (estimate + min(measured, 4.0 * estimate))
 
 
+def _decayed(estimate: float) -> float:
+    """A slice's cost estimate after a call it did not fit in (s): 5 % less, so that a cost measured in a stalled
+    slice cannot keep its work out of the loop's waits for good."""
+    return 0.95 * estimate
+
+
 def _write_all(fd: int, data: bytes) -> None:
     """``os.write`` until all of ``data`` is written (a regular file takes it in one call but on a full disk)."""
     view = memoryview(data)
@@ -363,7 +369,6 @@ class CycleLog:
         self._wait_for_writer = wait_for_writer
         self.by_loop = by_loop
         self._unfed: list[np.ndarray] = []     # rows in cycles.csv not yet in the statistics and the plots' copy
-        self._unfed_rows = 0
         self._progress = 0                      # writes so far (by_loop: the writer thread sees the loop's)
         self._row_cost = ROW_COST_S
         self._feed_cost = FEED_COST_S
@@ -425,14 +430,17 @@ class CycleLog:
         self._written += len(block)
         self._progress += 1
         self._unfed.append(block)
-        self._unfed_rows += len(block)
+
+    def _unfed_count(self) -> int:
+        """Rows written to cycles.csv and not yet fed (a few blocks: every slice of the loop's writing is one)."""
+        return sum(len(b) for b in self._unfed)
 
     def _feed(self) -> None:
         """The rows written since the last feed to the statistics, the plots' copy and the kept columns."""
         if not self._unfed:
             return
         block = self._unfed[0] if len(self._unfed) == 1 else np.concatenate(self._unfed)
-        self._unfed, self._unfed_rows = [], 0
+        self._unfed = []
         if self.stats is not None:
             self.stats.update(block)
         if self.decimator is not None:
@@ -465,7 +473,7 @@ class CycleLog:
     def pending_cost(self) -> float:
         """What :meth:`background` would take now to write everything waiting (s), by the costs measured so far."""
         rows = self.n - self._taken
-        feed = self._feed_cost if self._unfed_rows + rows >= FEED_ROWS else 0.0
+        feed = self._feed_cost if self._unfed_count() + rows >= FEED_ROWS else 0.0
         return rows * self._row_cost + feed + len(self._lines) * LINE_COST_S + 2 * SLICE_MARGIN_S
 
     def background(self, until: float) -> bool:
@@ -487,9 +495,9 @@ class CycleLog:
             while True:
                 t = mono()
                 left = until - t - SLICE_MARGIN_S
-                if self._unfed_rows >= FEED_ROWS:
+                if self._unfed_count() >= FEED_ROWS:
                     if left < self._feed_cost:
-                        self._feed_cost *= 0.95         # a cost measured in a stalled slice must not block for good
+                        self._feed_cost = _decayed(self._feed_cost)
                         return True
                     self._feed()
                     self._feed_cost = _mean_of(self._feed_cost, mono() - t)
@@ -497,9 +505,9 @@ class CycleLog:
                 pending = self.n - self._taken
                 if pending <= 0:
                     return bool(len(self._lines))
-                rows = min(pending, DRAIN_ROWS, FEED_ROWS - self._unfed_rows, int(left / self._row_cost))
+                rows = min(pending, DRAIN_ROWS, FEED_ROWS - self._unfed_count(), int(left / self._row_cost))
                 if rows < 1:
-                    self._row_cost *= 0.95
+                    self._row_cost = _decayed(self._row_cost)
                     return True
                 self._write_rows(self._take(rows))
                 self._row_cost = _mean_of(self._row_cost, (mono() - t) / rows)

@@ -126,10 +126,10 @@ def test_a_feed_waits_for_time_enough(tmp_path):
             log.record(_rows(1, k)[0])
         log._feed_cost = 10.0
         assert log.background(time.monotonic() + 0.5) is True
-        assert log.written == runlog.FEED_ROWS and log._unfed_rows == runlog.FEED_ROWS
+        assert log.written == runlog.FEED_ROWS and log._unfed_count() == runlog.FEED_ROWS
         log._feed_cost = 1e-6
         assert log.background(time.monotonic() + 60.0) is False
-        assert log._unfed_rows == 0 and len(log.column("compute_us")) == runlog.FEED_ROWS
+        assert log._unfed_count() == 0 and len(log.column("compute_us")) == runlog.FEED_ROWS
     finally:
         log.close()
 
@@ -207,7 +207,7 @@ def test_columns_and_plots_include_rows_written_but_not_yet_fed(tmp_path):
     try:
         for r in rows:
             log.record(r)
-        assert log.background(time.monotonic() + 60.0) is False and log._unfed_rows == 40
+        assert log.background(time.monotonic() + 60.0) is False and log._unfed_count() == 40
         assert np.array_equal(log.column("compute_us"), rows[:, INDEX["compute_us"]])
         data, stride = log.plot_data()
         assert stride == 1 and np.array_equal(data["t"], rows[:, INDEX["t"]])
