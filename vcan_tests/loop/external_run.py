@@ -1,7 +1,9 @@
 """Start `fivebar-hil plant` as its own process on a bus, run `fivebar-hil run` against it, print the run's JSON.
 
-Usage: python external_run.py --interface IFACE --channel CH [--command run|timing] [options...]
-The plant process is stopped with SIGTERM at the end; its exit status is reported too.
+Usage: python external_run.py --interface IFACE --channel CH [--command run|timing] [--plant-args "ARGS"]
+       [--ready-timeout S] [--run-timeout S] [options of the command...]
+The plant process is stopped with SIGTERM at the end; its exit status is reported too, with how long the plant
+took to be ready and how long the command ran (s), so that a failure says which phase was slow.
 """
 import json
 import signal
@@ -17,7 +19,9 @@ def main() -> int:
     chan = args[args.index("--channel") + 1]
     command = args[args.index("--command") + 1] if "--command" in args else "run"
     plant_args = args[args.index("--plant-args") + 1].split() if "--plant-args" in args else []
-    own = ("--interface", "--channel", "--command", "--plant-args")
+    ready_s = float(args[args.index("--ready-timeout") + 1]) if "--ready-timeout" in args else 240.0
+    run_s = float(args[args.index("--run-timeout") + 1]) if "--run-timeout" in args else 600.0
+    own = ("--interface", "--channel", "--command", "--plant-args", "--ready-timeout", "--run-timeout")
     rest = [a for i, a in enumerate(args) if a not in own and (i == 0 or args[i - 1] not in own)]
     exe = [sys.executable, "-m", "fivebar_hil.cli"]
     # the simulated drives answer at once on a loaded machine (SCHED_FIFO where permitted), as real ones do
@@ -33,14 +37,23 @@ def main() -> int:
                 ready.set()
 
     threading.Thread(target=read, daemon=True).start()
+    t_start = time.monotonic()
     try:
-        if not ready.wait(240):
-            print(json.dumps({"error": "plant not ready", "plant_stderr": lines[-5:]}))
+        if not ready.wait(ready_s):
+            print(json.dumps({"error": f"plant not ready after {ready_s:.0f} s", "plant_rc": plant.poll(),
+                              "plant_stderr": lines[-12:]}))
             return 1
+        ready_after = time.monotonic() - t_start
         t0 = time.monotonic()
         extra = ["--no-plots"] if command == "run" else []
-        r = subprocess.run(exe + [command, "-i", iface, "-c", chan, "--json", *extra, *rest],
-                           capture_output=True, text=True, timeout=600)
+        try:
+            r = subprocess.run(exe + [command, "-i", iface, "-c", chan, "--json", *extra, *rest],
+                               capture_output=True, text=True, timeout=run_s)
+        except subprocess.TimeoutExpired as e:
+            err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else (e.stderr or "")
+            print(json.dumps({"error": f"{command} did not end within {run_s:.0f} s", "plant_ready_s": ready_after,
+                              "run_stderr": err[-1500:], "plant_stderr": lines[-12:]}))
+            return 1
     finally:
         prc = _stop(plant)                 # on every way out: no plant is left on the bus
     try:
@@ -48,7 +61,8 @@ def main() -> int:
     except (IndexError, json.JSONDecodeError):
         summary = None
     print(json.dumps({"run_rc": r.returncode, "summary": summary, "run_stderr": r.stderr[-1500:],
-                      "plant_rc": prc, "plant_stderr": lines[-12:], "wall_s": time.monotonic() - t0}))
+                      "plant_rc": prc, "plant_stderr": lines[-12:], "plant_ready_s": ready_after,
+                      "wall_s": time.monotonic() - t0}))
     return 0
 
 

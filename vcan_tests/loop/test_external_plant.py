@@ -13,7 +13,7 @@ import sys
 
 import pytest
 
-from vcan_tests.emulation import EMULATED, consumer_ms, late_rpdo_limit
+from vcan_tests.emulation import EMULATED, consumer_ms, late_rpdo_limit, timeout_s
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCRIPT = os.path.join(HERE, "external_run.py")
@@ -32,8 +32,14 @@ def _namespace_problem() -> str | None:
     return None
 
 
+#: how long the plant process may take to be ready, and the command to run (s): generous on the host; under the
+#: emulator a 4 s run took ~4 min in all (2026-12-22), so there the allowances are its slowdown times the
+#: host's start-up, within the VM's own timeout
+READY_S, RUN_S = (timeout_s(60.0), timeout_s(75.0)) if EMULATED else (240.0, 600.0)
+
+
 def _external_run(can_interface, can_channel, cross_process, *run_args):
-    py = [sys.executable, SCRIPT]
+    py = [sys.executable, SCRIPT, "--ready-timeout", str(READY_S), "--run-timeout", str(RUN_S)]
     if cross_process:
         cmd = py + ["--interface", can_interface, "--channel", can_channel, *run_args]
     else:
@@ -42,9 +48,13 @@ def _external_run(can_interface, can_channel, cross_process, *run_args):
             pytest.skip(f"no cross-process bus: {problem}")
         inner = " ".join(shlex.quote(a) for a in py + ["--interface", "udp_multicast", "--channel", GROUP, *run_args])
         cmd = ["unshare", "-n", "sh", "-c", f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {inner}"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=HERE)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=READY_S + RUN_S + 120, cwd=HERE)
+    lines = r.stdout.strip().splitlines()
+    out = json.loads(lines[-1]) if lines else {}
+    assert "error" not in out, f"{out.pop('error')}: {json.dumps(out)[-2000:]}"
     assert r.returncode == 0, r.stderr[-2000:]
-    return json.loads(r.stdout.strip().splitlines()[-1])
+    print(f"plant ready after {out['plant_ready_s']:.1f} s, the command ran {out['wall_s']:.1f} s")
+    return out
 
 
 #: the emulated VM (vcan_tests/emulation.py) runs Python ~20x slower: a slower loop there (20 Hz: the slowest
