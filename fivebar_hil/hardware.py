@@ -180,8 +180,8 @@ class CanopenHardware:
         fb = self.master.io.wait_feedback(deadline)
         self._fb = fb
         self._missing_run = 0 if fb.complete else self._missing_run + 1
-        rx = fb.rx_time
-        t_last = float(np.nanmax(rx)) if np.any(np.isfinite(rx)) else math.nan
+        arrived = [t for t in fb.rx_time.tolist() if t == t]      # NaN: not received
+        t_last = max(arrived) if arrived else math.nan
         return CycleFeedback(fb.q, fb.qd, fb.torque, fb.strain, fb.complete, t_last, fb.missing,
                              self._missing_run, fb)
 

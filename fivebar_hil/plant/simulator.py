@@ -8,7 +8,8 @@ nodes 1-3; single link: node 1) and the :class:`~.gauge.SimulatedGauge` (node 4)
 1. every node applies its latched synchronous RPDOs; each drive sets the torque it
    produces from ``t_k`` on (:mod:`.drive`);
 2. the sensors are sampled at the state of time ``t_k`` (encoders, torque actual, the
-   gauge with its seeded noise) and the TPDOs due are sent -- at once, or held
+   gauge with its seeded noise) and the TPDOs due are sent -- at once, node by node (the
+   master takes a node's frames off the bus while the next node's are encoded), or held
    ``tpdo_delay_us`` after the SYNC was received by a dedicated sender thread, which
    waits in ``time.sleep`` and yields the interpreter while it waits (``sleep(0)``), so
    the SYNC handler goes on with step 3 and SDO requests keep being served;
@@ -332,18 +333,21 @@ class PlantSimulator:
             d.sample(q[i], qd[i])
         self.gauge.sample(m.root_strain)
         self.injector.after_sample()
-        by_delay: dict[float, list[tuple[int, bytes]]] = {}
+        delayed: dict[float, list[tuple[int, bytes]]] = {}
         for n in live:
             due = n.tpdo_frames(self._clock)
             frames, delay_us = self.injector.route(n.id, due)
             n.counters.tpdos -= len(due) - len(frames)      # dropped by a fault: not sent
-            if frames:
-                by_delay.setdefault(self.tpdo_delay if delay_us is None else delay_us * 1e-6, []).extend(frames)
-        for delay, frames in by_delay.items():
+            if not frames:
+                continue
+            delay = self.tpdo_delay if delay_us is None else delay_us * 1e-6
             if delay > 0:
-                self._tx[delay].put((t_rx + delay, frames))
+                delayed.setdefault(delay, []).extend(frames)
             else:
+                # node by node: the master takes these frames off the bus while the next node's are encoded
                 self._send(frames)
+        for delay, frames in delayed.items():
+            self._tx[delay].put((t_rx + delay, frames))
         self._applied = tau
         np.maximum(self._peak, np.abs(tau), out=self._peak)
         self._clock += self.drives[0].period
@@ -381,12 +385,19 @@ class PlantSimulator:
                 d.fault(EMCY_SIMULATION_DIVERGED)
 
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
+        """The frames on the bus, in order (what ``canopen.Network.send_message`` does, without its per-frame
+        notifier check: that is made once, after them)."""
+        net = self.network
+        bus, lock = net.bus, net.send_lock
         for cob_id, data in frames:
             try:
-                self.network.send_message(cob_id, data)
+                msg = can.Message(arbitration_id=cob_id, is_extended_id=cob_id > 0x7FF, data=data)
+                with lock:
+                    bus.send(msg)
             except (can.CanError, OSError) as e:
                 self._send_errors += 1
                 log.warning("TPDO 0x%03X not sent: %s", cob_id, e)
+        net.check()
 
     def _send_raw(self, msg: can.Message) -> bool:
         """One frame on the bus as it is (error frames, the babbler's frames); False if it was refused."""
