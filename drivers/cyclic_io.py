@@ -86,7 +86,8 @@ class Feedback:
     ``stale[j]``: some value of joint j is held from an earlier cycle;
     ``statusword_stale[j]`` likewise for the statusword alone.  Per frame
     (order of ``frames``): ``received`` this cycle, ``rx_time`` (monotonic s,
-    NaN if not received).  ``missing``: names of frames not received.
+    NaN if not received); ``last_rx``: the latest of those (s, NaN if none
+    came).  ``missing``: names of frames not received.
     ``bad``: malformed frames on cyclic COB-IDs this cycle.  ``complete``:
     every expected frame arrived well-formed.  Arrays are new each cycle
     (``q``, ``qd``, ``torque`` are the rows of one (3, n_joints) array).
@@ -94,7 +95,7 @@ class Feedback:
 
     __slots__ = ("cycle", "sync_time", "q", "qd", "torque", "statusword", "strain", "strain_counts",
                  "strain_saturated", "stale", "statusword_stale", "strain_stale", "frames", "received", "rx_time",
-                 "missing", "bad", "complete")
+                 "last_rx", "missing", "bad", "complete")
 
     cycle: int
     sync_time: float
@@ -111,6 +112,7 @@ class Feedback:
     frames: tuple[str, ...]
     received: np.ndarray
     rx_time: np.ndarray
+    last_rx: float
     missing: tuple[str, ...]
     bad: int
     complete: bool
@@ -487,7 +489,8 @@ class CyclicIO:
         flags = np.array((stale, sw_stale))
         return Feedback(self.cycle, self._sync_time, a[0], a[1], a[2], np.array(vals[0], dtype=np.int32),
                         self._strain, counts, saturated, flags[0], flags[1], gauge_stale, self.frames,
-                        np.array(got), np.array(rx), tuple(missing), bad, complete)
+                        np.array(got), np.array(rx), max((t for t in rx if t == t), default=math.nan),
+                        tuple(missing), bad, complete)
 
     def encode(self, torque_nm: Sequence[float] | np.ndarray, controlwords: Sequence[int]) -> list[bytes]:
         """The RPDO payloads (order of :attr:`tx_cob_ids`) for joint torques (N*m) and controlwords."""

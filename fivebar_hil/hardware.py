@@ -16,7 +16,6 @@ transmit queue, an interface gone) raises :class:`HardwareFault` from
 """
 from __future__ import annotations
 
-import math
 import time
 from typing import Any
 from dataclasses import dataclass
@@ -180,9 +179,7 @@ class CanopenHardware:
         fb = self.master.io.wait_feedback(deadline)
         self._fb = fb
         self._missing_run = 0 if fb.complete else self._missing_run + 1
-        arrived = [t for t in fb.rx_time.tolist() if t == t]      # NaN: not received
-        t_last = max(arrived) if arrived else math.nan
-        return CycleFeedback(fb.q, fb.qd, fb.torque, fb.strain, fb.complete, t_last, fb.missing,
+        return CycleFeedback(fb.q, fb.qd, fb.torque, fb.strain, fb.complete, fb.last_rx, fb.missing,
                              self._missing_run, fb)
 
     def write(self, tau: np.ndarray) -> float:

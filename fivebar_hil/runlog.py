@@ -495,7 +495,8 @@ class CycleLog:
             while True:
                 t = mono()
                 left = until - t - SLICE_MARGIN_S
-                if self._unfed_count() >= FEED_ROWS:
+                unfed = self._unfed_count()
+                if unfed >= FEED_ROWS:
                     if left < self._feed_cost:
                         self._feed_cost = _decayed(self._feed_cost)
                         return True
@@ -505,7 +506,7 @@ class CycleLog:
                 pending = self.n - self._taken
                 if pending <= 0:
                     return bool(len(self._lines))
-                rows = min(pending, DRAIN_ROWS, FEED_ROWS - self._unfed_count(), int(left / self._row_cost))
+                rows = min(pending, DRAIN_ROWS, FEED_ROWS - unfed, int(left / self._row_cost))
                 if rows < 1:
                     self._row_cost = _decayed(self._row_cost)
                     return True

@@ -385,19 +385,12 @@ class PlantSimulator:
                 d.fault(EMCY_SIMULATION_DIVERGED)
 
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
-        """The frames on the bus, in order (what ``canopen.Network.send_message`` does, without its per-frame
-        notifier check: that is made once, after them)."""
-        net = self.network
-        bus, lock = net.bus, net.send_lock
         for cob_id, data in frames:
             try:
-                msg = can.Message(arbitration_id=cob_id, is_extended_id=cob_id > 0x7FF, data=data)
-                with lock:
-                    bus.send(msg)
+                self.network.send_message(cob_id, data)
             except (can.CanError, OSError) as e:
                 self._send_errors += 1
                 log.warning("TPDO 0x%03X not sent: %s", cob_id, e)
-        net.check()
 
     def _send_raw(self, msg: can.Message) -> bool:
         """One frame on the bus as it is (error frames, the babbler's frames); False if it was refused."""

@@ -90,6 +90,7 @@ def test_tpdos_decoded_to_si(rig, raw):
     assert fb.strain == pytest.approx(-2000 * (5.0 / 32768) / 2500.0, rel=1e-12)
     assert fb.strain_counts == -2000 and not fb.strain_saturated
     assert fb.received.all() and np.all(fb.rx_time >= t_sync) and not fb.stale.any()
+    assert fb.last_rx == fb.rx_time.max()
 
 
 def test_missing_frame_holds_value_and_flags_it(rig, raw):
@@ -108,9 +109,11 @@ def test_missing_frame_holds_value_and_flags_it(rig, raw):
     assert fb.q[0] == pytest.approx(200 * SCALING.rad_per_increment)       # fresh
     assert fb.qd[0] == pytest.approx(50 * SCALING.rad_per_increment)       # held
     assert fb.strain_counts == 5 and math.isnan(fb.rx_time[1]) and io.incomplete_cycles == 1
+    assert fb.last_rx == np.nanmax(fb.rx_time)         # of the frames that came
     io.send_sync()
     fb = io.wait_feedback(time.monotonic() + 0.05)      # nothing at all
     assert fb.statusword_of(0) is None and fb.statusword[0] == 0x0233
+    assert math.isnan(fb.last_rx)
 
 
 def test_before_first_frame_values_are_nan(rig):
