@@ -24,7 +24,17 @@ A controller is any object with a ``step(cycle) -> torques`` method; deriving fr
    for a controller with ``wants_estimate = True``, the Kalman filter's
    joint-1 + modal ``estimate``).  Returns one torque per joint, N*m, as any
    sequence of floats; it acts from the next SYNC (the drives' one-cycle delay).
-5. **a cycle with stale feedback** (a TPDO missing, the gauge saturated, an
+5. **between cycles**, optional ``ahead(reference)``: once a cycle's commands are
+   sent (and once before the first cycle), the :class:`Reference` that the next
+   ``step`` or ``stale`` will receive (the same ``reference.t``).  Work that
+   depends only on the reference (inverse-dynamics feed-forward, reference
+   filters) belongs here: it is then done before that cycle's feedback arrives,
+   not between the feedback and the command.  It must not change what the
+   controller returns: the same torques to the last bit whether ``ahead`` was
+   called or not (replaying a run may not call it), so keep its results keyed
+   by ``reference.t`` and compute them in ``step`` when they are missing.  An
+   exception raised here stops the robot like one raised in ``step``.
+6. **a cycle with stale feedback** (a TPDO missing, the gauge saturated, an
    encoder glitch: at most ``max_missing_cycles - 1`` of them in a row),
    ``stale(cycle) -> torques`` with a :class:`StaleCycle`.  Default: repeat the
    last torque (``cycle.last_torque``); nothing from the bad frame reaches it.

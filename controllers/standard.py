@@ -23,7 +23,7 @@ import numpy as np
 
 from .damping import reference_state
 from .errors import InputError
-from .interface import ControllerBase, ControllerSetup, Cycle, StaleCycle, Torques
+from .interface import ControllerBase, ControllerSetup, Cycle, Reference, StaleCycle, Torques
 from .rigid import PDGravityController, RigidJointController
 
 __all__ = ["DampedRigidController", "JointPDController"]
@@ -117,6 +117,7 @@ class DampedRigidController(ControllerBase):
         self._xi = 0.0                    # integrated joint-1 error (rad*s)
         self._r1: float | None = None     # joint-1 reference at this cycle's SYNC (given one cycle before)
         self._jf = [0.0, 0.0]             # filtered reference jerk (rad/s^3) and its rate: at rest at the start
+        self._ff_memo: tuple | None = None  # the last reference's feed-forward (see _feedforward)
         if self.modal_jerk_hz is not None:
             from scipy.linalg import expm
 
@@ -131,20 +132,37 @@ class DampedRigidController(ControllerBase):
         self._kd1_extra = a                            # 1/s
         self._kp1_extra = 2 * self.joint1_zeta * wn1 * a   # 1/s^2
 
+    def ahead(self, reference: Reference) -> None:
+        """The reference-only part of the step that ``reference`` goes with, before its feedback arrives."""
+        self._feedforward(reference)
+
+    def _feedforward(self, r: Reference) -> tuple:
+        """What a step (or stale cycle) with reference ``r`` needs of it alone, computed once per reference time:
+        (t, q_ref, qd_ref, qdd_ref as lists, friction feed-forward per joint N*m, the 5-bar's joint-1
+        inverse dynamics N*m or None, the filtered joint-1 jerk rad/s^3).  The jerk filter moves on here."""
+        memo = self._ff_memo
+        if memo is not None and memo[0] == r.t:
+            return memo
+        r_q, r_qd, r_qdd = r.q.tolist(), r.qd.tolist(), r.qdd.tolist()
+        vis, cou = self._visc, self._coul
+        ff = [vis[j] * r_qd[j] + cou[j] * math.tanh(r_qd[j] * 100.0) for j in range(self.n)]
+        model = self.setup.model
+        u_ff = (float(model.mass_matrix(r.q)[0, 0]) * r_qdd[0] + float(model.coriolis(r.q, r.qd)[0]) + ff[0]
+                if self.fivebar else None)
+        jerk = self._filtered_jerk(float(r.qddd[0])) if self.damping else 0.0
+        memo = (r.t, r_q, r_qd, r_qdd, ff, u_ff, jerk)
+        self._ff_memo = memo
+        return memo
+
     def step(self, c: Cycle) -> Torques:
         setup = self.setup
         ql, qdl = c.q.tolist(), c.qd.tolist()
         r = c.reference
-        r_q, r_qd, r_qdd = r.q.tolist(), r.qd.tolist(), r.qdd.tolist()
+        _, r_q, r_qd, r_qdd, ff, u_ff, jerk = self._feedforward(r)
         q2, q3 = (ql[1], ql[2]) if self.n > 1 else (0.0, 0.0)
         sched = setup.joint1.at(q2, q3)
         j1 = sched.inertia
-        vis, cou = self._visc, self._coul
-        ff = [vis[j] * r_qd[j] + cou[j] * math.tanh(r_qd[j] * 100.0) for j in range(self.n)]
-        if self.fivebar:
-            u_ff = (float(setup.model.mass_matrix(r.q)[0, 0]) * r_qdd[0] + float(setup.model.coriolis(r.q, r.qd)[0])
-                    + ff[0])
-        else:
+        if u_ff is None:
             u_ff = j1 * r_qdd[0] + ff[0]
         p = self._period
         e1 = ql[0] - self._r1 if self._r1 is not None else 0.0     # joint-1 error at this SYNC (rad)
@@ -158,7 +176,6 @@ class DampedRigidController(ControllerBase):
         if self.damping:
             if c.estimate is None:
                 raise InputError("controller 'default' with damping needs the modal estimate")
-            jerk = self._filtered_jerk(float(r.qddd[0]))
             s_ref = reference_state(self._n_modes + 1, r_q[0], r_qd[0], r_qdd[0], jerk, sched.modal_gain, u_ff)
             u = u_ff - float(sched.gain @ (c.estimate.state - s_ref))
             ki = sched.integral_gain if self.joint1_integral else 0.0
@@ -196,8 +213,7 @@ class DampedRigidController(ControllerBase):
     def stale(self, cycle: StaleCycle) -> Torques:
         """No feedback: repeat the last torque; the integral holds, the reference filter moves on."""
         self._r1 = float(cycle.reference.q[0])
-        if self.damping:
-            self._filtered_jerk(float(cycle.reference.qddd[0]))
+        self._feedforward(cycle.reference)         # the reference filter moves on (once per reference)
         return cycle.last_torque
 
 

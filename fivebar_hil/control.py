@@ -15,8 +15,12 @@ Per cycle (the loop calls :meth:`ControllerHost.update` once per SYNC):
    estimate if it wants it) and returns the joint torques;
 3. checks: the right number of torques, all finite, within the drives' limits;
    a controller that raises stops the run too (:class:`UnsafeCommand`, one line);
-4. the filter predicts with the joint-1 torque just commanded (it acts from the
-   next SYNC, the drives' one-cycle delay).
+4. after the cycle's commands are sent, :meth:`ControllerHost.finish`: the filter
+   predicts with the joint-1 torque just commanded (it acts from the next SYNC, the
+   drives' one-cycle delay), and a controller with an ``ahead(reference)`` method is
+   given the next cycle's reference, so that the work that depends only on the
+   reference (feed-forward) is done before that cycle's feedback arrives.  What lies
+   between the feedback and the command is 1-3 only.
 
 No I/O and no clock: the time is the cycle number times the period.
 """
@@ -232,7 +236,7 @@ class Joint1Tables:
 
     def __init__(self, design: LoopDesign):
         self.design = design
-        self.bank = design.bank
+        self.bank = design.bank.fork()       # its own blend buffer: hosts of one design do not share it
         self.n_modes = design.modes.n_modes
         self._key: tuple[float, float] | None = None
         self._sched: dict[str, np.ndarray] = {}
@@ -309,6 +313,12 @@ class ControllerHost:
             except Exception as e:  # noqa: BLE001 - a controller that cannot prepare: one line, nothing moves
                 raise InputError(f"controller {name!r}: prepare failed: {_one_line(e)}") from None
         self._last: tuple[dict, float, float] | None = None
+        ahead = getattr(controller, "ahead", None)
+        self._ahead: Callable[[Reference], Any] | None = ahead if callable(ahead) else None
+        #: the cycle whose commands are out but whose :meth:`finish` has not run:
+        #: (k, (joint-1 torque N*m, schedule, q2, q3) to predict with or None, its result)
+        self._open: tuple[int, tuple | None, StepResult] | None = None
+        self._ref_memo: tuple[int, Reference] | None = None
         self._ref: tuple[np.ndarray, ...] | None = None
         self._ref_base = 0
         self._n_ref = 0
@@ -361,7 +371,10 @@ class ControllerHost:
         self._n_ref = n_cycles + 2
         self._ref_base = 0
         self._ref = None
+        self._ref_memo = None
+        self._open = None
         self._fill(0, min(self._n_ref, 2 * REF_CHUNK))
+        self._call_ahead(1)          # the first cycle's reference-only work, before the first SYNC
 
     def _fill(self, start: int, end: int) -> None:
         """Precomputed references for SYNCs ``start``..``end - 1``, dropping those before the current cycle."""
@@ -391,16 +404,26 @@ class ControllerHost:
             self._fill(end, min(self._n_ref, end + REF_CHUNK))
 
     def reference(self, k: int) -> Reference:
-        """The reference at SYNC k, t = k*P (precomputed by :meth:`prepare` / :meth:`refill`, else sampled)."""
-        ref = getattr(self, "_ref", None)
+        """The reference at SYNC k, t = k*P (precomputed by :meth:`prepare` / :meth:`refill`, else sampled).
+
+        The last one asked for is kept: :meth:`finish` and the next cycle's controller get the same object.
+        """
+        memo = self._ref_memo
+        if memo is not None and memo[0] == k:
+            return memo[1]
+        ref = self._ref
+        r = None
         if ref is not None:
             i = k - self._ref_base
             if 0 <= i < len(ref[0]):
-                return Reference(k * self.period, ref[0][i], ref[1][i], ref[2][i], ref[3][i])
-        t = k * self.period
-        q, qd, qdd = self.trajectory.sample(t)
-        jerk = _jerk(self.trajectory, np.array([t]), np.atleast_2d(qdd))[0]
-        return Reference(t, q, qd, qdd, jerk)
+                r = Reference(k * self.period, ref[0][i], ref[1][i], ref[2][i], ref[3][i])
+        if r is None:
+            t = k * self.period
+            q, qd, qdd = self.trajectory.sample(t)
+            jerk = _jerk(self.trajectory, np.array([t]), np.atleast_2d(qdd))[0]
+            r = Reference(t, q, qd, qdd, jerk)
+        self._ref_memo = (k, r)
+        return r
 
     # ------------------------------------------------------------------ cycles
     def _estimate(self) -> ModalEstimate:
@@ -409,7 +432,13 @@ class ControllerHost:
         return ModalEstimate(x, self.n_modes, self.estimator.tip_deflection())
 
     def update(self, k: int, q: np.ndarray, qd: np.ndarray, strain: float) -> StepResult:
-        """Cycle k (SYNC at t = k*P) with the SYNC-time measurements (rad, rad/s, strain)."""
+        """Cycle k (SYNC at t = k*P) with the SYNC-time measurements (rad, rad/s, strain): the torques.
+
+        Call :meth:`finish` once they are sent (the result's ``tip_estimate`` is set then); a cycle left
+        unfinished is finished here first, so a caller without a bus may skip it.
+        """
+        if self._open is not None:
+            self.finish()
         ql, qdl = q.tolist(), qd.tolist()
         if not (all(map(math.isfinite, ql)) and all(map(math.isfinite, qdl)) and math.isfinite(strain)):
             raise UnsafeCommand("measurement not finite")
@@ -430,16 +459,48 @@ class ControllerHost:
         qv.flags.writeable = qdv.flags.writeable = False
         cyc = Cycle(k, k * self.period, qv, qdv, float(strain), self.reference(k + 1), est)
         tau = self._call("step", self.controller.step, cyc)
-        sched = self._tables.bank_at(q2, q3)      # the same blend unless the controller asked for another
-        if fast:
-            self.estimator.predict_with(float(tau[0]), sched["ad"], sched["bd"])
-        else:
-            self.estimator.predict(float(tau[0]), q2, q3)
-        self._last = (sched, q2, q3)
-        ref = getattr(self, "_ref", None)
+        ref = self._ref
         i = k - self._ref_base if ref is not None else -1
-        q_ref = ref[0][i] if 0 <= i < len(ref[0]) else self.reference(k).q
-        return StepResult(tau, q_ref, self.estimator.tip_deflection(), s_hat)
+        q_ref = ref[0][i] if ref is not None and 0 <= i < len(ref[0]) else self.reference(k).q
+        out = StepResult(tau, q_ref, math.nan, s_hat)
+        self._open = (k, (float(tau[0]), q2, q3), out)
+        return out
+
+    def finish(self) -> None:
+        """The rest of the cycle whose commands were just sent (between cycles, off the feedback-to-command path).
+
+        The filter predicts one period with the joint-1 torque commanded (scheduled at the cycle's
+        (q2, q3)), the result's ``tip_estimate`` (m) is the predicted tip deflection, and the
+        controller's ``ahead`` gets the reference of the next cycle.  Raises :class:`UnsafeCommand`
+        when ``ahead`` raises.
+        """
+        open_ = self._open
+        if open_ is None:
+            return
+        self._open = None
+        k, pending, out = open_
+        if pending is not None:
+            t1, q2, q3 = pending
+            if self.estimator.mode == "fast":
+                sched = self._tables.bank_at(q2, q3)   # the cycle's blend unless the controller asked for another
+                self.estimator.predict_with(t1, sched["ad"], sched["bd"])
+            else:
+                sched = self._tables.bank_at(q2, q3)
+                self.estimator.predict(t1, q2, q3)
+            self._last = (sched, q2, q3)
+            out.tip_estimate = self.estimator.tip_deflection()
+        self._call_ahead(k + 2)
+
+    def _call_ahead(self, k: int) -> None:
+        """The controller's ``ahead`` with the reference at SYNC ``k`` (that of cycle ``k - 1``'s step)."""
+        ahead = self._ahead
+        if ahead is None:
+            return
+        try:
+            ahead(self.reference(k))
+        except Exception as e:  # noqa: BLE001 - any error of the controller: stop safely, one line, traceback kept
+            raise UnsafeCommand(f"controller {self.name!r} raised in ahead: {_one_line(e)}",
+                                traceback.format_exc()) from None
 
     def hold(self, k: int, tau: np.ndarray) -> StepResult:
         """Cycle k without usable measurements: the controller's ``stale`` decides (default: ``tau`` again).
@@ -448,6 +509,8 @@ class ControllerHost:
         period with the joint-1 torque that acts (no correction), scheduled at the
         configuration of the last good cycle.
         """
+        if self._open is not None:
+            self.finish()
         last = self._last
         t1 = float(tau[0])
         if last is not None:
@@ -465,7 +528,9 @@ class ControllerHost:
             cyc = StaleCycle(k, k * self.period, self.reference(k + 1), last_tau,
                              self._estimate() if self.wants_estimate else None)
             out = self._call("stale", fn, cyc)
-        return StepResult(out, self.reference(k).q, self.estimator.tip_deflection(), self.estimator.x.copy())
+        res = StepResult(out, self.reference(k).q, self.estimator.tip_deflection(), self.estimator.x.copy())
+        self._open = (k, None, res)            # finish: the controller's ahead for the next cycle
+        return res
 
 
 def _jerk(trajectory: Any, ts: np.ndarray, qdd: np.ndarray) -> np.ndarray:

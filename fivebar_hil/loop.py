@@ -381,6 +381,12 @@ class ControlLoop:
                 t_cmp = time.monotonic()
                 t_cmd = self.hw.write(out.tau)
                 last_tau = out.tau
+                try:
+                    self.mgr.finish()              # the filter's predict, the controller's ahead: commands are out
+                except UnsafeCommand as e:
+                    res.traceback = e.traceback
+                    res.stop(Fault(FaultKind.COMMAND, e.reason, t=t_run))
+                    break
                 if refill is not None:
                     refill(k)                      # references of later cycles, after the commands are out
                 if pacer is None and flush is not None:

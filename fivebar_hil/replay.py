@@ -345,6 +345,12 @@ def replay(run_dir: Path, *, controller: str | None = None, controller_params: d
         frames = dict(zip(io.tx_cob_ids, io.encode(tau, [CW_ENABLE_OPERATION] * n)))
         for j, ((cid, codec, pos), _) in enumerate(torque_rpdo):
             rep_t[k, j] = codec.decode(frames[cid])[pos] * scale[j]
+        try:
+            host.finish()               # the filter's predict and the controller's ahead, as in the live loop
+        except UnsafeCommand as e:
+            notes.append(f"cycle {k}: the controller failed after its command: {e.reason}")
+            rec_t, rep_t, raw_t, held = rec_t[:k + 1], rep_t[:k + 1], raw_t[:k + 1], held[:k + 1]
+            break
         host.refill(k)                  # references of later cycles, in the chunks of the live loop
     res = ReplayResult(rec_t, rep_t, raw_t, held, float(tolerance), name, int(start), notes=notes,
                        ambiguous=ambiguous)

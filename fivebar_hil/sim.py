@@ -358,6 +358,11 @@ def simulate(config: str | RobotConfig | None = None, *, plant_config: str | Rob
             if fault is not None:
                 res.stop(dataclasses.replace(fault, t=round((s0 + k) * P, 9)))
                 break
+            try:
+                manager.finish()        # the filter's predict and the controller's ahead, as after the RPDOs live
+            except UnsafeCommand as e:
+                res.stop(Fault(FaultKind.COMMAND, e.reason, t=round((s0 + k) * P, 9)))
+                break
             tl = out.tau.tolist()
             tau_cmd = last_tau = out.tau
             row = [k * P, k, 0.0, nan, nan, nan, 0, 0 if bad is None else 1]

@@ -17,6 +17,8 @@ acting now, s_k = [z_k, z'_k, u_{k-1}], and
 """
 from __future__ import annotations
 
+import copy
+
 import bisect
 from dataclasses import dataclass, field
 from typing import Callable
@@ -204,6 +206,14 @@ class ScheduleBank:
 
     def _split(self, v: np.ndarray) -> dict[str, np.ndarray]:
         return {name: v[sl].reshape(shape) for name, sl, shape in self.layout}
+
+    def fork(self) -> "ScheduleBank":
+        """The same tables with an output buffer of its own: another user's blends do not overwrite its views."""
+        f = copy.copy(self)
+        if not self._single:
+            f._out = np.empty_like(self._out)
+            f._views = f._split(f._out)
+        return f
 
     def at(self, q2: float, q3: float) -> dict[str, np.ndarray]:
         if self._single:

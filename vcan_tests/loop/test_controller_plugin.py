@@ -308,3 +308,65 @@ def test_a_registered_controller_is_looked_up_once_per_process(monkeypatch):
     with pytest.raises(control.InputError, match="not a registered controller"):
         control.resolve_controller("no-such-controller")
     assert calls == [1, 1]                           # an unknown name is looked up again (it may be installed)
+
+
+AHEAD = '''
+from controllers.standard import JointPDController
+
+EVENTS = []
+
+
+class Ahead(JointPDController):
+    """The PD law; records when its ahead and step run, and raises in ahead at ``fail_at`` (a reference time)."""
+
+    def __init__(self, fail_at=-1.0, **kw):
+        super().__init__(**kw)
+        self.fail_at = fail_at
+
+    def ahead(self, reference):
+        EVENTS.append(("ahead", round(reference.t, 9)))
+        if abs(reference.t - self.fail_at) < 1e-9:
+            raise LookupError("no feed-forward table here")
+
+    def step(self, cycle):
+        EVENTS.append(("step", round(cycle.reference.t, 9)))
+        return super().step(cycle)
+'''
+
+
+def test_ahead_runs_after_the_cycles_rpdos_with_the_next_steps_reference(tmp_path, monkeypatch):
+    """In a run the controller's ahead comes after the cycle's RPDOs are sent and before the next SYNC, with the
+    reference the next step receives; one raising there stops the robot with the reason in one line."""
+    from fivebar_hil import hardware
+
+    (tmp_path / "aheadctl.py").write_text(AHEAD)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import aheadctl
+
+    events = aheadctl.EVENTS
+    sync, write = hardware.CanopenHardware.sync, hardware.CanopenHardware.write
+    monkeypatch.setattr(hardware.CanopenHardware, "sync", lambda self: (events.append(("sync",)), sync(self))[1])
+    monkeypatch.setattr(hardware.CanopenHardware, "write",
+                        lambda self, tau: (events.append(("rpdo",)), write(self, tau))[1])
+    rc, s, err, d = _run(tmp_path, "ahead", "--controller", "aheadctl:Ahead", "--duration", "0.2",
+                         "--trajectory", "hold")
+    assert rc == 0 and s["cycles"] == 100, err
+    cycles = events[events.index(("ahead", round(P, 9))):]    # from the loop's preparation on
+    k = 0
+    i = 1
+    while k < 99:
+        # SYNC k -> step (reference at SYNC k + 1) -> RPDOs -> ahead (reference at SYNC k + 2)
+        assert cycles[i:i + 4] == [("sync",), ("step", round((k + 1) * P, 9)), ("rpdo",),
+                                   ("ahead", round((k + 2) * P, 9))], (k, cycles[i:i + 4])
+        i += 4
+        k += 1
+    events.clear()
+    cfg = tmp_path / "robot.toml"
+    cfg.write_text(f'base = "fivebar"\n[controller]\nname = "aheadctl:Ahead"\nfail_at = {60 * P}\n')
+    rc, s, err, d = _run(tmp_path, "ahead-fails", "--config", str(cfg), "--duration", "1", "--trajectory", "hold")
+    reason = "controller 'aheadctl:Ahead' raised in ahead: LookupError: no feed-forward table here"
+    assert rc == 1 and s["stopped_by"] == reason and s["faults"][0]["kind"] == "command"
+    assert s["stop_time_s"] == pytest.approx(s["loop_start_s"] + 58 * P)   # ahead of cycle 59 ran after cycle 58
+    assert "Traceback" not in err and s["safe_stop"]["complete"] is True
+    assert "LookupError" in (d / "error.txt").read_text()
