@@ -62,12 +62,20 @@ CW_ENABLE_OPERATION = 0x000F
 CW_FAULT_RESET = 0x0080
 
 
-def decode_statusword(statusword: int) -> State:
-    """The power state shown by a statusword."""
+def _match_statusword(statusword: int) -> State:
     for mask, value, state in _SW_PATTERNS:
         if statusword & mask == value:
             return state
     return State.NOT_READY_TO_SWITCH_ON
+
+
+#: the state of each value of statusword bits 0-6 (the only bits the patterns look at): read every cycle
+_SW_TABLE = tuple(_match_statusword(bits) for bits in range(0x80))
+
+
+def decode_statusword(statusword: int) -> State:
+    """The power state shown by a statusword (bits 0-3, 5 and 6; CiA 402 table 30)."""
+    return _SW_TABLE[statusword & 0x7F]
 
 
 def statusword_for(state: State, extra: int = 0) -> int:

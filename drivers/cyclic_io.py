@@ -409,11 +409,14 @@ class CyclicIO:
         self._sync_time = t
         return t
 
-    def wait_feedback(self, deadline: float) -> Feedback:
-        """Wait until all expected TPDOs of this cycle arrived or ``deadline`` (monotonic s) passed; decode."""
+    def wait_feedback(self, deadline: float, timers: bool = True) -> Feedback:
+        """Wait until all expected TPDOs of this cycle arrived or ``deadline`` (monotonic s) passed; decode.
+
+        ``timers``: a receiver read by this thread runs its due timers (the master heartbeat) while it waits;
+        ``False`` leaves them to the caller (after the cycle's commands)."""
         receiver = self.receiver
         if receiver is not None and receiver.reads_here():
-            receiver.poll(deadline, self._complete)
+            receiver.poll(deadline, self._complete, timers)
         else:
             left = deadline - time.monotonic()
             if left > 0 and not self._event.is_set():

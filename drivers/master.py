@@ -404,6 +404,8 @@ class Master:
         rx = self.receiver
         if rx is not None and rx.reads_here():
             rx.drain()                 # what came in since this thread last read the bus
+        if now is None:
+            now = self.clock.now()     # one reading for both checks
         self.peers.poll(now)
         bus = self.bus_errors.check(now)
         if bus is not None:

@@ -32,7 +32,9 @@ of two ways:
 
 Timers (:meth:`BusReceiver.add_timer`, e.g. the master heartbeat) are run by
 whichever thread reads the bus, on their own schedule: the receiver thread, or
-the loop's thread while it waits for frames or for its next slot.
+the loop's thread while it waits for frames or for its next slot.  A real-time
+loop keeps them out of the wait for a cycle's feedback (``poll(..., timers=False)``)
+and runs them once its commands are out (:meth:`BusReceiver.run_timers`).
 """
 from __future__ import annotations
 
@@ -342,10 +344,11 @@ class BusReceiver:
                 except Exception:  # noqa: BLE001 - the trace must not stop the loop
                     pass
 
-    def poll(self, deadline: float, until: Callable[[], bool] | None = None) -> bool:
+    def poll(self, deadline: float, until: Callable[[], bool] | None = None, timers: bool = True) -> bool:
         """Receive and dispatch frames until ``until()`` is true or ``deadline`` (monotonic s) passed.
 
-        Runs the timers on the way.  Returns ``until()`` (True without it when the deadline came).
+        Runs the timers on the way (``timers``; else the caller runs them).  Returns ``until()`` (True
+        without it when the deadline came).
         """
         recv = self.bus.recv
         dispatch = self.dispatch
@@ -354,7 +357,7 @@ class BusReceiver:
             if until is not None and until():
                 return True
             now = mono()
-            nxt = self.run_timers(now) if self._timers else float("inf")
+            nxt = self.run_timers(now) if timers and self._timers else float("inf")
             left = min(deadline, nxt) - now
             if left <= 0 and now >= deadline:
                 return until is None or until()

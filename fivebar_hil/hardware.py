@@ -144,6 +144,8 @@ class CanopenHardware:
         self._zero = np.zeros(self.n)
         self._nodes = [d.node_id for d in master.drives]
         self.stop_report: SafeStopReport | None = None
+        #: the bus's timers (the master heartbeat) run after each cycle's RPDOs, not in its feedback wait
+        self._timers_after_write = False
 
     def start(self, enable_timeout: float = 3.0, lockstep: bool = False, holding_torque=None) -> None:
         """Start-up of every device and the power sequence to OPERATION ENABLED.
@@ -176,7 +178,7 @@ class CanopenHardware:
             raise HardwareFault(Fault(FaultKind.BUS, f"bus: SYNC not sent ({_one_line(e)})")) from e
 
     def read(self, deadline: float) -> CycleFeedback:
-        fb = self.master.io.wait_feedback(deadline)
+        fb = self.master.io.wait_feedback(deadline, timers=not self._timers_after_write)
         self._fb = fb
         self._missing_run = 0 if fb.complete else self._missing_run + 1
         return CycleFeedback(fb.q, fb.qd, fb.torque, fb.strain, fb.complete, fb.last_rx, fb.missing,
@@ -187,15 +189,25 @@ class CanopenHardware:
         cws = self.master.controlwords(self._fb)
         powered = all(p.operation_enabled for p in self.master.power)
         try:
-            return self.master.io.send_commands(tau if powered else self._zero, cws)
+            t = self.master.io.send_commands(tau if powered else self._zero, cws)
         except can.CanError as e:
             raise HardwareFault(Fault(FaultKind.BUS, f"bus: RPDO not sent ({_one_line(e)})")) from e
+        if self._timers_after_write:
+            rx = self.master.receiver
+            if rx is not None and rx.reads_here():
+                rx.run_timers(time.monotonic())
+        return t
 
-    def begin_cycles(self) -> None:
-        """The loop's thread reads the bus from now on (no thread hand-off between SYNC and the RPDOs)."""
+    def begin_cycles(self, realtime: bool = False) -> None:
+        """The loop's thread reads the bus from now on (no thread hand-off between SYNC and the RPDOs).
+
+        ``realtime``: the bus's timers (the master heartbeat) run right after each cycle's RPDOs and while
+        the loop waits for its next slot, never between a SYNC and the RPDOs."""
         self.master.begin_cycles()
+        self._timers_after_write = bool(realtime)
 
     def end_cycles(self) -> None:
+        self._timers_after_write = False
         self.master.end_cycles()
 
     def idle(self, until: float) -> None:

@@ -294,7 +294,7 @@ class ControlLoop:
         res.conditions = enter_realtime() if self.realtime else None
         begin = getattr(self.hw, "begin_cycles", None)
         if begin is not None:
-            begin()                                   # the loop's thread reads the bus from here on
+            begin(realtime=self.realtime)             # the loop's thread reads the bus from here on
         pacer = Pacer(P) if self.realtime else None  # t0 after the GC freeze, not before
         # the plant's truth after cycle k's step is the state at SYNC k+1: keep it for the next row
         truth = self.hw.truth()

@@ -104,6 +104,35 @@ def test_receiver_threaded_then_driven_serves_every_listener():
         peer.shutdown()
 
 
+def test_a_poll_without_timers_leaves_a_due_timer_to_the_caller():
+    """The loop's wait for a cycle's feedback (``timers=False``) runs no timer, however overdue; the frames still
+    go to their handlers; the timer runs when the caller calls run_timers (after the cycle's RPDOs)."""
+    ch = f"rx-{uuid.uuid4().hex[:8]}"
+    bus = can.Bus(interface="virtual", channel=ch)
+    peer = can.Bus(interface="virtual", channel=ch)
+    rx = BusReceiver(bus, timeout=0.02)
+    ran, fast = [], []
+    rx.add_timer(1e-4, ran.append)
+    rx.set_fast(0x181, lambda msg, now: fast.append(msg.arbitration_id))
+    rx.drive()
+    try:
+        time.sleep(0.01)                                 # the timer is 100 periods overdue
+        for _ in range(3):
+            peer.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x00"))
+        assert rx.poll(time.monotonic() + 5, lambda: len(fast) == 3, timers=False)
+        assert ran == []
+        rx.run_timers(time.monotonic())
+        assert len(ran) == 1
+        peer.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=b"\x00"))
+        time.sleep(0.01)
+        assert rx.poll(time.monotonic() + 5, lambda: len(fast) == 4)     # the default: timers on the way
+        assert len(ran) == 2
+    finally:
+        rx.stop()
+        bus.shutdown()
+        peer.shutdown()
+
+
 @pytest.mark.parametrize("name", ["SocketcanBus"])
 def test_kernel_broadcast_manager_on_socketcan(name):
     """On SocketCAN the heartbeat goes to the kernel's broadcast manager (send_periodic), not to a thread."""

@@ -60,3 +60,27 @@ def test_fault_reset_needs_rising_edge():
     assert next_state(State.FAULT, Command.FAULT_RESET) is State.SWITCH_ON_DISABLED
     assert next_state(State.FAULT, Command.ENABLE_OPERATION) is State.FAULT
     assert controlword_towards(State.FAULT, previous=CW_FAULT_RESET) == 0
+
+
+# CiA 402 (IEC 61800-7-201) table of the statusword's state coding, bits 15..0 ("x": any)
+_CIA402_STATES = [
+    ("xxxxxxxxx0xx0000", State.NOT_READY_TO_SWITCH_ON),
+    ("xxxxxxxxx1xx0000", State.SWITCH_ON_DISABLED),
+    ("xxxxxxxxx01x0001", State.READY_TO_SWITCH_ON),
+    ("xxxxxxxxx01x0011", State.SWITCHED_ON),
+    ("xxxxxxxxx01x0111", State.OPERATION_ENABLED),
+    ("xxxxxxxxx00x0111", State.QUICK_STOP_ACTIVE),
+    ("xxxxxxxxx0xx1111", State.FAULT_REACTION_ACTIVE),
+    ("xxxxxxxxx0xx1000", State.FAULT),
+]
+
+
+def test_every_statusword_decodes_as_the_cia402_table_says():
+    """All 65536 statuswords against the standard's patterns (a word that matches none: not ready)."""
+    def matches(sw, pattern):
+        return all(c == "x" or int(c) == (sw >> (15 - i)) & 1 for i, c in enumerate(pattern))
+
+    for sw in range(1 << 16):
+        want = [s for p, s in _CIA402_STATES if matches(sw, p)]
+        assert len(want) <= 1
+        assert decode_statusword(sw) is (want[0] if want else State.NOT_READY_TO_SWITCH_ON), hex(sw)

@@ -149,3 +149,32 @@ def test_a_cycle_is_one_deadline_miss_however_many_deadlines_it_missed(capsys, t
     assert len(missing) >= 4, len(missing)                 # 5 SYNCs of dropped TPDOs (a late answer may fill one)
     assert out["deadline_misses"] == sum(int(r["miss"]) for r in rows) <= len(rows)
     assert all(r["miss"] == "1" for r in missing)
+
+
+def test_the_master_heartbeat_goes_out_after_a_cycles_rpdos_never_inside_it(capsys, tmp_path):
+    """In a real-time run the master's heartbeat (0x700 + master node) is sent after the cycle's RPDOs or while
+    the loop waits for its next slot, never between a SYNC and its RPDOs: bus order in can.log (the master's
+    own frames as it sent them).  It still goes out every heartbeat period."""
+    import can
+
+    cfg = load_config()
+    rate = 1000                                        # the feedback wait is a large share of the period
+    rc = main(["run", "--realtime", "--rate", str(rate), "--trajectory", "hold", "--duration", "2",
+               "--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0", "--log-dir", str(tmp_path / "r"), "--json", "--no-plots"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and out["stopped_by"] == "completed", out
+    msgs = list(can.LogReader(str(tmp_path / "r" / "can.log")))
+    hb_id = 0x700 + cfg.bus.master_node_id
+    shared = 0x210                                     # the default layout's shared RPDO: the three torques
+    syncs = [i for i, m in enumerate(msgs) if m.arbitration_id == 0x80]
+    rpdos = [i for i, m in enumerate(msgs) if m.arbitration_id == shared]
+    beats = [i for i, m in enumerate(msgs) if m.arbitration_id == hb_id]
+    loop = out["loop_start_s"] * rate                  # SYNCs of the start-up before the loop's first
+    first, last = syncs[int(round(loop)) + 2], syncs[-30]   # inside the loop (the safe stop is at the end)
+    inside = [b for b in beats if first < b < last]
+    cycles_inside = sum(1 for i in syncs if first < i < last)
+    expected = cycles_inside / rate / (cfg.bus.heartbeat_ms / 1000)  # one every heartbeat period
+    assert len(inside) >= 0.8 * expected - 1, (len(inside), expected)
+    for b in inside:
+        s = max(i for i in syncs if i < b)              # the SYNC before the heartbeat
+        assert any(s < r < b for r in rpdos), f"heartbeat at frame {b} between SYNC {s} and its RPDO"
