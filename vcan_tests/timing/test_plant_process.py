@@ -160,7 +160,8 @@ def test_the_master_heartbeat_goes_out_after_a_cycles_rpdos_never_inside_it(caps
     cfg = load_config()
     rate = 1000                                        # the feedback wait is a large share of the period
     rc = main(["run", "--realtime", "--rate", str(rate), "--trajectory", "hold", "--duration", "2",
-               "--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0", "--log-dir", str(tmp_path / "r"), "--json", "--no-plots"])
+               "--max-missing-cycles", "1000", "--plant-late-rpdo-limit", "0", "--log-dir", str(tmp_path / "r"),
+               "--json", "--no-plots"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and out["stopped_by"] == "completed", out
     msgs = list(can.LogReader(str(tmp_path / "r" / "can.log")))
