@@ -3,8 +3,11 @@
 ``python -m fivebar_hil.bench`` prints (and ``--json`` emits) each figure:
 
 * ``compute``: the loop's per-cycle compute (estimator + damping + rigid
-  controller + checks, :meth:`ControllerHost.update`) against filterpy's bare
-  ``predict`` + ``update`` on the same joint-1 + modal model; ratio = ours / filterpy;
+  controller + checks, :meth:`ControllerHost.update` and :meth:`ControllerHost.finish`)
+  along the default move against filterpy's bare ``predict`` + ``update`` on the same
+  joint-1 + modal model; ratio = ours / filterpy; ``feedback_to_command_us`` is the
+  part between a cycle's feedback and its command (``update`` alone: ``finish`` runs
+  after the RPDOs);
 * ``model``: simulating 10 s of the full flexible 5-bar model (3 modes) with the
   plant's fixed-step integrator, as CPU seconds and the real-time factor;
 * ``pacer``: the pacer alone (absolute schedule, sleep then spin, SCHED_FIFO/affinity/GC
@@ -68,9 +71,27 @@ def compute_ratio(n: int = 3000) -> dict:
     rng = np.random.default_rng(0)
     strains = 1e-6 * rng.standard_normal(n)
 
+    refs = [np.asarray(mgr.reference(k).q, dtype=float) for k in range(n)]   # along the move: the
+    qs = [r + 1e-4 for r in refs]                                           # feed-forward changes
+
     def ours(m: int) -> None:
+        mgr.prepare(n + 2)
         for k in range(m):
-            mgr.update(k, q0, qd, strains[k])
+            mgr.update(k, qs[k], qd, strains[k])
+            mgr.finish()
+            mgr.refill(k)
+
+    def update_only(m: int) -> float:
+        mgr.prepare(n + 2)
+        spent = 0.0
+        clock = time.perf_counter
+        for k in range(m):
+            t0 = clock()
+            mgr.update(k, qs[k], qd, strains[k])
+            spent += clock() - t0
+            mgr.finish()
+            mgr.refill(k)
+        return spent
 
     est = design.estimator
     kf = KalmanFilter(dim_x=est.c.shape[1], dim_z=2, dim_u=1)
@@ -86,7 +107,9 @@ def compute_ratio(n: int = 3000) -> dict:
 
     t_ours = _best_of(ours, n)
     t_bare = _best_of(bare, n)
-    return {"compute_us": t_ours * 1e6, "filterpy_predict_update_us": t_bare * 1e6, "ratio": t_ours / t_bare}
+    t_path = min(update_only(n) for _ in range(5)) / n
+    return {"compute_us": t_ours * 1e6, "feedback_to_command_us": t_path * 1e6,
+            "filterpy_predict_update_us": t_bare * 1e6, "ratio": t_ours / t_bare}
 
 
 def model_speed(seconds: float = 10.0) -> dict:
@@ -189,8 +212,9 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res))
     else:
         c, m = res["compute"], res["model"]
-        print(f"per-cycle compute {c['compute_us']:.1f} us vs filterpy predict+update "
-              f"{c['filterpy_predict_update_us']:.1f} us: ratio {c['ratio']:.2f}")
+        print(f"per-cycle compute {c['compute_us']:.1f} us ({c['feedback_to_command_us']:.1f} us of it between "
+              f"feedback and command) vs filterpy predict+update {c['filterpy_predict_update_us']:.1f} us: "
+              f"ratio {c['ratio']:.2f}")
         print(f"full model, {m['modes']} modes: {m['simulated_s']:.0f} s simulated in {m['cpu_s']:.3f} s CPU "
               f"({m['realtime_factor']:.0f}x real time)")
         pc = res["pacer"]
