@@ -168,12 +168,12 @@ def test_a_syncs_tpdos_go_out_node_by_node(sim_and_master):
     seen: list[list[int]] = []
     encode = sim.gauge.tpdo_frames
 
-    def spy(now: float = 0.0, ahead=()):
+    def spy(now: float = 0.0):
         ids = []
         while (msg := observer.recv(0.0)) is not None:
             ids.append(msg.arbitration_id)
         seen.append(ids)
-        return encode(now, ahead)
+        return encode(now)
     sim.gauge.tpdo_frames = spy
     try:
         for _ in range(3):
