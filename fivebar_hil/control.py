@@ -316,7 +316,7 @@ class ControllerHost:
         ahead = getattr(controller, "ahead", None)
         self._ahead: Callable[[Reference], Any] | None = ahead if callable(ahead) else None
         #: the cycle whose commands are out but whose :meth:`finish` has not run:
-        #: (k, (joint-1 torque N*m, schedule, q2, q3) to predict with or None, its result)
+        #: (k, (joint-1 torque N*m, q2 rad, q3 rad) to predict with, or None, its result)
         self._open: tuple[int, tuple | None, StepResult] | None = None
         self._ref_memo: tuple[int, Reference] | None = None
         self._ref: tuple[np.ndarray, ...] | None = None
@@ -481,11 +481,10 @@ class ControllerHost:
         k, pending, out = open_
         if pending is not None:
             t1, q2, q3 = pending
+            sched = self._tables.bank_at(q2, q3)       # the cycle's blend unless the controller asked for another
             if self.estimator.mode == "fast":
-                sched = self._tables.bank_at(q2, q3)   # the cycle's blend unless the controller asked for another
                 self.estimator.predict_with(t1, sched["ad"], sched["bd"])
             else:
-                sched = self._tables.bank_at(q2, q3)
                 self.estimator.predict(t1, q2, q3)
             self._last = (sched, q2, q3)
             out.tip_estimate = self.estimator.tip_deflection()
