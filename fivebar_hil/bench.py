@@ -74,14 +74,8 @@ def compute_ratio(n: int = 3000) -> dict:
     refs = [np.asarray(mgr.reference(k).q, dtype=float) for k in range(n)]   # along the move: the
     qs = [r + 1e-4 for r in refs]                                           # feed-forward changes
 
-    def ours(m: int) -> None:
-        mgr.prepare(n + 2)
-        for k in range(m):
-            mgr.update(k, qs[k], qd, strains[k])
-            mgr.finish()
-            mgr.refill(k)
-
-    def update_only(m: int) -> float:
+    def ours(m: int) -> float:
+        """``m`` whole cycles; returns the time spent in ``update`` (between feedback and command, s)."""
         mgr.prepare(n + 2)
         spent = 0.0
         clock = time.perf_counter
@@ -107,7 +101,7 @@ def compute_ratio(n: int = 3000) -> dict:
 
     t_ours = _best_of(ours, n)
     t_bare = _best_of(bare, n)
-    t_path = min(update_only(n) for _ in range(5)) / n
+    t_path = min(ours(n) for _ in range(5)) / n
     return {"compute_us": t_ours * 1e6, "feedback_to_command_us": t_path * 1e6,
             "filterpy_predict_update_us": t_bare * 1e6, "ratio": t_ours / t_bare}
 

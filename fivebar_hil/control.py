@@ -437,8 +437,7 @@ class ControllerHost:
         Call :meth:`finish` once they are sent (the result's ``tip_estimate`` is set then); a cycle left
         unfinished is finished here first, so a caller without a bus may skip it.
         """
-        if self._open is not None:
-            self.finish()
+        self.finish()
         ql, qdl = q.tolist(), qd.tolist()
         if not (all(map(math.isfinite, ql)) and all(map(math.isfinite, qdl)) and math.isfinite(strain)):
             raise UnsafeCommand("measurement not finite")
@@ -508,8 +507,7 @@ class ControllerHost:
         period with the joint-1 torque that acts (no correction), scheduled at the
         configuration of the last good cycle.
         """
-        if self._open is not None:
-            self.finish()
+        self.finish()
         last = self._last
         t1 = float(tau[0])
         if last is not None:

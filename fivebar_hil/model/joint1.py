@@ -17,9 +17,8 @@ acting now, s_k = [z_k, z'_k, u_{k-1}], and
 """
 from __future__ import annotations
 
-import copy
-
 import bisect
+import copy
 from dataclasses import dataclass, field
 from typing import Callable
 
