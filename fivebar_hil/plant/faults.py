@@ -366,7 +366,7 @@ def _babbler(inj: "FaultInjector", lv: "_Live") -> None:
             due = int((time.perf_counter() - t0) * rate) + 1
             if due - sent > backlog_max:
                 sent = due - backlog_max                # frames the babbler never got out
-            while sent < due:
+            while sent < due and lv.on.is_set():        # a backlog is not sent after the fault's end
                 n = rng.randrange(9)
                 msg = can.Message(arbitration_id=rng.randrange(0x800), is_extended_id=False,
                                   data=bytes(rng.randrange(256) for _ in range(n)), timestamp=time.time())
