@@ -207,6 +207,11 @@ class SimulatedDrive(SimulatedNode):
         self._update_statusword()
 
     # ------------------------------------------------------------------ cyclic sampling
+    def sampled(self, q: float, qd: float) -> dict[tuple[int, int], int]:
+        """The encoder's raw values for joint angle ``q`` (rad) and velocity ``qd`` (rad/s): what :meth:`sample`
+        stores besides the torque actual."""
+        return {_KEY["POSITION_ACTUAL"]: self.encoder.position(q), _KEY["VELOCITY_ACTUAL"]: self.encoder.velocity(qd)}
+
     def sample(self, q: float, qd: float) -> None:
         """Feedback at the SYNC instant: joint angle ``q`` (rad), velocity ``qd`` (rad/s)."""
         v = self.values

@@ -49,3 +49,7 @@ class SimulatedGauge(SimulatedNode):
     def sample(self, strain: float) -> None:
         """One conversion of the true surface strain (-) at the SYNC instant."""
         self.values[COUNTS] = self.sensor.sample(strain)
+
+    def set_counts(self, counts: int) -> None:
+        """The SYNC's conversion, made ahead of it (``sensor.sample`` of the strain it will see), as the sample."""
+        self.values[COUNTS] = counts

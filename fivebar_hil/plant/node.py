@@ -706,10 +706,35 @@ class SimulatedNode:
         """The sync window 0x1007 (us, 0 = none)."""
         return self._comm_read(Obj.SYNC_WINDOW) if Obj.SYNC_WINDOW in self.od else 0
 
-    def tpdo_frames(self, now: float = 0.0) -> list[tuple[int, bytes]]:
+    def sampled_tpdos(self, sampled: dict[tuple[int, int], int]) -> list[tuple[_Pdo, int, bytes]]:
+        """The TPDOs of the next SYNC that can be encoded ahead of it: sent at every SYNC (type 1) and mapping
+        only objects in ``sampled`` (the raw values the next SYNC will sample), as ``(pdo, cob_id, data)``;
+        none unless OPERATIONAL (or when crashed)."""
+        if self.crashed or self.nmt_state is not NmtState.OPERATIONAL:
+            return []
+        out = []
+        for p in self._tpdos:
+            keys = p.codec.keys
+            if p.valid and p.trans_type == 1 and all(k in sampled for k in keys):
+                out.append((p, p.cob_id, p.codec.encode(*[sampled[k] for k in keys])))
+        return out
+
+    def holds(self, prepared: list[tuple[_Pdo, int, bytes]]) -> bool:
+        """TPDOs encoded ahead (:meth:`sampled_tpdos`) are still this node's to send: OPERATIONAL, not crashed,
+        the same PDOs (a new mapping makes new ones) with the same COB-ID and type."""
+        if self.crashed or self.nmt_state is not NmtState.OPERATIONAL:
+            return False
+        tpdos = self._tpdos
+        return all(p.valid and p.cob_id == cob and p.trans_type == 1 and any(p is t for t in tpdos)
+                   for p, cob, _ in prepared)
+
+    def tpdo_frames(self, now: float = 0.0, ahead: list[tuple[_Pdo, int, bytes]] | tuple = ()) \
+            -> list[tuple[int, bytes]]:
         """The TPDOs due at this SYNC, as ``(cob_id, data)``; none unless OPERATIONAL (or when crashed).
 
-        ``now``: the plant clock of this SYNC (s), for the inhibit time and event timer of event-driven TPDOs.
+        ``now``: the plant clock of this SYNC (s), for the inhibit time and event timer of event-driven TPDOs;
+        ``ahead``: TPDOs of this SYNC encoded ahead of it (:meth:`sampled_tpdos`, checked with :meth:`holds`):
+        counted as sent with their data, and not in the list.
         """
         if self.crashed or self.nmt_state is not NmtState.OPERATIONAL:
             return []
@@ -718,6 +743,13 @@ class SimulatedNode:
         for p in self._tpdos:
             if not p.valid:
                 continue
+            if ahead:
+                done = next((data for q, _, data in ahead if q is p), None)
+                if done is not None:
+                    p.sync_count = 0
+                    p.last_data = done
+                    self.counters.tpdos += 1
+                    continue
             if 1 <= p.trans_type <= 240:
                 p.sync_count += 1
                 if p.sync_count < p.trans_type:

@@ -22,6 +22,15 @@ nodes 1-3; single link: node 1) and the :class:`~.gauge.SimulatedGauge` (node 4)
    torques and the brakes of the step are those of SYNC ``k`` either way, so the result
    does not depend on when it is computed.
 
+Encoded ahead (not in lockstep, without faults and TPDO delay): once a step is integrated, the
+state at the next SYNC is known, so the sensors are sampled for it then (the gauge's noise drawn
+then: one conversion per SYNC either way) and every TPDO sent at every SYNC that maps only those
+samples (position and velocity actual; the strain) is encoded.  The next SYNC sends these
+before anything else, drives first, then runs steps 1-2 for the rest (statuswords,
+event-driven TPDOs); a node whose NMT state or PDO mapping changed meanwhile gets its frames
+encoded at the SYNC as above.  The frames' content is the same either way; only a SYNC's
+statusword or event-driven TPDOs now follow its sampled ones.
+
 So a run is deterministic for a given seed and goes as fast as the master sends SYNCs.
 The harness (running the plant in its own process, on a ``virtual`` bus) reads the true
 state with :meth:`PlantSimulator.truth`; :meth:`PlantSimulator.counters` gives the
@@ -63,7 +72,7 @@ from drivers.objects import SYNC_COB_ID
 from ..config import RobotConfig
 from .drive import SimulatedDrive
 from .faults import FaultInjector, FaultSpec, check_targets
-from .gauge import SimulatedGauge
+from .gauge import COUNTS, SimulatedGauge
 from .guard import GuardedListener, WatchedReceive
 from .node import SimulatedNode, counters_sum
 from .physics import make_mechanics
@@ -186,6 +195,10 @@ class PlantSimulator:
         self.late_rpdo_limit = late_rpdo_limit
         self.faults = faults
         self.lockstep = bool(lockstep)
+        #: encode the next SYNC's sampled TPDOs once its state is known (see the module docstring)
+        self.ahead = not self.lockstep and not faults and self.tpdo_delay == 0
+        #: what was encoded ahead for the next SYNC: ({node id: [(pdo, cob_id, data)]}, the gauge's counts)
+        self._ahead: tuple[dict[int, list], int] | None = None
         if self.lockstep:
             for n in self.nodes:
                 n.run_clock = self._run_clock
@@ -316,6 +329,16 @@ class PlantSimulator:
                     n.bad_sync()
             return
         self._step_pending()
+        ahead, self._ahead = self._ahead, None
+        ready: dict[int, list] = {}
+        if ahead is not None:                         # the sampled TPDOs before anything else
+            early: list[tuple[int, bytes]] = []
+            for n in self.nodes:
+                pp = ahead[0].get(n.id)
+                if pp and n.holds(pp):
+                    ready[n.id] = pp
+                    early += [(cob, data) for _, cob, data in pp]
+            self._send(early)
         self.injector.at_sync(self._clock)
         self._syncs += 1
         live = [n for n in self.nodes if not n.crashed]
@@ -331,11 +354,15 @@ class PlantSimulator:
         q, qd = m.joint_sample()
         for i, d in enumerate(self.drives):
             d.sample(q[i], qd[i])
-        self.gauge.sample(m.root_strain)
+        if ahead is not None:
+            self.gauge.set_counts(ahead[1])           # converted ahead, with this SYNC's noise
+        else:
+            self.gauge.sample(m.root_strain)
         self.injector.after_sample()
         delayed: dict[float, list[tuple[int, bytes]]] = {}
         for n in live:
-            due = n.tpdo_frames(self._clock)
+            sent = ready.get(n.id, ())
+            due = n.tpdo_frames(self._clock, sent)
             frames, delay_us = self.injector.route(n.id, due)
             n.counters.tpdos -= len(due) - len(frames)      # dropped by a fault: not sent
             if not frames:
@@ -362,10 +389,24 @@ class PlantSimulator:
         return self._clock
 
     def _step_pending(self) -> None:
-        """Integrate the last SYNC's step if it is still pending (under the plant's lock)."""
+        """Integrate the last SYNC's step if it is still pending (under the plant's lock); then encode ahead."""
         pending, self._pending = self._pending, None
         if pending is not None and not self._diverged:
             self._step(*pending)
+            if self.ahead and not self._diverged:
+                self._encode_ahead()
+
+    def _encode_ahead(self) -> None:
+        """The next SYNC's samples (its state is known now) and the TPDOs that map only them, encoded."""
+        m = self.mechanics
+        q, qd = m.joint_sample()
+        frames: dict[int, list] = {}
+        for i, d in enumerate(self.drives):
+            frames[d.id] = d.sampled_tpdos(d.sampled(q[i], qd[i]))
+        g = self.gauge
+        counts = g.sensor.sample(m.root_strain)     # the next SYNC's conversion: its noise drawn now
+        frames[g.id] = g.sampled_tpdos({COUNTS: counts})
+        self._ahead = (frames, counts)
 
     def _step(self, tau: np.ndarray, held: list[int]) -> None:
         m = self.mechanics

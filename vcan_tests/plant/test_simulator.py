@@ -155,39 +155,60 @@ def test_fivebar_nodes(sim_and_master):
     assert t.t == 0 and t.syncs == 0
 
 
-@pytest.mark.parametrize("sim_and_master", [FIVEBAR], indirect=True)
-def test_a_syncs_tpdos_go_out_node_by_node(sim_and_master):
-    """The drives' TPDOs of a SYNC are on the bus before the gauge's (the last node's) are encoded: the master
-    reads the first nodes' frames while the plant encodes the next ones."""
-    make, m = sim_and_master
-    sim = make()
-    m.nmt(NMT_START)
+def _frames_before_encoding(sim, m, node) -> list[list[int]]:
+    """Three SYNCs; for each, the frames on the bus when ``node``'s TPDOs of that SYNC are encoded."""
     gauge_tpdo = TPDO1 + FIVEBAR.gauge.node_id
     m.sync([gauge_tpdo])                          # the event-driven statuswords of the start are out
     observer = can.Bus(interface="virtual", channel=sim.bus.channel_id)   # delivered to at once, no notifier
     seen: list[list[int]] = []
-    encode = sim.gauge.tpdo_frames
+    encode = node.tpdo_frames
 
-    def spy(now: float = 0.0):
+    def spy(now: float = 0.0, ahead=()):
         ids = []
         while (msg := observer.recv(0.0)) is not None:
             ids.append(msg.arbitration_id)
         seen.append(ids)
-        return encode(now)
-    sim.gauge.tpdo_frames = spy
+        return encode(now, ahead)
+    node.tpdo_frames = spy
     try:
         for _ in range(3):
             m.sync([gauge_tpdo])
     finally:
         observer.shutdown()
     assert len(seen) == 3
-    drives = {d.node_id for d in FIVEBAR.drives[:FIVEBAR.n_joints]}
+    out = []
     for ids in seen:
         assert 0x080 in ids, [hex(i) for i in ids]
         this_sync = ids[len(ids) - ids[::-1].index(0x080):]     # the frames after this cycle's SYNC
-        tpdos = [i for i in this_sync if 0x180 <= i < 0x580]
-        assert {i & 0x7F for i in tpdos} == drives, [hex(i) for i in ids]
-        assert gauge_tpdo not in tpdos
+        out.append([i for i in this_sync if 0x180 <= i < 0x580])
+    return out
+
+
+@pytest.mark.parametrize("sim_and_master", [FIVEBAR], indirect=True)
+def test_a_syncs_tpdos_go_out_node_by_node(sim_and_master):
+    """Encoded at the SYNC: the drives' TPDOs of a SYNC are on the bus before the gauge's (the last node's) are
+    encoded: the master reads the first nodes' frames while the plant encodes the next ones."""
+    make, m = sim_and_master
+    sim = make()
+    sim.ahead = False
+    m.nmt(NMT_START)
+    drives = {d.node_id for d in FIVEBAR.drives[:FIVEBAR.n_joints]}
+    for tpdos in _frames_before_encoding(sim, m, sim.gauge):
+        assert {i & 0x7F for i in tpdos} == drives, [hex(i) for i in tpdos]
+        assert TPDO1 + FIVEBAR.gauge.node_id not in tpdos
+
+
+@pytest.mark.parametrize("sim_and_master", [FIVEBAR], indirect=True)
+def test_a_syncs_sampled_tpdos_go_out_before_any_node_runs_its_sync(sim_and_master):
+    """Encoded ahead (real time, the default): every TPDO that maps only samples (the drives' position and
+    velocity, the strain) is on the bus before the first drive's TPDOs of the SYNC are encoded."""
+    make, m = sim_and_master
+    sim = make()
+    assert sim.ahead
+    m.nmt(NMT_START)
+    sampled = {TPDO2 + d.node_id for d in FIVEBAR.drives[:FIVEBAR.n_joints]} | {TPDO1 + FIVEBAR.gauge.node_id}
+    for tpdos in _frames_before_encoding(sim, m, sim.drives[0]):
+        assert set(tpdos) == sampled, [hex(i) for i in tpdos]
 
 
 def test_arguments_and_lifecycle():
