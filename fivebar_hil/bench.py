@@ -402,8 +402,6 @@ def floor_embedded(rate: float = 1000.0, seconds: float = 3.0) -> dict:
     its own process) on the same local bus."""
     import tempfile
 
-
-
     with tempfile.TemporaryDirectory(prefix="fivebar-floor-") as d:
         f = _floor_across_processes("local", d, rate, seconds)
     h = _harness(rate, seconds)
@@ -443,11 +441,14 @@ def floor_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
     import subprocess
     import sys
 
-
+    from .plant.process import plant_cpus
 
     f = _floor_across_processes("udp_multicast", _NS_GROUP, rate, seconds)
+    cpus = plant_cpus()                 # where the bare responder ran
     plant = subprocess.Popen([sys.executable, "-m", "fivebar_hil.cli", "plant", "-i", "udp_multicast", "-c",
-                              _NS_GROUP, "--late-rpdo-limit", "0", "--realtime"], stderr=subprocess.PIPE, text=True)
+                              _NS_GROUP, "--late-rpdo-limit", "0", "--realtime",
+                              *(["--cpus", ",".join(map(str, cpus))] if cpus else [])],
+                             stderr=subprocess.PIPE, text=True)
     try:
         for line in plant.stderr:
             if ": ready:" in line:

@@ -197,8 +197,9 @@ class PlantSimulator:
         self.lockstep = bool(lockstep)
         #: encode the next SYNC's sampled TPDOs once its state is known (see the module docstring)
         self.ahead = not self.lockstep and not faults and self.tpdo_delay == 0
-        #: what was encoded ahead for the next SYNC: ({node id: [(pdo, cob_id, data)]}, the gauge's counts)
-        self._ahead: tuple[dict[int, list], int] | None = None
+        #: what was encoded ahead for the next SYNC: ({node id: [(pdo, cob_id, data)]}, the gauge's counts,
+        #: {node id: those frames as messages})
+        self._ahead: tuple[dict[int, list], int, dict[int, list[can.Message]]] | None = None
         if self.lockstep:
             for n in self.nodes:
                 n.run_clock = self._run_clock
@@ -332,13 +333,13 @@ class PlantSimulator:
         ahead, self._ahead = self._ahead, None
         ready: dict[int, list] = {}
         if ahead is not None:                         # the sampled TPDOs before anything else
-            early: list[tuple[int, bytes]] = []
+            early: list[can.Message] = []
             for n in self.nodes:
                 pp = ahead[0].get(n.id)
                 if pp and n.holds(pp):
                     ready[n.id] = pp
-                    early += [(cob, data) for _, cob, data in pp]
-            self._send(early)
+                    early += ahead[2][n.id]
+            self._send_messages(early)
         self.injector.at_sync(self._clock)
         self._syncs += 1
         live = [n for n in self.nodes if not n.crashed]
@@ -406,7 +407,9 @@ class PlantSimulator:
         g = self.gauge
         counts = g.sensor.sample(m.root_strain)     # the next SYNC's conversion: its noise drawn now
         frames[g.id] = g.sampled_tpdos({COUNTS: counts})
-        self._ahead = (frames, counts)
+        msgs = {i: [can.Message(arbitration_id=cob, is_extended_id=False, data=data, check=False)
+                    for _, cob, data in pp] for i, pp in frames.items()}
+        self._ahead = (frames, counts, msgs)
 
     def _step(self, tau: np.ndarray, held: list[int]) -> None:
         m = self.mechanics
@@ -432,6 +435,19 @@ class PlantSimulator:
             except (can.CanError, OSError) as e:
                 self._send_errors += 1
                 log.warning("TPDO 0x%03X not sent: %s", cob_id, e)
+
+    def _send_messages(self, msgs: list[can.Message]) -> None:
+        """TPDOs built ahead, as :meth:`_send` sends frames."""
+        if not msgs:
+            return
+        send = self.bus.send
+        with self.network.send_lock:
+            for msg in msgs:
+                try:
+                    send(msg)
+                except (can.CanError, OSError) as e:
+                    self._send_errors += 1
+                    log.warning("TPDO 0x%03X not sent: %s", msg.arbitration_id, e)
 
     def _send_raw(self, msg: can.Message) -> bool:
         """One frame on the bus as it is (error frames, the babbler's frames); False if it was refused."""

@@ -1,8 +1,8 @@
 """A storm of random frames on the bus of a running `fivebar-hil run` (embedded plant, lockstep).
 
-For 10 s a second handle on the run's virtual channel puts >= 5,000 random frames/s on the
-bus (see ``master_fault_rig.storm_frames`` for what is drawn and what is left out: the
-frames a device or the master is right to believe -- a forged TPDO of the right length would
+For 10 s a second handle on the run's virtual channel puts >= 5,000 random frames/s, and at
+least 6 per SYNC of the run, on the bus (see ``master_fault_rig.storm_frames`` for what is drawn
+and what is left out: the frames a device or the master is right to believe -- a forged TPDO of the right length would
 be taken for the drive's feedback; that is CAN, which has no sender authentication).  Then
 every node must answer SDO, the run is stopped with SIGINT, and:
 
@@ -36,6 +36,7 @@ from fivebar_hil.devices import joint_scaling
 CFG = load_config("fivebar_classic")
 SECONDS = 10.0
 RATE = 5000.0
+PER_SYNC = 6                        # junk frames per cycle of the loop at least (the premise below asks 5)
 STEP = math.ceil(QUICK_STOP_SLOPE * CFG.bus.period)
 DEVICE_TYPES = {1: 0x00020192, 2: 0x00020192, 3: 0x00020192, 4: 0x00040191}   # CiA 402 drive, CiA 401 I/O
 
@@ -59,7 +60,8 @@ def test_storm_at_the_master(tmp_path, monkeypatch):
         s0 = agent.syncs
         sent = 0
         while (now := time.monotonic()) - t0 < SECONDS:
-            due = int((now - t0) * RATE * 1.05) - sent
+            # RATE, and PER_SYNC for every SYNC so far however fast the lockstep loop runs on this machine
+            due = max(int((now - t0) * RATE * 1.05), PER_SYNC * (agent.syncs - s0 + 1)) - sent
             for _ in range(max(due, 0)):
                 bus.send(next(frames))
                 sent += 1
