@@ -214,9 +214,12 @@ class SimulatedDrive(SimulatedNode):
 
     def sample(self, q: float, qd: float) -> None:
         """Feedback at the SYNC instant: joint angle ``q`` (rad), velocity ``qd`` (rad/s)."""
+        self.set_samples(self.sampled(q, qd))
+
+    def set_samples(self, sampled: dict[tuple[int, int], int]) -> None:
+        """The SYNC's encoder values (:meth:`sampled`, possibly taken ahead of it) and its torque actual, stored."""
         v = self.values
-        v[_KEY["POSITION_ACTUAL"]] = self.encoder.position(q)
-        v[_KEY["VELOCITY_ACTUAL"]] = self.encoder.velocity(qd)
+        v.update(sampled)
         v[_KEY["TORQUE_ACTUAL"]] = self.applied_permille
 
     # ------------------------------------------------------------------ faults

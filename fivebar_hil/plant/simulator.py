@@ -60,7 +60,7 @@ import queue
 import threading
 import time
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Iterable
 
 import can
 import canopen
@@ -144,6 +144,25 @@ class PlantCounters:
         return " ".join(f"{k}={v}" for k, v in asdict(self).items())
 
 
+@dataclass
+class _Prepared:
+    """What was sampled and encoded for the next SYNC once its state was known (see the module docstring)."""
+
+    #: node id -> its TPDOs that map only samples, ``(pdo, cob_id, data)`` (:meth:`SimulatedNode.sampled_tpdos`)
+    frames: dict[int, list]
+    #: node id -> the same frames as messages, ready to send
+    messages: dict[int, list[can.Message]]
+    #: drive node id -> its encoder values (:meth:`SimulatedDrive.sampled`)
+    samples: dict[int, dict[tuple[int, int], int]]
+    #: the gauge's conversion (ADC counts), its noise drawn then
+    counts: int
+
+
+def _messages(frames: Iterable[tuple[int, bytes]]) -> list[can.Message]:
+    """``(cob_id, data)`` frames (11-bit identifiers) as messages."""
+    return [can.Message(arbitration_id=cob, is_extended_id=False, data=data, check=False) for cob, data in frames]
+
+
 class PlantSimulator:
     """The simulated robot on ``bus`` (a python-can bus the caller owns and shuts down).
 
@@ -197,9 +216,8 @@ class PlantSimulator:
         self.lockstep = bool(lockstep)
         #: encode the next SYNC's sampled TPDOs once its state is known (see the module docstring)
         self.ahead = not self.lockstep and not faults and self.tpdo_delay == 0
-        #: what was encoded ahead for the next SYNC: ({node id: [(pdo, cob_id, data)]}, the gauge's counts,
-        #: {node id: those frames as messages})
-        self._ahead: tuple[dict[int, list], int, dict[int, list[can.Message]]] | None = None
+        #: what was sampled and encoded ahead for the next SYNC
+        self._ahead: _Prepared | None = None
         if self.lockstep:
             for n in self.nodes:
                 n.run_clock = self._run_clock
@@ -335,10 +353,10 @@ class PlantSimulator:
         if ahead is not None:                         # the sampled TPDOs before anything else
             early: list[can.Message] = []
             for n in self.nodes:
-                pp = ahead[0].get(n.id)
+                pp = ahead.frames.get(n.id)
                 if pp and n.holds(pp):
                     ready[n.id] = pp
-                    early += ahead[2][n.id]
+                    early += ahead.messages[n.id]
             self._send_messages(early)
         self.injector.at_sync(self._clock)
         self._syncs += 1
@@ -352,12 +370,14 @@ class PlantSimulator:
             n.on_sync(timestamp)
         m = self.mechanics
         tau = np.array([d.applied_torque for d in self.drives])
-        q, qd = m.joint_sample()
-        for i, d in enumerate(self.drives):
-            d.sample(q[i], qd[i])
-        if ahead is not None:
-            self.gauge.set_counts(ahead[1])           # converted ahead, with this SYNC's noise
+        if ahead is not None:                         # sampled ahead: the same state, the gauge with this SYNC's noise
+            for d in self.drives:
+                d.set_samples(ahead.samples[d.id])
+            self.gauge.set_counts(ahead.counts)
         else:
+            q, qd = m.joint_sample()
+            for i, d in enumerate(self.drives):
+                d.sample(q[i], qd[i])
             self.gauge.sample(m.root_strain)
         self.injector.after_sample()
         delayed: dict[float, list[tuple[int, bytes]]] = {}
@@ -401,15 +421,13 @@ class PlantSimulator:
         """The next SYNC's samples (its state is known now) and the TPDOs that map only them, encoded."""
         m = self.mechanics
         q, qd = m.joint_sample()
-        frames: dict[int, list] = {}
-        for i, d in enumerate(self.drives):
-            frames[d.id] = d.sampled_tpdos(d.sampled(q[i], qd[i]))
+        samples = {d.id: d.sampled(q[i], qd[i]) for i, d in enumerate(self.drives)}
+        frames = {d.id: d.sampled_tpdos(samples[d.id]) for d in self.drives}
         g = self.gauge
         counts = g.sensor.sample(m.root_strain)     # the next SYNC's conversion: its noise drawn now
         frames[g.id] = g.sampled_tpdos({COUNTS: counts})
-        msgs = {i: [can.Message(arbitration_id=cob, is_extended_id=False, data=data, check=False)
-                    for _, cob, data in pp] for i, pp in frames.items()}
-        self._ahead = (frames, counts, msgs)
+        self._ahead = _Prepared(frames, {i: _messages((cob, data) for _, cob, data in pp) for i, pp in frames.items()},
+                                samples, counts)
 
     def _step(self, tau: np.ndarray, held: list[int]) -> None:
         m = self.mechanics
@@ -429,15 +447,10 @@ class PlantSimulator:
                 d.fault(EMCY_SIMULATION_DIVERGED)
 
     def _send(self, frames: list[tuple[int, bytes]]) -> None:
-        for cob_id, data in frames:
-            try:
-                self.network.send_message(cob_id, data)
-            except (can.CanError, OSError) as e:
-                self._send_errors += 1
-                log.warning("TPDO 0x%03X not sent: %s", cob_id, e)
+        self._send_messages(_messages(frames))
 
     def _send_messages(self, msgs: list[can.Message]) -> None:
-        """TPDOs built ahead, as :meth:`_send` sends frames."""
+        """TPDOs on the bus, in order; a frame the bus refuses is counted and logged, the others still go."""
         if not msgs:
             return
         send = self.bus.send
