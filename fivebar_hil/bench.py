@@ -25,7 +25,11 @@
   the embedded plant in the loop's process (``--plant-in-process``: in-process virtual
   bus, the responder a thread) and for ``fivebar-hil plant`` started on its own
   (udp_multicast inside a private, loopback-only network namespace, ``unshare -n``:
-  skipped where that is not permitted).
+  skipped where that is not permitted).  Each side's ``--seconds`` is run in ``--rounds``
+  blocks, the floor's and the harness's alternating (floor first in the even rounds,
+  harness first in the odd ones), so that both sides see the same stretch of the machine's
+  load; the percentiles are over the pooled cycles, and ``rounds`` lists each pair of blocks'
+  own command-latency ratios (the spread a single block would have shown).
 * ``memory`` (``--memory SECONDS``: only this): a real-time ``fivebar-hil run
   --realtime --trajectory hold --duration SECONDS`` as its own process, its resident memory (VmRSS of the
   run and of its plant process, MiB) sampled every second; the growth after the first
@@ -174,11 +178,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     p.add_argument("--floor", action="store_true", help="only the floor benchmark (harness vs bare master/responder)")
     p.add_argument("--rate", type=float, default=1000.0, help="rate of the floor benchmark (Hz, default 1000)")
-    p.add_argument("--seconds", type=float, default=3.0, help="length of each floor measurement (s, default 3)")
+    p.add_argument("--seconds", type=float, default=3.0,
+                   help="length of each side of a floor measurement, all its rounds together (s, default 3)")
+    p.add_argument("--rounds", type=int, default=FLOOR_ROUNDS,
+                   help=f"blocks each side of a floor measurement is run in, alternating (default {FLOOR_ROUNDS})")
     p.add_argument("--memory", type=float, default=None, metavar="SECONDS",
                    help="only the memory benchmark: RSS of a real-time run of this length (s)")
     p.add_argument("--in-namespace", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
+    problem = floor_arguments_problem(a.rate, a.seconds, a.rounds)
+    if problem:
+        p.error(problem)
     if a.memory is not None:
         if not (math.isfinite(a.memory) and a.memory >= 2):
             p.error(f"--memory {a.memory:g}: must be at least 2 s")
@@ -186,12 +196,12 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(res) if a.json else format_memory(res))
         return 0 if res["exit_status"] == 0 else 1
     if a.in_namespace:          # the cross-process half, already inside the private namespace
-        print(json.dumps(floor_process(a.rate, a.seconds)))
+        print(json.dumps(floor_process(a.rate, a.seconds, a.rounds)))
         return 0
     if a.floor:
-        res = {"floor_embedded": floor_embedded(a.rate, a.seconds),
-               "floor_in_process": floor_in_process(a.rate, a.seconds),
-               "floor_process": floor_process_in_namespace(a.rate, a.seconds)}
+        res = {"floor_embedded": floor_embedded(a.rate, a.seconds, a.rounds),
+               "floor_in_process": floor_in_process(a.rate, a.seconds, a.rounds),
+               "floor_process": floor_process_in_namespace(a.rate, a.seconds, a.rounds)}
         if a.json:
             print(json.dumps(res))
         else:
@@ -199,9 +209,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     res = {"compute": compute_ratio(), "model": model_speed(), "pacer": pacer_ratio(),
            "sync": sync_period_ratio(), "sync_200hz": sync_period_ratio(rate=200.0),
-           "floor_embedded": floor_embedded(a.rate, a.seconds),
-           "floor_in_process": floor_in_process(a.rate, a.seconds),
-           "floor_process": floor_process_in_namespace(a.rate, a.seconds)}
+           "floor_embedded": floor_embedded(a.rate, a.seconds, a.rounds),
+           "floor_in_process": floor_in_process(a.rate, a.seconds, a.rounds),
+           "floor_process": floor_process_in_namespace(a.rate, a.seconds, a.rounds)}
     if a.json:
         print(json.dumps(res))
     else:
@@ -397,20 +407,92 @@ def _floor_across_processes(interface: str, channel: str, rate: float, seconds: 
         resp.wait()
 
 
-def floor_embedded(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+#: blocks each side of a floor measurement is run in by default (alternating floor and harness)
+FLOOR_ROUNDS = 4
+#: shortest block of a floor measurement (s): a block's p99 needs a few hundred cycles
+FLOOR_MIN_BLOCK_S = 0.25
+
+
+def floor_arguments_problem(rate: float, seconds: float, rounds: int) -> str | None:
+    """What is wrong with a floor measurement's ``rate`` (Hz), ``seconds`` (each side) and ``rounds``, or None."""
+    if not (math.isfinite(rate) and 1.0 <= rate <= 10000.0):
+        return f"--rate {rate:g}: must be between 1 and 10000 Hz"
+    if not (math.isfinite(seconds) and seconds > 0):
+        return f"--seconds {seconds:g}: must be a number of seconds > 0"
+    if rounds < 1:
+        return f"--rounds {rounds}: must be at least 1"
+    if seconds / rounds < FLOOR_MIN_BLOCK_S:
+        return (f"--seconds {seconds:g} in --rounds {rounds}: blocks of {seconds / rounds:g} s, "
+                f"at least {FLOOR_MIN_BLOCK_S:g} s each needed")
+    return None
+
+
+def _pooled(blocks: list[dict]) -> dict:
+    """Blocks of one side (``floor_master`` or ``_harness`` results) as one: latencies joined, misses summed."""
+    out: dict = {m: np.concatenate([np.asarray(b[m], dtype=float) for b in blocks])
+                 for m in ("feedback_latency_us", "command_latency_us")}
+    out["misses"] = sum(b["misses"] for b in blocks)
+    out["cycles"] = sum(b["cycles"] for b in blocks)
+    stopped = [b["stopped_by"] for b in blocks if b.get("stopped_by", "completed") != "completed"]
+    if any("stopped_by" in b for b in blocks):
+        out["stopped_by"] = stopped[0] if stopped else "completed"
+    return out
+
+
+def _progress(text: str) -> None:
+    """One progress line of a long measurement on stderr (:data:`PROGRESS` first: the namespace run passes it on)."""
+    import sys
+
+    print(f"{PROGRESS}{text}", file=sys.stderr, flush=True)
+
+
+#: prefix of the progress lines on stderr
+PROGRESS = "bench: "
+
+
+def interleaved(floor, harness, rounds: int, name: str = "floor") -> dict:
+    """``floor()`` and ``harness()`` (each one block's result) ``rounds`` times each, alternating, pooled.
+
+    The floor goes first in the even rounds and the harness in the odd ones, so a drift of the
+    machine's load over the measurement weighs on both sides alike.  Returns :func:`_ratios` of the
+    pooled blocks plus ``rounds``: each pair's own command-latency ratios (p50, p99) and misses."""
+    fs: list[dict] = []
+    hs: list[dict] = []
+    for r in range(rounds):
+        _progress(f"{name}: round {r + 1} of {rounds}")
+        if r % 2 == 0:
+            fs.append(floor())
+            hs.append(harness())
+        else:
+            hs.append(harness())
+            fs.append(floor())
+    per = []
+    for h, f in zip(hs, fs):
+        q = _ratios(h, f)
+        per.append({"command_latency_ratio": q["command_latency_us"]["ratio"],
+                    "feedback_latency_ratio": q["feedback_latency_us"]["ratio"],
+                    "harness_misses": h["misses"], "floor_misses": f["misses"]})
+    return {**_ratios(_pooled(hs), _pooled(fs)), "rounds": per}
+
+
+def floor_embedded(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1) -> dict:
     """Harness (embedded plant, real time: its own process on a local bus) vs the floor (the bare responder in
-    its own process) on the same local bus."""
+    its own process) on the same local bus; ``seconds`` each side, in ``rounds`` alternating blocks."""
     import tempfile
 
-    with tempfile.TemporaryDirectory(prefix="fivebar-floor-") as d:
-        f = _floor_across_processes("local", d, rate, seconds)
-    h = _harness(rate, seconds)
-    return {"rate_hz": rate, "bus": "local (embedded plant process)", **_ratios(h, f)}
+    block = seconds / rounds
+
+    def floor() -> dict:
+        with tempfile.TemporaryDirectory(prefix="fivebar-floor-") as d:
+            return _floor_across_processes("local", d, rate, block)
+
+    res = interleaved(floor, lambda: _harness(rate, block), rounds, "embedded plant")
+    return {"rate_hz": rate, "bus": "local (embedded plant process)", **res}
 
 
-def floor_in_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+def floor_in_process(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1) -> dict:
     """Harness (embedded plant in the loop's process, ``--plant-in-process``) vs the floor, both on python-can's
-    in-process virtual bus."""
+    in-process virtual bus; ``seconds`` each side, in ``rounds`` alternating blocks."""
     import threading
     import uuid
 
@@ -419,51 +501,64 @@ def floor_in_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
     from .config import load_config
 
     tpdos, rpdo = _floor_frames(load_config())
-    ch = f"floor-{uuid.uuid4().hex[:8]}"
-    mbus, rbus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
-    done = threading.Event()
-    t = threading.Thread(target=floor_responder, args=(rbus, tpdos, done.is_set), daemon=True)
-    t.start()
-    try:
-        f = floor_master(mbus, tpdos, rpdo, rate, seconds)
-    finally:
-        done.set()
-        t.join(2)
-        mbus.shutdown()
-        rbus.shutdown()
-    h = _harness(rate, seconds, plant_process=False)
-    return {"rate_hz": rate, "bus": "virtual (embedded plant in-process)", **_ratios(h, f)}
+    block = seconds / rounds
+
+    def floor() -> dict:
+        ch = f"floor-{uuid.uuid4().hex[:8]}"
+        mbus, rbus = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+        done = threading.Event()
+        t = threading.Thread(target=floor_responder, args=(rbus, tpdos, done.is_set), daemon=True)
+        t.start()
+        try:
+            return floor_master(mbus, tpdos, rpdo, rate, block)
+        finally:
+            done.set()
+            t.join(2)
+            mbus.shutdown()
+            rbus.shutdown()
+
+    res = interleaved(floor, lambda: _harness(rate, block, plant_process=False), rounds, "embedded in-process")
+    return {"rate_hz": rate, "bus": "virtual (embedded plant in-process)", **res}
 
 
-def floor_process(rate: float = 1000.0, seconds: float = 3.0) -> dict:
-    """Harness against ``fivebar-hil plant`` in its own process vs the floor with the bare responder in its own
-    process, both over udp_multicast.  Call only inside a private loopback-only network namespace."""
+def _plant_harness(rate: float, seconds: float) -> dict:
+    """One harness block against ``fivebar-hil plant`` started for it (udp_multicast on :data:`_NS_GROUP`)."""
     import subprocess
     import sys
 
     from .plant.process import plant_cpus
 
-    f = _floor_across_processes("udp_multicast", _NS_GROUP, rate, seconds)
-    cpus = plant_cpus()                 # where the bare responder ran
+    cpus = plant_cpus()                 # where the bare responder runs
     plant = subprocess.Popen([sys.executable, "-m", "fivebar_hil.cli", "plant", "-i", "udp_multicast", "-c",
                               _NS_GROUP, "--late-rpdo-limit", "0", "--realtime",
                               *(["--cpus", ",".join(map(str, cpus))] if cpus else [])],
                              stderr=subprocess.PIPE, text=True)
     try:
+        assert plant.stderr is not None
         for line in plant.stderr:
             if ": ready:" in line:
                 break
-        h = _harness(rate, seconds, "udp_multicast", _NS_GROUP)
+        return _harness(rate, seconds, "udp_multicast", _NS_GROUP)
     finally:
         plant.terminate()
         try:
             plant.wait(20)
         except subprocess.TimeoutExpired:
             plant.kill()
-    return {"rate_hz": rate, "bus": "udp_multicast (plant process, private namespace)", **_ratios(h, f)}
+            plant.wait()
 
 
-def floor_process_in_namespace(rate: float = 1000.0, seconds: float = 3.0) -> dict:
+def floor_process(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1) -> dict:
+    """Harness against ``fivebar-hil plant`` in its own process vs the floor with the bare responder in its own
+    process, both over udp_multicast; ``seconds`` each side, in ``rounds`` alternating blocks.  Call only
+    inside a private loopback-only network namespace."""
+    block = seconds / rounds
+    res = interleaved(lambda: _floor_across_processes("udp_multicast", _NS_GROUP, rate, block),
+                      lambda: _plant_harness(rate, block), rounds, "plant process")
+    return {"rate_hz": rate, "bus": "udp_multicast (plant process, private namespace)", **res}
+
+
+def floor_process_in_namespace(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1) -> dict:
     """:func:`floor_process` in a private loopback-only network namespace (``unshare -n``): no frame leaves it."""
     import shutil
     import subprocess
@@ -472,11 +567,21 @@ def floor_process_in_namespace(rate: float = 1000.0, seconds: float = 3.0) -> di
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         return {"skipped": "needs unshare and ip"}
     inner = (f"ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec {sys.executable} -m fivebar_hil.bench "
-             f"--in-namespace --rate {rate:g} --seconds {seconds:g}")
-    r = subprocess.run(["unshare", "-n", "sh", "-c", inner], capture_output=True, text=True, timeout=600)
-    if r.returncode != 0:
-        return {"skipped": f"namespace run failed: {r.stderr.strip().splitlines()[-1:] or r.returncode}"}
-    return json.loads(r.stdout.strip().splitlines()[-1])
+             f"--in-namespace --rate {rate:g} --seconds {seconds:g} --rounds {rounds}")
+    proc = subprocess.Popen(["unshare", "-n", "sh", "-c", inner], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    assert proc.stderr is not None and proc.stdout is not None
+    errors = []
+    for line in proc.stderr:                # progress passed on as it comes; the rest kept for the reason
+        if line.startswith(PROGRESS):
+            print(line, end="", file=sys.stderr, flush=True)
+        else:
+            errors.append(line.rstrip())
+    out = proc.stdout.read()
+    if proc.wait() != 0:
+        last = [e for e in errors if e.strip()][-1:]
+        return {"skipped": f"namespace run failed: {last[0] if last else f'exit status {proc.returncode}'}"}
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def format_floor(name: str, r: dict) -> str:
@@ -494,6 +599,10 @@ def format_floor(name: str, r: dict) -> str:
             continue
         lines.append(f"  {label}: harness p50 {h['p50']:.0f} / p99 {h['p99']:.0f} us, floor p50 {f['p50']:.0f} / "
                      f"p99 {f['p99']:.0f} us: ratio p50 {q['p50']:.2f}, p99 {q['p99']:.2f}")
+    per = [x["command_latency_ratio"].get("p99") for x in r.get("rounds", ())]
+    if len(per) > 1:
+        lines.append("  command latency ratio p99 of each round: "
+                     + ", ".join("-" if v is None else f"{v:.2f}" for v in per))
     return "\n".join(lines)
 
 

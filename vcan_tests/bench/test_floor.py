@@ -11,6 +11,7 @@ import uuid
 
 import can
 import numpy as np
+import pytest
 
 import fivebar_hil.bench as bench
 from fivebar_hil.config import load_config
@@ -90,3 +91,54 @@ def test_ratios_are_harness_over_floor_percentiles():
         hx = h[m][np.isfinite(h[m])]
         for p, q in (("p50", 50), ("p99", 99)):
             assert out[m]["ratio"][p] == np.percentile(hx, q) / np.percentile(f[m], q)
+
+
+def _block(scale: float, n: int, misses: int = 0, **extra) -> dict:
+    x = np.arange(1.0, n + 1) * scale
+    return {"feedback_latency_us": x, "command_latency_us": 2 * x, "misses": misses, "cycles": n, **extra}
+
+
+def test_interleaved_alternates_the_sides_and_pools_their_cycles():
+    """Floor first in the even rounds, harness first in the odd ones; percentiles over all the blocks' cycles;
+    each round's own ratios as well."""
+    order: list[str] = []
+    fl = iter([_block(1.0, 100), _block(1.0, 100, misses=1), _block(1.0, 100)])
+    hs = iter([_block(1.5, 100), _block(3.0, 100, misses=2), _block(1.5, 100, stopped_by="completed")])
+
+    def floor():
+        order.append("floor")
+        return next(fl)
+
+    def harness():
+        order.append("harness")
+        return next(hs)
+
+    out = bench.interleaved(floor, harness, 3)
+    assert order == ["floor", "harness", "harness", "floor", "floor", "harness"]
+    assert (out["harness_cycles"], out["floor_cycles"], out["harness_misses"], out["floor_misses"]) == (300, 300, 2, 1)
+    h = np.concatenate([np.arange(1.0, 101) * s for s in (1.5, 3.0, 1.5)]) * 2
+    f = np.tile(np.arange(1.0, 101), 3) * 2
+    assert out["command_latency_us"]["ratio"]["p99"] == np.percentile(h, 99) / np.percentile(f, 99)
+    per = [r["command_latency_ratio"]["p50"] for r in out["rounds"]]
+    assert per == [pytest.approx(1.5), pytest.approx(3.0), pytest.approx(1.5)]
+    assert [r["harness_misses"] for r in out["rounds"]] == [0, 2, 0]
+    assert out["harness_stopped_by"] == "completed"
+
+
+def test_a_stopped_harness_block_is_reported():
+    blocks = iter([_block(1.0, 50, stopped_by="completed"), _block(1.0, 20, stopped_by="fault: node 2")])
+    out = bench.interleaved(lambda: _block(1.0, 50), lambda: next(blocks), 2)
+    assert out["harness_stopped_by"] == "fault: node 2" and out["harness_cycles"] == 70
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--floor", "--rounds", "0"], "--rounds 0: must be at least 1"),
+    (["--floor", "--seconds", "1", "--rounds", "8"], "blocks of 0.125 s"),
+    (["--floor", "--seconds", "-2"], "--seconds -2"),
+    (["--floor", "--rate", "0"], "--rate 0"),
+])
+def test_bad_floor_arguments_are_one_line(capsys, argv, needle):
+    with pytest.raises(SystemExit) as e:
+        bench.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and needle in err[-1], err
