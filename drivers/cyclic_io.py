@@ -409,14 +409,16 @@ class CyclicIO:
         self._sync_time = t
         return t
 
-    def wait_feedback(self, deadline: float, timers: bool = True) -> Feedback:
+    def wait_feedback(self, deadline: float, timers: bool = True, busy_until: float | None = None) -> Feedback:
         """Wait until all expected TPDOs of this cycle arrived or ``deadline`` (monotonic s) passed; decode.
 
         ``timers``: a receiver read by this thread runs its due timers (the master heartbeat) while it waits;
-        ``False`` leaves them to the caller (after the cycle's commands)."""
+        ``False`` leaves them to the caller (after the cycle's commands).  ``busy_until`` (monotonic s): a
+        receiver read by this thread polls the bus without sleeping until then
+        (:meth:`~drivers.network.BusReceiver.poll`)."""
         receiver = self.receiver
         if receiver is not None and receiver.reads_here():
-            receiver.poll(deadline, self._complete, timers)
+            receiver.poll(deadline, self._complete, timers, busy_until)
         else:
             left = deadline - time.monotonic()
             if left > 0 and not self._event.is_set():

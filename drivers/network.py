@@ -35,6 +35,14 @@ whichever thread reads the bus, on their own schedule: the receiver thread, or
 the loop's thread while it waits for frames or for its next slot.  A real-time
 loop keeps them out of the wait for a cycle's feedback (``poll(..., timers=False)``)
 and runs them once its commands are out (:meth:`BusReceiver.run_timers`).
+
+A real-time loop may also wait for a cycle's feedback without sleeping
+(``poll(..., busy_until=t)``): up to ``t`` it asks the bus for a frame without
+blocking, again and again, so each frame is taken as soon as the kernel has it
+instead of after the wake-up of a thread that slept in ``select``; after ``t`` it
+blocks as usual.  It costs the loop's CPU for that stretch, so it is for a loop
+with a CPU of its own, never for one that shares its interpreter with the frames'
+sender (an in-process plant on python-can's ``virtual`` bus).
 """
 from __future__ import annotations
 
@@ -344,15 +352,18 @@ class BusReceiver:
                 except Exception:  # noqa: BLE001 - the trace must not stop the loop
                     pass
 
-    def poll(self, deadline: float, until: Callable[[], bool] | None = None, timers: bool = True) -> bool:
+    def poll(self, deadline: float, until: Callable[[], bool] | None = None, timers: bool = True,
+             busy_until: float | None = None) -> bool:
         """Receive and dispatch frames until ``until()`` is true or ``deadline`` (monotonic s) passed.
 
-        Runs the timers on the way (``timers``; else the caller runs them).  Returns ``until()`` (True
-        without it when the deadline came).
+        Runs the timers on the way (``timers``; else the caller runs them).  ``busy_until``
+        (monotonic s): until then, ask the bus without blocking instead of sleeping in it (see the
+        module docstring).  Returns ``until()`` (True without it when the deadline came).
         """
         recv = self.bus.recv
         dispatch = self.dispatch
         mono = time.monotonic
+        busy = -1.0 if busy_until is None else busy_until
         while True:
             if until is not None and until():
                 return True
@@ -362,7 +373,7 @@ class BusReceiver:
             if left <= 0 and now >= deadline:
                 return until is None or until()
             try:
-                msg = recv(max(0.0, left))
+                msg = recv(0.0 if now < busy else max(0.0, left))
             except (can.CanError, OSError, ValueError) as e:
                 self.exception = e
                 return until is None or until()

@@ -194,6 +194,9 @@ class BusParams:
                                                 "multiple of 100 us)", ge=0, le=6553500)
     statusword_event_ms: int = _f(100, "ms", "compact layout: event timer of the statusword TPDO (0x1800:05; "
                                              "0 = on changes only)", ge=0, le=65535)
+    busy_wait_us: int = _f(300, "us", "real-time runs: for this long after each SYNC the loop polls the bus for the "
+                                      "cycle's TPDOs without sleeping (0 = it sleeps until each frame; never with "
+                                      "the embedded plant in the loop's process)", ge=0, le=1_000_000)
 
     @property
     def period(self) -> float:

@@ -126,14 +126,20 @@ class CanopenHardware:
     ``lockstep``: the embedded plant in lockstep: the safe stop waits for each
     cycle's feedback up to ``LOCKSTEP_FEEDBACK_S`` (the plant answers when the
     machine lets it, not within a period) -- a drive that does not answer at all
-    then costs ``silent_cycles`` of those waits.
+    then costs ``silent_cycles`` of those waits.  ``busy_wait_s``: in a real-time
+    run, how long after each SYNC the loop's thread polls the bus for the cycle's
+    TPDOs without sleeping (s, 0 = it sleeps in the kernel until each frame; see
+    :meth:`drivers.network.BusReceiver.poll`).
     """
 
     LOCKSTEP_FEEDBACK_S = 0.25
 
     def __init__(self, master: Master, plant=None, max_missing_cycles: int = 3, quick_stop_timeout: float = 0.1,
-                 lockstep: bool = False):
+                 lockstep: bool = False, busy_wait_s: float = 0.0):
         self.master = master
+        self.busy_wait_s = float(busy_wait_s)
+        self._busy_s = 0.0                  # in force during a real-time cyclic run
+        self._t_sync = 0.0
         self.plant = plant
         self.max_missing_cycles = max_missing_cycles
         self.quick_stop_timeout = quick_stop_timeout
@@ -173,12 +179,14 @@ class CanopenHardware:
 
     def sync(self) -> float:
         try:
-            return self.master.io.send_sync()
+            self._t_sync = t = self.master.io.send_sync()
+            return t
         except can.CanError as e:
             raise HardwareFault(Fault(FaultKind.BUS, f"bus: SYNC not sent ({_one_line(e)})")) from e
 
     def read(self, deadline: float) -> CycleFeedback:
-        fb = self.master.io.wait_feedback(deadline, timers=not self._timers_after_write)
+        busy = self._t_sync + self._busy_s if self._busy_s > 0 else None
+        fb = self.master.io.wait_feedback(deadline, timers=not self._timers_after_write, busy_until=busy)
         self._fb = fb
         self._missing_run = 0 if fb.complete else self._missing_run + 1
         return CycleFeedback(fb.q, fb.qd, fb.torque, fb.strain, fb.complete, fb.last_rx, fb.missing,
@@ -202,12 +210,15 @@ class CanopenHardware:
         """The loop's thread reads the bus from now on (no thread hand-off between SYNC and the RPDOs).
 
         ``realtime``: the bus's timers (the master heartbeat) run right after each cycle's RPDOs and while
-        the loop waits for its next slot, never between a SYNC and the RPDOs."""
+        the loop waits for its next slot, never between a SYNC and the RPDOs; and the wait for a cycle's
+        TPDOs polls without sleeping for ``busy_wait_s`` after its SYNC."""
         self.master.begin_cycles()
         self._timers_after_write = bool(realtime)
+        self._busy_s = self.busy_wait_s if realtime else 0.0
 
     def end_cycles(self) -> None:
         self._timers_after_write = False
+        self._busy_s = 0.0
         self.master.end_cycles()
 
     def idle(self, until: float) -> None:

@@ -141,6 +141,16 @@ def loop_cpu() -> int | None:
     return sorted(os.sched_getaffinity(0))[-1]
 
 
+def spare_cpu() -> bool:
+    """True when this process may use more than one CPU: pinned to one, the loop leaves the others to the rest.
+
+    A loop that polls the bus without sleeping (``[bus] busy_wait_us``) needs that: on a single CPU it
+    would hold the CPU the frames' sender needs."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0)) > 1
+    return (os.cpu_count() or 1) > 1
+
+
 def collect_now() -> None:
     """Collect the garbage and stop the collector until :func:`leave_realtime` (or :func:`resume_collection`).
 

@@ -576,9 +576,16 @@ class Session:
         # a CiA 402 transition may take a few cycles: at low rates, more than the 0.5 s default
         transition_timeout = max(0.5, 10.0 / self.rate)
         master = Master(network, master_setup(cfg), transition_timeout=transition_timeout, lockstep=not realtime)
+        # no busy wait for the feedback when the plant in this process answers only once the loop gives up
+        # the interpreter, nor on a single CPU (the loop would hold the CPU the frames' sender needs)
+        from .realtime import spare_cpu
+
+        busy = cfg.bus.busy_wait_us * 1e-6 if spare_cpu() and not (opts.embedded and not opts.uses_plant_process) \
+            else 0.0
         self.hardware = hw = CanopenHardware(master,
                                              self.plant if self.opts.truth else None,
-                                             max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime)
+                                             max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime,
+                                             busy_wait_s=busy)
         self._loop = loop = ControlLoop(hw, self.manager, log, 1.0 / self.rate, realtime=realtime,
                                         status=self.status, on_start=self.on_loop_start)
         loop.prepare(self.n_cycles)      # before the drives are enabled: no pause between enable and cycle 0

@@ -159,6 +159,8 @@ def format_table(rep: TimingReport) -> str:
                  f"(budget {rep.budget.deadline_misses}); verdict: {rep.verdict.upper()}")
     lines.append(f"conditions: kernel {c.get('kernel')}, {c.get('policy')} priority {c.get('priority')}, "
                  f"CPUs {c.get('affinity')}, mlockall {c.get('mlockall')}, interface {c.get('interface')}"
+                 + (f", busy wait for feedback {c['feedback_busy_wait_us']:g} us" if c.get("feedback_busy_wait_us")
+                    else "")
                  + ("" if c.get("cpu_steal") is None else f", CPU steal {100 * c['cpu_steal']:.1f} %"))
     for note in c.get("notes", []):
         lines.append(f"  note: {note}")

@@ -108,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
         "affinity": rc.affinity if rc else [],
         "mlockall": rc.mlockall if rc else False,
         "gc_frozen": rc.gc_frozen if rc else False,
+        "feedback_busy_wait_us": round(getattr(session.hardware, "busy_wait_s", 0.0) * 1e6, 1) if rc else 0.0,
         "notes": (rc.notes if rc else []) + steal_notes,
         "cpu_steal": None if steal is None else round(steal, 4),
         "rate_hz": session.rate,

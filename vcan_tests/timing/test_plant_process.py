@@ -81,6 +81,9 @@ def test_timing_runs_against_the_plant_process(capsys, tmp_path):
     c = rep["conditions"]
     assert c["stopped_by"] == "completed" and c["interface"] == "local (embedded plant process)"
     assert rep["samples"] == 100
+    # the plant in another process: the loop polls for its feedback without sleeping (the config's 300 us),
+    # given a CPU to spare
+    assert c["feedback_busy_wait_us"] == (300 if len(os.sched_getaffinity(0)) > 1 else 0)
     # the RPDO arrivals come back from the other process: every drive's, every cycle
     assert rep["metrics"]["rpdo_arrival_us"]["n"] >= 3 * 100
     log = (tmp_path / "t" / "plant.log").read_text()
@@ -99,6 +102,23 @@ def test_run_realtime_faults_go_to_the_plant_process(capsys, tmp_path):
     plant = [f for f in out["faults"] if f.get("source") == "plant"]
     assert plant and plant[0]["kind"] == "emcy" and plant[0]["node"] == 2 and plant[0]["t"] == pytest.approx(1.0)
     assert 0.9 <= out["cycles"] / 100 <= 1.2
+
+
+@pytest.mark.parametrize("args, spare, expect", [
+    (["--plant-in-process"], True, 0),      # the plant needs the loop's interpreter to answer
+    ([], False, 0),                         # one CPU: the loop would hold the CPU the plant needs
+    ([], True, 120)])
+def test_which_realtime_runs_busy_wait_for_their_feedback(capsys, tmp_path, monkeypatch, args, spare, expect):
+    import fivebar_hil.realtime as rt
+
+    monkeypatch.setattr(rt, "spare_cpu", lambda: spare)
+    cfg = tmp_path / "busy.toml"
+    cfg.write_text('base = "fivebar"\n[bus]\nbusy_wait_us = 120\n')
+    rc = main(["timing", "--config", str(cfg), "--rate", "100", "--duration", "0.3", "--json", *args,
+               "--report", str(tmp_path / "t")])
+    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc in (0, 1) and rep["conditions"]["stopped_by"] == "completed"
+    assert rep["conditions"]["feedback_busy_wait_us"] == expect
 
 
 def test_plant_in_process_option_rules(capsys, tmp_path):
