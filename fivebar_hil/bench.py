@@ -563,6 +563,7 @@ def floor_process_in_namespace(rate: float = 1000.0, seconds: float = 3.0, round
     import shutil
     import subprocess
     import sys
+    import threading
 
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         return {"skipped": "needs unshare and ip"}
@@ -571,16 +572,26 @@ def floor_process_in_namespace(rate: float = 1000.0, seconds: float = 3.0, round
     proc = subprocess.Popen(["unshare", "-n", "sh", "-c", inner], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     assert proc.stderr is not None and proc.stdout is not None
+    limit = 600.0 + 30.0 * rounds + 4.0 * seconds
+    watchdog = threading.Timer(limit, proc.kill)        # a run that hangs ends, and says so
+    watchdog.start()
     errors = []
-    for line in proc.stderr:                # progress passed on as it comes; the rest kept for the reason
-        if line.startswith(PROGRESS):
-            print(line, end="", file=sys.stderr, flush=True)
-        else:
-            errors.append(line.rstrip())
-    out = proc.stdout.read()
-    if proc.wait() != 0:
+    try:
+        for line in proc.stderr:            # progress passed on as it comes; the rest kept for the reason
+            if line.startswith(PROGRESS):
+                print(line, end="", file=sys.stderr, flush=True)
+            else:
+                errors.append(line.rstrip())
+        out = proc.stdout.read()
+        status = proc.wait()
+    finally:
+        watchdog.cancel()
+    if status != 0:
         last = [e for e in errors if e.strip()][-1:]
-        return {"skipped": f"namespace run failed: {last[0] if last else f'exit status {proc.returncode}'}"}
+        why = last[0] if last else f"exit status {status}"
+        if status == -9:
+            why = f"no result within {limit:g} s"
+        return {"skipped": f"namespace run failed: {why}"}
     return json.loads(out.strip().splitlines()[-1])
 
 

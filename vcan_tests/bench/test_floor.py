@@ -142,3 +142,28 @@ def test_bad_floor_arguments_are_one_line(capsys, argv, needle):
         bench.main(argv)
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and needle in err[-1], err
+
+
+def _fake_unshare(tmp_path, monkeypatch, body: str) -> None:
+    """An ``unshare`` (and ``ip``) earlier on PATH that runs ``body`` as a shell script."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name, text in (("unshare", body), ("ip", "exit 0")):
+        f = bin_dir / name
+        f.write_text("#!/bin/sh\n" + text + "\n")
+        f.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:{__import__('os').environ['PATH']}")
+
+
+def test_the_namespace_run_passes_its_progress_on_and_returns_its_result(tmp_path, monkeypatch, capsys):
+    _fake_unshare(tmp_path, monkeypatch, 'echo "bench: plant process: round 1 of 2" >&2\n'
+                                         'echo "some other line" >&2\necho \'{"rate_hz": 1000.0, "x": 1}\'')
+    assert bench.floor_process_in_namespace(1000, 1, 2) == {"rate_hz": 1000.0, "x": 1}
+    err = capsys.readouterr().err
+    assert "bench: plant process: round 1 of 2" in err and "some other line" not in err
+
+
+def test_a_namespace_run_that_fails_is_skipped_with_its_last_line(tmp_path, monkeypatch):
+    _fake_unshare(tmp_path, monkeypatch, 'echo "unshare: unshare failed: Operation not permitted" >&2\nexit 1')
+    out = bench.floor_process_in_namespace(1000, 1, 2)
+    assert out == {"skipped": "namespace run failed: unshare: unshare failed: Operation not permitted"}
