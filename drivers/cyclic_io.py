@@ -387,6 +387,11 @@ class CyclicIO:
 
     # ------------------------------------------------------------ cycle
     @property
+    def sync_time(self) -> float:
+        """When the current cycle's SYNC was sent (monotonic s; NaN before the first)."""
+        return self._sync_time
+
+    @property
     def arrived(self) -> int:
         """Well-formed cyclic frames received so far in the current cycle (of ``len(frames)``)."""
         return self._count

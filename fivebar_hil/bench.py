@@ -523,29 +523,15 @@ def floor_in_process(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1
 
 def _plant_harness(rate: float, seconds: float) -> dict:
     """One harness block against ``fivebar-hil plant`` started for it (udp_multicast on :data:`_NS_GROUP`)."""
-    import subprocess
-    import sys
+    from .config import load_config
+    from .plant.process import PlantProcess
 
-    from .plant.process import plant_cpus
-
-    cpus = plant_cpus()                 # where the bare responder runs
-    plant = subprocess.Popen([sys.executable, "-m", "fivebar_hil.cli", "plant", "-i", "udp_multicast", "-c",
-                              _NS_GROUP, "--late-rpdo-limit", "0", "--realtime",
-                              *(["--cpus", ",".join(map(str, cpus))] if cpus else [])],
-                             stderr=subprocess.PIPE, text=True)
+    plant = PlantProcess(load_config(), late_rpdo_limit=0, interface="udp_multicast", channel=_NS_GROUP)
+    plant.start()                        # pinned where the bare responder runs (plant_cpus)
     try:
-        assert plant.stderr is not None
-        for line in plant.stderr:
-            if ": ready:" in line:
-                break
         return _harness(rate, seconds, "udp_multicast", _NS_GROUP)
     finally:
-        plant.terminate()
-        try:
-            plant.wait(20)
-        except subprocess.TimeoutExpired:
-            plant.kill()
-            plant.wait()
+        plant.stop()
 
 
 def floor_process(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1) -> dict:

@@ -139,7 +139,6 @@ class CanopenHardware:
         self.master = master
         self.busy_wait_s = float(busy_wait_s)
         self._busy_s = 0.0                  # in force during a real-time cyclic run
-        self._t_sync = 0.0
         self.plant = plant
         self.max_missing_cycles = max_missing_cycles
         self.quick_stop_timeout = quick_stop_timeout
@@ -179,14 +178,14 @@ class CanopenHardware:
 
     def sync(self) -> float:
         try:
-            self._t_sync = t = self.master.io.send_sync()
-            return t
+            return self.master.io.send_sync()
         except can.CanError as e:
             raise HardwareFault(Fault(FaultKind.BUS, f"bus: SYNC not sent ({_one_line(e)})")) from e
 
     def read(self, deadline: float) -> CycleFeedback:
-        busy = self._t_sync + self._busy_s if self._busy_s > 0 else None
-        fb = self.master.io.wait_feedback(deadline, timers=not self._timers_after_write, busy_until=busy)
+        io = self.master.io
+        busy = io.sync_time + self._busy_s if self._busy_s > 0 else None
+        fb = io.wait_feedback(deadline, timers=not self._timers_after_write, busy_until=busy)
         self._fb = fb
         self._missing_run = 0 if fb.complete else self._missing_run + 1
         return CycleFeedback(fb.q, fb.qd, fb.torque, fb.strain, fb.complete, fb.last_rx, fb.missing,

@@ -170,11 +170,17 @@ class SessionOptions:
         return bool(self.plant_process)
 
     @property
+    def plant_in_this_process(self) -> bool:
+        """The embedded plant runs in the loop's process (lockstep, ``--plant-in-process``): it shares the
+        loop's interpreter and answers only when the loop gives it up."""
+        return self.embedded and not self.uses_plant_process
+
+    @property
     def loop_writes_log(self) -> bool:
         """The loop's thread writes the run log between cycles (``CycleLog(by_loop=True)``): a real-time run,
         unless the embedded plant shares the loop's interpreter (its work after the command needs that time)."""
         realtime = self.realtime or not self.embedded
-        return realtime and not (self.embedded and not self.uses_plant_process)
+        return realtime and not self.plant_in_this_process
 
 
 def with_rate(cfg: RobotConfig, rate: float | None) -> RobotConfig:
@@ -580,8 +586,7 @@ class Session:
         # the interpreter, nor on a single CPU (the loop would hold the CPU the frames' sender needs)
         from .realtime import spare_cpu
 
-        busy = cfg.bus.busy_wait_us * 1e-6 if spare_cpu() and not (opts.embedded and not opts.uses_plant_process) \
-            else 0.0
+        busy = cfg.bus.busy_wait_us * 1e-6 if spare_cpu() and not opts.plant_in_this_process else 0.0
         self.hardware = hw = CanopenHardware(master,
                                              self.plant if self.opts.truth else None,
                                              max_missing_cycles=opts.max_missing_cycles, lockstep=not realtime,

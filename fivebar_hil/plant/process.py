@@ -54,12 +54,13 @@ class PlantProcess:
 
     ``cfg``: the plant's robot description (a :class:`~fivebar_hil.config.RobotConfig`);
     ``faults``: fault specs (their text is passed as ``--fault``); ``log_path``: where the
-    child's stderr goes.  The master opens ``can.Bus(interface="local", channel=self.channel)``.
+    child's stderr goes.  The master opens ``can.Bus(interface=self.interface, channel=self.channel)``:
+    a fresh local-bus channel, unless ``interface`` and ``channel`` name another bus.
     """
 
     def __init__(self, cfg, *, seed: int = 0, tpdo_delay_us: float = 0.0, faults: tuple = (),
                  late_rpdo_limit: int | None = None, log_path: str | Path | None = None,
-                 realtime: bool = True):
+                 realtime: bool = True, interface: str = INTERFACE, channel: str | None = None):
         self.cfg = cfg
         self.seed = int(seed)
         self.tpdo_delay_us = float(tpdo_delay_us)
@@ -67,8 +68,9 @@ class PlantProcess:
         self.late_rpdo_limit = late_rpdo_limit
         self.realtime = realtime
         self._tmp = Path(tempfile.mkdtemp(prefix="fivebar-plant-"))
-        #: the local bus's channel (a directory)
-        self.channel = str(self._tmp / "bus")
+        self.interface = interface
+        #: the bus's channel (for the local bus: a directory)
+        self.channel = str(self._tmp / "bus") if channel is None else channel
         self.log_path = Path(log_path) if log_path is not None else self._tmp / "plant.log"
         self._results_path = self._tmp / "results.json"
         self._results: dict[str, Any] = {}
@@ -81,7 +83,7 @@ class PlantProcess:
 
         cfg_path = self._tmp / "plant-config.json"
         cfg_path.write_text(json.dumps(config_to_dict(self.cfg)))
-        argv = [sys.executable, "-m", "fivebar_hil.cli", "plant", "-i", INTERFACE, "-c", self.channel,
+        argv = [sys.executable, "-m", "fivebar_hil.cli", "plant", "-i", self.interface, "-c", self.channel,
                 "--config-record", str(cfg_path), "--seed", str(self.seed),
                 "--tpdo-delay-us", repr(self.tpdo_delay_us), "--results", str(self._results_path)]
         if self.late_rpdo_limit is not None:

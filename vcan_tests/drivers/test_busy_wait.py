@@ -86,9 +86,11 @@ class _Io:
 
     def __init__(self):
         self.t_sync = 5.0
+        self.sync_time = float("nan")
         self.waits: list[tuple[float, bool, float | None]] = []
 
     def send_sync(self) -> float:
+        self.sync_time = self.t_sync
         return self.t_sync
 
     def wait_feedback(self, deadline, timers=True, busy_until=None):

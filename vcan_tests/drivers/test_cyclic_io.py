@@ -72,7 +72,9 @@ def test_tpdos_decoded_to_si(rig, raw):
     io = make_io(rig, drives(), gauge())
     assert io.frames == ("node1.tpdo1", "node1.tpdo2", "node2.tpdo1", "node2.tpdo2", "node3.tpdo1", "node3.tpdo2",
                          "node4.tpdo1")
+    assert math.isnan(io.sync_time)
     t_sync = io.send_sync()
+    assert io.sync_time == t_sync
     assert [bytes(m.data) for m in rig.sniffer.wait(0x080)] == [b""]
     positions, velocities, torques = [40960, -163840, 1], [8192, 0, -3], [-150, 2000, 7]
     for j in range(3):

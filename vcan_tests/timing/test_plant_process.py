@@ -63,6 +63,11 @@ def test_argv_carries_the_plants_description_and_options(tmp_path):
     assert argv[argv.index("--fault") + 1] == "heartbeat-stop:node=1:at=0.5"
     assert argv[argv.index("-i") + 1] == "local" and argv[argv.index("-c") + 1] == p.channel
     p.stop()
+    other = PlantProcess(cfg, interface="udp_multicast", channel="239.74.163.9", log_path=tmp_path / "o.log")
+    argv = other.argv()
+    assert (argv[argv.index("-i") + 1], argv[argv.index("-c") + 1]) == ("udp_multicast", "239.74.163.9")
+    assert other.channel == "239.74.163.9"
+    other.stop()
 
 
 def test_a_plant_process_that_ends_at_start_up_is_reported_in_one_line(tmp_path, monkeypatch):
