@@ -574,9 +574,10 @@ def floor_process_in_namespace(rate: float = 1000.0, seconds: float = 3.0, round
         watchdog.cancel()
     if status != 0:
         last = [e for e in errors if e.strip()][-1:]
-        why = last[0] if last else f"exit status {status}"
-        if status == -9:
+        if status == -9:                    # the watchdog's kill
             why = f"no result within {limit:g} s"
+        else:
+            why = last[0] if last else f"exit status {status}"
         return {"skipped": f"namespace run failed: {why}"}
     return json.loads(out.strip().splitlines()[-1])
 

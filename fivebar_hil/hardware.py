@@ -138,7 +138,6 @@ class CanopenHardware:
                  lockstep: bool = False, busy_wait_s: float = 0.0):
         self.master = master
         self.busy_wait_s = float(busy_wait_s)
-        self._busy_s = 0.0                  # in force during a real-time cyclic run
         self.plant = plant
         self.max_missing_cycles = max_missing_cycles
         self.quick_stop_timeout = quick_stop_timeout
@@ -149,8 +148,9 @@ class CanopenHardware:
         self._zero = np.zeros(self.n)
         self._nodes = [d.node_id for d in master.drives]
         self.stop_report: SafeStopReport | None = None
-        #: the bus's timers (the master heartbeat) run after each cycle's RPDOs, not in its feedback wait
-        self._timers_after_write = False
+        #: in a real-time cyclic run (begin_cycles): the bus's timers (the master heartbeat) run after each
+        #: cycle's RPDOs, not in its feedback wait, and that wait polls for ``busy_wait_s`` after the SYNC
+        self._realtime_cycles = False
 
     def start(self, enable_timeout: float = 3.0, lockstep: bool = False, holding_torque=None) -> None:
         """Start-up of every device and the power sequence to OPERATION ENABLED.
@@ -184,8 +184,9 @@ class CanopenHardware:
 
     def read(self, deadline: float) -> CycleFeedback:
         io = self.master.io
-        busy = io.sync_time + self._busy_s if self._busy_s > 0 else None
-        fb = io.wait_feedback(deadline, timers=not self._timers_after_write, busy_until=busy)
+        rt = self._realtime_cycles
+        busy = io.sync_time + self.busy_wait_s if rt and self.busy_wait_s > 0 else None
+        fb = io.wait_feedback(deadline, timers=not rt, busy_until=busy)
         self._fb = fb
         self._missing_run = 0 if fb.complete else self._missing_run + 1
         return CycleFeedback(fb.q, fb.qd, fb.torque, fb.strain, fb.complete, fb.last_rx, fb.missing,
@@ -199,7 +200,7 @@ class CanopenHardware:
             t = self.master.io.send_commands(tau if powered else self._zero, cws)
         except can.CanError as e:
             raise HardwareFault(Fault(FaultKind.BUS, f"bus: RPDO not sent ({_one_line(e)})")) from e
-        if self._timers_after_write:
+        if self._realtime_cycles:
             rx = self.master.receiver
             if rx is not None and rx.reads_here():
                 rx.run_timers(time.monotonic())
@@ -212,12 +213,10 @@ class CanopenHardware:
         the loop waits for its next slot, never between a SYNC and the RPDOs; and the wait for a cycle's
         TPDOs polls without sleeping for ``busy_wait_s`` after its SYNC."""
         self.master.begin_cycles()
-        self._timers_after_write = bool(realtime)
-        self._busy_s = self.busy_wait_s if realtime else 0.0
+        self._realtime_cycles = bool(realtime)
 
     def end_cycles(self) -> None:
-        self._timers_after_write = False
-        self._busy_s = 0.0
+        self._realtime_cycles = False
         self.master.end_cycles()
 
     def idle(self, until: float) -> None:

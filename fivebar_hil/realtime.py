@@ -141,14 +141,23 @@ def loop_cpu() -> int | None:
     return sorted(os.sched_getaffinity(0))[-1]
 
 
+def other_cpus() -> list[int]:
+    """The CPUs this process may use besides the loop's (:func:`loop_cpu`): where the rest of the harness
+    (the plant process) goes; empty on a single CPU or where the affinity is unknown."""
+    loop = loop_cpu()
+    if loop is None:
+        return []
+    return [c for c in sorted(os.sched_getaffinity(0)) if c != loop]
+
+
 def spare_cpu() -> bool:
-    """True when this process may use more than one CPU: pinned to one, the loop leaves the others to the rest.
+    """True when the loop, pinned to its CPU, leaves another to the rest (:func:`other_cpus`).
 
     A loop that polls the bus without sleeping (``[bus] busy_wait_us``) needs that: on a single CPU it
     would hold the CPU the frames' sender needs."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0)) > 1
-    return (os.cpu_count() or 1) > 1
+    if loop_cpu() is None:                # affinity unknown: the loop is not pinned, count the CPUs
+        return (os.cpu_count() or 1) > 1
+    return bool(other_cpus())
 
 
 def collect_now() -> None:

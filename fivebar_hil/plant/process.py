@@ -39,14 +39,11 @@ INTERFACE = "local"
 def plant_cpus() -> list[int]:
     """The CPUs for the plant process: all this process may use but the loop's
     (:func:`fivebar_hil.realtime.loop_cpu`); all of them on a single-CPU machine."""
-    from ..realtime import loop_cpu
+    from ..realtime import other_cpus
 
     if not hasattr(os, "sched_getaffinity"):
         return []
-    cpus = sorted(os.sched_getaffinity(0))
-    loop = loop_cpu()
-    rest = [c for c in cpus if c != loop]
-    return rest or cpus
+    return other_cpus() or sorted(os.sched_getaffinity(0))
 
 
 class PlantProcess:

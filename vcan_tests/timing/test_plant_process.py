@@ -46,6 +46,16 @@ def test_the_plant_process_takes_the_cpus_the_loop_does_not():
         assert got == cpus
 
 
+@pytest.mark.parametrize("allowed, other, spare", [({0, 1}, [0], True), ({1, 2, 5}, [1, 2], True), ({3}, [], False)])
+def test_the_busy_wait_needs_a_cpu_besides_the_loops(monkeypatch, allowed, other, spare):
+    """The loop takes the last CPU it may use; the others are the plant's, and only with one does the loop poll."""
+    import fivebar_hil.realtime as rt
+
+    monkeypatch.setattr(rt.os, "sched_getaffinity", lambda pid: set(allowed))
+    assert rt.other_cpus() == other and rt.spare_cpu() is spare
+    assert plant_cpus() == (other or sorted(allowed))
+
+
 def test_argv_carries_the_plants_description_and_options(tmp_path):
     cfg = load_config("single_link")
     fault = parse_fault("heartbeat-stop:node=1:at=0.5", cfg)
