@@ -1,12 +1,13 @@
-"""Joint-1 vibration damping: LQR on the joint-1 + modal subsystem, scheduled on (q2, q3).
+"""Joint-1 vibration damping by LQI, in one place: the weights, the gain design, its tables, the law.
 
 The paper's conclusion: joints 2-3 run a rigid-body controller while joint 1
-damps the flexible link's vibration.  The law here is a discrete LQR
-(python-control ``dlqr``) on the augmented discrete joint-1 + modal model
-(any :class:`DiscreteModel`: state s = [q1, eta, qd1, etad, u_prev]),
-tracking a joint-1 reference:
+damps the flexible link's vibration.  The law here is a discrete LQR with integral
+action (:func:`dlqr` on SciPy's Riccati solver, :func:`lqi_gain`) on the augmented discrete joint-1 +
+modal model (any :class:`DiscreteModel`: state s = [q1, eta, qd1, etad, u_prev]), designed
+at every point of the harness's (q2, q3) schedule grid (:func:`lqi_tables`) and blended
+between them each cycle, tracking a joint-1 reference (:class:`Lqi`):
 
-    u = u_ff - K(q2, q3) (s_hat - s_ref),   s_ref = [q1_ref, eta_ref, qd1_ref, etad_ref, u_ff]
+    u = u_ff - K(q2, q3) (s_hat - s_ref) - ki(q2, q3) xi,   s_ref = [q1_ref, eta_ref, qd1_ref, etad_ref, u_ff]
 
 with the feed-forward u_ff = J1 qdd1_ref + friction (J1 the joint-1 inertia
 at (q2, q3)) and the quasi-static modal reference that a rigid reference
@@ -17,12 +18,12 @@ mode shapes' tip values), modal velocities, torque.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-
-import control
-import numpy as np
-
 from typing import Any, Protocol
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
 
 
 class DiscreteModel(Protocol):
@@ -59,11 +60,6 @@ class DampingWeights:
     q1_integral: float | None = 1e-3  # rad*s of integrated joint-1 error; None: no integral action (plain LQR)
 
 
-def lqr_gain(d: DiscreteModel, w: DampingWeights) -> np.ndarray:
-    """The LQR gain K (1, dim) on the augmented discrete model (Bryson-style weights)."""
-    return lqi_gain(d, w)[0]
-
-
 def lqi_gain(d: DiscreteModel, w: DampingWeights) -> tuple[np.ndarray, float]:
     """The gains (K (1, dim), ki) of the LQR on the discrete model, augmented with the integrated joint-1 error.
 
@@ -82,8 +78,7 @@ def lqi_gain(d: DiscreteModel, w: DampingWeights) -> tuple[np.ndarray, float]:
     q[:2 * n, :2 * n] += 1e-9 * np.eye(2 * n)  # keep Q positive semi-definite numerically
     r = np.array([[1.0 / w.torque ** 2]])
     if w.q1_integral is None:
-        k, _, _ = control.dlqr(d.ad, d.bd, q, r)
-        return np.asarray(k), 0.0
+        return dlqr(d.ad, d.bd, q, r), 0.0
     a = np.zeros((dim + 1, dim + 1))
     a[:dim, :dim] = d.ad
     a[dim, 0] = d.period
@@ -92,22 +87,75 @@ def lqi_gain(d: DiscreteModel, w: DampingWeights) -> tuple[np.ndarray, float]:
     qa = np.zeros((dim + 1, dim + 1))
     qa[:dim, :dim] = q
     qa[dim, dim] = 1.0 / w.q1_integral ** 2
-    k, _, _ = control.dlqr(a, b, qa, r)
-    k = np.asarray(k)
+    k = dlqr(a, b, qa, r)
     return k[:, :dim], float(k[0, dim])
 
 
-class DampingController:
-    """Scheduled LQR for joint 1.  Pure: ``torque(s_hat, q1_ref, qd1_ref, u_ff, q2, q3) -> N*m``."""
+def dlqr(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The discrete LQR gain K of ``u = -K x`` for ``x[k+1] = a x + b u`` and the cost ``sum x'q x + u'r u``.
 
-    def __init__(self, gains: Any, n: int):
-        self.gains = gains
-        self.n = n
+    SciPy's Riccati solver (what python-control's ``dlqr`` runs without slycot), called directly: importing
+    python-control brings scipy.signal and matplotlib in, 2-3 s at every start of a run."""
+    x = solve_discrete_are(a, b, q, r)
+    return np.linalg.solve(b.T @ x @ b + r, b.T @ x @ a)
 
-    def torque(self, s_hat: np.ndarray, s_ref: np.ndarray, u_ff: float, q2: float, q3: float) -> float:
-        """Joint-1 torque (N*m) from the estimate ``s_hat`` and the reference state ``s_ref`` (see module doc)."""
-        k = self.gains.at(q2, q3)[0]
-        return float(u_ff - k @ (s_hat - s_ref))
+
+#: LQI tables already designed, by (weights, the models' matrices): a sweep designs each description once
+_TABLES: dict[tuple, dict[str, list[np.ndarray]]] = {}
+
+
+def lqi_tables(points: Sequence[Any], w: DampingWeights) -> dict[str, list[np.ndarray]]:
+    """The LQI at every schedule point (``points``: :class:`~controllers.interface.Joint1Point`, the
+    ``model`` of each a :class:`DiscreteModel`): ``k`` (1, dim) and ``ki`` (1,) per point, in their order.
+
+    Pure; the result of the same models and weights is kept (designing 25 points takes tens of ms)."""
+    key = (w, tuple(p.model.ad.tobytes() + p.model.bd.tobytes() + p.model.tip_row.tobytes() for p in points))
+    out = _TABLES.get(key)
+    if out is None:
+        if len(_TABLES) >= 32:
+            _TABLES.clear()
+        k, ki = [], []
+        for p in points:
+            kk, kki = lqi_gain(p.model, w)
+            k.append(kk)
+            ki.append(np.array([kki]))
+        out = _TABLES[key] = {"k": k, "ki": ki}
+    return out
+
+
+class Lqi:
+    """The joint-1 law with integral action on the blended tables (``k``, ``ki``; see the module docstring).
+
+    ``period`` (s), ``torque_max`` (N*m) of joint 1, ``integral_limit`` (N*m) the most ``ki xi`` may give,
+    ``integral``: integral action on (``ki`` used) or off.  State: ``xi``, the integrated joint-1 error (rad*s).
+    """
+
+    def __init__(self, period: float, torque_max: float, integral_limit: float, integral: bool = True):
+        self.period = period
+        self.torque_max = torque_max
+        self.integral_limit = integral_limit
+        self.integral = integral
+        self.xi = 0.0
+
+    def torque(self, s_hat: np.ndarray, s_ref: np.ndarray, u_ff: float, k: np.ndarray, ki: float,
+               e1: float, integrate: bool = True) -> float:
+        """Joint-1 torque (N*m): ``u_ff - k (s_hat - s_ref) - ki xi``; then (``integrate``) ``xi`` integrates the
+        joint-1 error ``e1`` (rad) of this SYNC, bounded so that ``ki xi`` stays within ``integral_limit`` and the
+        total within the drive's limit (no wind-up); else it holds."""
+        u = u_ff - float(k @ (s_hat - s_ref))
+        ki = ki if self.integral else 0.0
+        tau = u - ki * self.xi
+        if ki and integrate:
+            self.xi = bounded_integral(self.xi + self.period * e1, ki, u, self.integral_limit, self.torque_max)
+        return tau
+
+
+def bounded_integral(xi: float, ki: float, u: float, limit: float, torque_max: float) -> float:
+    """``xi`` (rad*s) bounded so that ``ki xi`` stays within ``limit`` N*m and ``u + ki xi`` within
+    ``torque_max`` (no wind-up)."""
+    room = max(torque_max - abs(u), 0.0)
+    bound = min(limit, room) / ki if ki > 0 else 0.0
+    return max(-bound, min(bound, xi))
 
 
 def reference_state(n: int, q1: float, qd1: float, qdd1: float, qddd1: float, modal_gain: np.ndarray,

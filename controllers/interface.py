@@ -12,7 +12,7 @@ A controller is any object with a ``step(cycle) -> torques`` method; deriving fr
    bus is opened.
 2. **preparation**, ``prepare(setup)``, once, before the bus is opened: the robot
    (:class:`ControllerSetup`: joint count, loop period, torque limits, joint
-   limits, a rigid-body model, the joint-1 damping design).  Design work that
+   limits, a rigid-body model, the joint-1 + modal models over the schedule grid).  Design work that
    takes time belongs here; errors end the run as in 1.
 3. **holding torque**, ``holding_torque(q) -> torques``: sent with the drives'
    enable sequence, before the first cycle, so that an arm does not drop when its
@@ -34,7 +34,11 @@ A controller is any object with a ``step(cycle) -> torques`` method; deriving fr
    called or not (replaying a run may not call it), so keep its results keyed
    by ``reference.t`` and compute them in ``step`` when they are missing.  An
    exception raised here stops the robot like one raised in ``step``.
-6. **a cycle with stale feedback** (a TPDO missing, the gauge saturated, an
+6. optional ``describe() -> str``: what the controller does in one line, for the run's summary
+   (:class:`ControllerBase`: its class docstring's first line); ``damping`` (bool attribute): whether it
+   damps the link's vibration (``--no-damping`` sets a ``damping`` parameter to false where the constructor has
+   one, and is refused for a controller without).
+7. **a cycle with stale feedback** (a TPDO missing, the gauge saturated, an
    encoder glitch: at most ``max_missing_cycles - 1`` of them in a row),
    ``stale(cycle) -> torques`` with a :class:`StaleCycle`.  Default: repeat the
    last torque (``cycle.last_torque``); nothing from the bad frame reaches it.
@@ -60,17 +64,18 @@ these dataclasses.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar, Protocol, Sequence, Union, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 #: what a controller returns: one torque per joint (N*m), as a sequence of floats or an array
-Torques = Union[Sequence[float], np.ndarray]
+Torques = Sequence[float] | np.ndarray
 
 __all__ = ["Torques", "Reference", "ModalEstimate", "Cycle", "StaleCycle", "JointLimits", "RobotModel",
-           "Joint1Schedule", "Joint1Design", "ControllerSetup", "Controller", "ControllerBase", "clip_torque"]
+           "Joint1Point", "Joint1Design", "ControllerSetup", "Controller", "ControllerBase", "clip_torque"]
 
 
 @dataclass(frozen=True)
@@ -192,28 +197,41 @@ class RobotModel(Protocol):
 
 
 @dataclass(frozen=True)
-class Joint1Schedule:
-    """The joint-1 damping design at one configuration (q2, q3).
+class Joint1Point:
+    """The joint-1 + modal model at one point (q2, q3) (rad) of the harness's schedule grid.
 
-    ``gain``: state feedback row on ``[q1, eta, qd1, etad, u_prev]`` (the LQR of
-    :mod:`controllers.damping`, N*m per unit state); ``integral_gain``: N*m per
-    rad*s of integrated joint-1 error; ``inertia``: J1 = M11 + hub (kg*m^2);
-    ``modal_gain``: quasi-static deflection per rad/s^2 of joint 1, ``-c / omega^2`` (N,).
+    ``model``: the augmented discrete model (``ad``, ``bd``, ``c``, ``tip_row``, ``n``, ``period``, ``dim``:
+    the :class:`controllers.damping.DiscreteModel` protocol, state ``[q1, eta, qd1, etad, u_prev]``, the drives'
+    one-cycle delay included); ``inertia``: J1 = M11 + hub (kg*m^2); ``modal_gain``: the quasi-static modal
+    deflection per rad/s^2 of joint 1, ``-c / omega^2`` (N,); ``omega``: the modal frequencies (rad/s, (N,)).
     """
 
-    gain: np.ndarray
-    integral_gain: float
+    q2: float
+    q3: float
+    model: Any
     inertia: float
     modal_gain: np.ndarray
+    omega: np.ndarray
 
 
 class Joint1Design(Protocol):
-    """The tabulated joint-1 damping design, scheduled on (q2, q3) (rad)."""
+    """The harness's joint-1 + modal models over its (q2, q3) schedule grid, and the blend of tables on it.
+
+    A controller designs from :attr:`points` (its own functions on these plain models, in ``prepare``), gives
+    the harness its per-point tables with :meth:`schedule`, and reads them back each cycle with :meth:`at`:
+    every table is blended bilinearly in (q2, q3) in one product with the estimator's, once per cycle.
+    """
 
     n_modes: int
+    points: Sequence[Joint1Point]       # the grid, row-major in (q2, q3)
 
-    def at(self, q2: float, q3: float) -> Joint1Schedule:
-        """The design interpolated at (q2, q3)."""
+    def schedule(self, tables: Mapping[str, Sequence[np.ndarray]]) -> None:
+        """Add tables to the blend: name -> one array per point of :attr:`points` (before the run)."""
+        ...
+
+    def at(self, q2: float, q3: float) -> Mapping[str, np.ndarray]:
+        """Every table at (q2, q3): ``inertia`` (1,), ``modal_gain`` (N,) and the ones :meth:`schedule` added
+        (views valid until the next cycle's blend: copy what must outlive the cycle)."""
         ...
 
 
@@ -225,7 +243,7 @@ class ControllerSetup:
     ``torque_max`` (N*m, (n_joints,)) the drives' limits (the harness stops a run
     that commands more); ``joints`` the joint limits; ``viscous`` (N*m*s/rad) and
     ``coulomb`` (N*m) the joints' friction; ``model`` the rigid-body model;
-    ``joint1`` the harness's joint-1 damping design (``None`` if it has none).
+    ``joint1`` the harness's joint-1 + modal models and table blend (``None`` if it has none).
     """
 
     kind: str
@@ -279,14 +297,14 @@ class ControllerBase:
         """Torques for a cycle without usable feedback: repeat the last command."""
         return cycle.last_torque
 
+    def describe(self) -> str:
+        """What this controller does, in one line, for the run's summary (default: the class docstring's
+        first line)."""
+        doc = (type(self).__doc__ or type(self).__name__).strip().splitlines()[0]
+        return doc.rstrip(".")
+
 
 def clip_torque(tau: ArrayLike, torque_max: ArrayLike) -> np.ndarray:
     """``tau`` (N*m) clipped to ``[-torque_max, torque_max]`` per joint."""
     lim = np.asarray(torque_max, dtype=float)
     return np.clip(np.asarray(tau, dtype=float), -lim, lim)
-
-
-def describe(obj: Any) -> str:
-    """A short name of a controller object for messages (``module:Class``)."""
-    cls = type(obj)
-    return f"{cls.__module__}:{cls.__qualname__}"

@@ -21,8 +21,9 @@ knows nothing of the dynamics: the torque model is the callable passed in.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -173,17 +174,8 @@ def check_limits(traj: Any, cfg: RobotLimits, torque_fn: TorqueFn | None = None,
     if int(traj.n_joints) != n:
         raise InputError(f"trajectory {getattr(traj, 'name', '?')!r} has {traj.n_joints} joints; "
                         f"robot {cfg.name!r} ({cfg.kind}) has {n}")
-    joints = cfg.joints[:n]
-    qs = (np.array([j.initial_position for j in joints]) if q_start is None
-          else np.broadcast_to(np.asarray(q_start, dtype=float), (n,)))
-    lo = np.array([j.position_min for j in joints])
-    hi = np.array([j.position_max for j in joints])
-    vmax = np.array([j.velocity_max for j in joints])
-    lim = None
-    if torque_fn is not None:
-        if torque_limit is None:
-            raise ValueError("torque_limit (N*m) is required with torque_fn")
-        lim = np.broadcast_to(np.asarray(torque_limit, dtype=float), (n,))
+    qs, lo, hi, vmax = _joint_limits(cfg.joints[:n], q_start, n)
+    lim = _torque_limits(torque_fn, torque_limit, n)
     q_min, q_max, qd_peak = np.full(n, np.inf), np.full(n, -np.inf), np.zeros(n)
     tau_peak = np.zeros(n) if lim is not None else None
     later: str | None = None            # the first speed or torque violation (a later position one comes first)
@@ -193,49 +185,83 @@ def check_limits(traj: Any, cfg: RobotLimits, torque_fn: TorqueFn | None = None,
         samples += int(ts.size)
         q_min, q_max = np.minimum(q_min, q.min(axis=0)), np.maximum(q_max, q.max(axis=0))
         qd_peak = np.maximum(qd_peak, np.abs(qd).max(axis=0))
-
-        # 1. start
         if ci == 0:
-            jump = np.abs(q[0] - qs)
-            bad = np.flatnonzero(jump > start_tolerance)
-            if bad.size:
-                j = int(bad[0])
-                raise InputError(f"{_where(traj, 0.0, j)}: starts at {q[0, j]:.6g} rad, {jump[j]:.4g} rad from the "
-                                 f"robot's position {qs[j]:.6g} rad (allowed: {start_tolerance:g} rad)")
-
-        # 2. positions
-        over = np.maximum(lo - q, q - hi)
-        first = _first_bad(over > LIMIT_SLACK, over)
-        if first is not None:
-            k, j = first
-            side = f"below position_min = {lo[j]:g}" if q[k, j] < lo[j] else f"above position_max = {hi[j]:g}"
-            raise InputError(f"{_where(traj, ts[k], j)}: position {q[k, j]:.6g} rad is {side} rad")
+            _check_start(traj, q, qs, start_tolerance)          # 1. start
+        _check_positions(traj, ts, q, lo, hi)                   # 2. positions
         if later is not None:
             continue
-
-        # 3. speeds
-        over = np.abs(qd) - vmax
-        first = _first_bad(over > LIMIT_SLACK, over)
-        if first is not None:
-            k, j = first
-            later = (f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds "
-                     f"velocity_max = {vmax[j]:g} rad/s")
-            continue
-
-        # 4. torques
-        if lim is not None and torque_fn is not None and tau_peak is not None:
-            tau = np.array([np.asarray(torque_fn(q[k], qd[k], qdd[k]), dtype=float).reshape(n)
-                            for k in range(ts.size)])
-            over = np.abs(tau) - lim
-            first = _first_bad(~np.isfinite(tau) | (over > 0), over)
-            if first is not None:
-                k, j = first
-                later = (f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
-                         f"limit {lim[j]:g} N*m (q = {np.array2string(q[k], precision=4)} rad, "
-                         f"qd = {np.array2string(qd[k], precision=3)} rad/s, "
-                         f"qdd = {np.array2string(qdd[k], precision=3)} rad/s^2)")
-                continue
-            tau_peak = np.maximum(tau_peak, np.abs(tau).max(axis=0))
+        later = _speed_violation(traj, ts, qd, vmax)            # 3. speeds
+        if later is None and lim is not None and torque_fn is not None and tau_peak is not None:
+            later, tau_peak = _torque_chunk(traj, ts, (q, qd, qdd), torque_fn, lim, tau_peak)   # 4. torques
     if later is not None:
         raise InputError(later)
     return LimitSummary(q_min, q_max, qd_peak, tau_peak, samples)
+
+
+def _joint_limits(joints: Sequence[Any], q_start: ArrayLike | None,
+                  n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per joint (n,): the start position (rad; ``q_start``, else each joint's initial position), position_min,
+    position_max (rad) and velocity_max (rad/s)."""
+    qs = (np.array([j.initial_position for j in joints]) if q_start is None
+          else np.broadcast_to(np.asarray(q_start, dtype=float), (n,)))
+    lo = np.array([j.position_min for j in joints])
+    hi = np.array([j.position_max for j in joints])
+    vmax = np.array([j.velocity_max for j in joints])
+    return qs, lo, hi, vmax
+
+
+def _torque_limits(torque_fn: TorqueFn | None, torque_limit: ArrayLike | None, n: int) -> np.ndarray | None:
+    """The torque limit per joint (N*m, (n,)) when there is a torque model, else None."""
+    if torque_fn is None:
+        return None
+    if torque_limit is None:
+        raise ValueError("torque_limit (N*m) is required with torque_fn")
+    return np.broadcast_to(np.asarray(torque_limit, dtype=float), (n,))
+
+
+def _check_start(traj: Any, q: np.ndarray, qs: np.ndarray, start_tolerance: float) -> None:
+    """InputError unless the first sample ``q[0]`` (rad) is within ``start_tolerance`` (rad) of ``qs``."""
+    jump = np.abs(q[0] - qs)
+    bad = np.flatnonzero(jump > start_tolerance)
+    if bad.size:
+        j = int(bad[0])
+        raise InputError(f"{_where(traj, 0.0, j)}: starts at {q[0, j]:.6g} rad, {jump[j]:.4g} rad from the "
+                         f"robot's position {qs[j]:.6g} rad (allowed: {start_tolerance:g} rad)")
+
+
+def _check_positions(traj: Any, ts: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """InputError at the first excursion of positions ``q`` (rad, at times ``ts``, s) out of ``[lo, hi]``."""
+    over = np.maximum(lo - q, q - hi)
+    first = _first_bad(over > LIMIT_SLACK, over)
+    if first is not None:
+        k, j = first
+        side = f"below position_min = {lo[j]:g}" if q[k, j] < lo[j] else f"above position_max = {hi[j]:g}"
+        raise InputError(f"{_where(traj, ts[k], j)}: position {q[k, j]:.6g} rad is {side} rad")
+
+
+def _speed_violation(traj: Any, ts: np.ndarray, qd: np.ndarray, vmax: np.ndarray) -> str | None:
+    """The message of the first excursion of speeds ``|qd|`` (rad/s, at ``ts``, s) over ``vmax``, else None."""
+    over = np.abs(qd) - vmax
+    first = _first_bad(over > LIMIT_SLACK, over)
+    if first is None:
+        return None
+    k, j = first
+    return f"{_where(traj, ts[k], j)}: velocity {qd[k, j]:.6g} rad/s exceeds velocity_max = {vmax[j]:g} rad/s"
+
+
+def _torque_chunk(traj: Any, ts: np.ndarray, motion: tuple[np.ndarray, np.ndarray, np.ndarray], torque_fn: TorqueFn,
+                  lim: np.ndarray, tau_peak: np.ndarray) -> tuple[str | None, np.ndarray]:
+    """The torques a chunk needs (``motion``: q rad, qd rad/s, qdd rad/s^2 at ``ts``, s) against ``lim`` (N*m):
+    (the message of the first excursion or a non-finite torque, ``tau_peak``) or (None, the peak |tau| updated)."""
+    q, qd, qdd = motion
+    n = lim.shape[0]
+    tau = np.array([np.asarray(torque_fn(q[k], qd[k], qdd[k]), dtype=float).reshape(n) for k in range(ts.size)])
+    over = np.abs(tau) - lim
+    first = _first_bad(~np.isfinite(tau) | (over > 0), over)
+    if first is None:
+        return None, np.maximum(tau_peak, np.abs(tau).max(axis=0))
+    k, j = first
+    return (f"{_where(traj, ts[k], j)}: needs torque {tau[k, j]:.4g} N*m, over the "
+            f"limit {lim[j]:g} N*m (q = {np.array2string(q[k], precision=4)} rad, "
+            f"qd = {np.array2string(qd[k], precision=3)} rad/s, "
+            f"qdd = {np.array2string(qdd[k], precision=3)} rad/s^2)"), tau_peak

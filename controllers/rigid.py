@@ -72,7 +72,7 @@ class FrictionFeedforward:
 
     @classmethod
     def from_config(cls, cfg: Any, joints: tuple[int, ...] | None = None,
-                    velocity_scale: float = 0.05) -> "FrictionFeedforward":
+                    velocity_scale: float = 0.05) -> FrictionFeedforward:
         """The viscous and Coulomb coefficients of ``cfg.joints`` for ``joints`` (default :func:`rigid_joints`)."""
         joints = rigid_joints(cfg) if joints is None else tuple(joints)
         return cls(np.array([cfg.joints[i].viscous for i in joints]),
@@ -145,7 +145,7 @@ class RigidJointController(_JointSubsetController):
     @classmethod
     def from_bandwidth(cls, wn_rad_s: ArrayLike, zeta: ArrayLike = 1.0, inertia_diag: ArrayLike | None = None,
                        joints: tuple[int, ...] = (1, 2),
-                       friction: FrictionFeedforward | None = None) -> "RigidJointController":
+                       friction: FrictionFeedforward | None = None) -> RigidJointController:
         """Gains ``kp = wn^2``, ``kd = 2 zeta wn`` for natural frequency ``wn_rad_s`` (rad/s) and damping ``zeta``.
 
         The gains of computed torque do not depend on the inertia;
@@ -184,7 +184,7 @@ class RigidJointController(_JointSubsetController):
 
     def design_poles(self) -> np.ndarray:
         """Poles (1/s) of the error dynamics ``s^2 + kd s + kp``, shape (n_controlled, 2)."""
-        return np.array([np.roots([1.0, kd, kp]) for kp, kd in zip(self.kp, self.kd)])
+        return np.array([np.roots([1.0, kd, kp]) for kp, kd in zip(self.kp, self.kd, strict=False)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,7 +200,7 @@ class PDGravityController(_JointSubsetController):
     @classmethod
     def from_bandwidth(cls, wn_rad_s: ArrayLike, zeta: ArrayLike, inertia_diag: ArrayLike,
                        joints: tuple[int, ...] = (1, 2),
-                       friction: FrictionFeedforward | None = None) -> "PDGravityController":
+                       friction: FrictionFeedforward | None = None) -> PDGravityController:
         """``Kp = m wn^2``, ``Kd = 2 zeta wn m`` with ``m = inertia_diag[joints]`` (kg*m^2, full joint vector)."""
         _check_design(wn_rad_s, zeta)
         m = np.asarray(inertia_diag, dtype=float)[list(joints)]

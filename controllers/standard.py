@@ -17,11 +17,12 @@ run whose controller returns more; it never clips).
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
-from .damping import reference_state
+from .damping import DampingWeights, Lqi, bounded_integral, lqi_tables, reference_state
 from .errors import InputError
 from .interface import ControllerBase, ControllerSetup, Cycle, Reference, StaleCycle, Torques
 from .rigid import PDGravityController, RigidJointController
@@ -29,12 +30,16 @@ from .rigid import PDGravityController, RigidJointController
 __all__ = ["DampedRigidController", "JointPDController"]
 
 
-def _positive(name: str, value: Any, allow_none: bool = True) -> float | None:
-    if value is None and allow_none:
-        return None
+def _positive(name: str, value: Any) -> float:
+    """A parameter that must be a number > 0 (one-line InputError)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
         raise InputError(f"controller parameter {name} = {value!r}: must be a number > 0")
     return float(value)
+
+
+def _positive_or_none(name: str, value: Any) -> float | None:
+    """A parameter that is a number > 0 or not given (None)."""
+    return None if value is None else _positive(name, value)
 
 
 def _flag(name: str, value: Any) -> bool:
@@ -84,19 +89,21 @@ class DampedRigidController(ControllerBase):
                  joint1_bandwidth_hz: float | None = None, joint1_zeta: float = 0.9, integral_ratio: float = 0.5,
                  joint1_integral: bool = True, integral_limit: float = 1.0, modal_jerk_hz: float = 30.0) -> None:
         self.damping = _flag("damping", damping)
-        self.bandwidth_hz = _positive("bandwidth_hz", bandwidth_hz)
-        self.zeta = _positive("zeta", zeta, allow_none=False)
-        self.joint1_bandwidth_hz = _positive("joint1_bandwidth_hz", joint1_bandwidth_hz)
-        self.joint1_zeta = _positive("joint1_zeta", joint1_zeta, allow_none=False)
-        self.integral_ratio = _positive("integral_ratio", integral_ratio, allow_none=False)
+        self.bandwidth_hz = _positive_or_none("bandwidth_hz", bandwidth_hz)
+        self.zeta = _positive("zeta", zeta)
+        self.joint1_bandwidth_hz = _positive_or_none("joint1_bandwidth_hz", joint1_bandwidth_hz)
+        self.joint1_zeta = _positive("joint1_zeta", joint1_zeta)
+        self.integral_ratio = _positive("integral_ratio", integral_ratio)
         self.joint1_integral = _flag("joint1_integral", joint1_integral)
-        self.integral_limit = _positive("integral_limit", integral_limit, allow_none=False)
-        self.modal_jerk_hz = None if modal_jerk_hz == 0 else _positive("modal_jerk_hz", modal_jerk_hz)
+        self.integral_limit = _positive("integral_limit", integral_limit)
+        self.modal_jerk_hz = None if modal_jerk_hz == 0 else _positive_or_none("modal_jerk_hz", modal_jerk_hz)
+        self.weights = DampingWeights()
 
     def prepare(self, setup: ControllerSetup) -> None:
         super().prepare(setup)
         if setup.joint1 is None:
             raise InputError("controller 'default' needs the harness's joint-1 design (setup.joint1)")
+        self.joint1 = setup.joint1
         rate = 1.0 / setup.period
         bw = self.bandwidth_hz if self.bandwidth_hz is not None else min(4.0, rate / 25.0)
         bw1 = self.joint1_bandwidth_hz if self.joint1_bandwidth_hz is not None else min(1.0, rate / 25.0)
@@ -114,7 +121,9 @@ class DampedRigidController(ControllerBase):
         self._tau_max = [float(v) for v in setup.torque_max]
         self._n_modes = setup.joint1.n_modes
         self._period = float(setup.period)
-        self._xi = 0.0                    # integrated joint-1 error (rad*s)
+        self._xi = 0.0                    # integrated joint-1 error of the rigid law (rad*s)
+        self.lqi = Lqi(setup.period, self._tau_max[0], self.integral_limit, self.joint1_integral)
+        self._schedule_lqi(setup)
         self._r1: float | None = None     # joint-1 reference at this cycle's SYNC (given one cycle before)
         self._jf = [0.0, 0.0]             # filtered reference jerk (rad/s^3) and its rate: at rest at the start
         self._ff_memo: tuple | None = None  # the last reference's feed-forward (see _feedforward)
@@ -131,6 +140,25 @@ class DampedRigidController(ControllerBase):
         self._ki1 = a * wn1 ** 2                       # 1/s^3
         self._kd1_extra = a                            # 1/s
         self._kp1_extra = 2 * self.joint1_zeta * wn1 * a   # 1/s^2
+
+    def _schedule_lqi(self, setup: ControllerSetup) -> None:
+        """Give the harness the LQI's tables at its (q2, q3) points (with damping)."""
+        if self.damping and setup.joint1 is not None:
+            setup.joint1.schedule(lqi_tables(setup.joint1.points, self.weights))
+
+    def describe(self) -> str:
+        rigid = "rigid computed torque on joints 2-3" if self.fivebar else ""
+        if self.damping:
+            j1 = "LQI vibration damping on joint 1 from the Kalman filter's modal estimate"
+        else:
+            j1 = "rigid computed torque with integral action on joint 1, no vibration damping"
+        return "; ".join(x for x in (j1, rigid) if x)
+
+    def joint1_rigid_gains(self) -> tuple[float, float, float]:
+        """Joint 1's law without damping per unit of its inertia J1: (kp 1/s^2, kd 1/s, ki 1/s^3) on
+        ``tau1 = -J1 (kp e + kd ed + ki int e)`` (feed-forward aside)."""
+        pd = self.ctrl1_pd
+        return float(pd.kp[0]) + self._kp1_extra, float(pd.kd[0]) + self._kd1_extra, self._ki1
 
     def ahead(self, reference: Reference) -> None:
         """The reference-only part of the step that ``reference`` goes with, before its feedback arrives."""
@@ -160,8 +188,8 @@ class DampedRigidController(ControllerBase):
         r = c.reference
         _, r_q, r_qd, r_qdd, ff, u_ff, jerk = self._feedforward(r)
         q2, q3 = (ql[1], ql[2]) if self.n > 1 else (0.0, 0.0)
-        sched = setup.joint1.at(q2, q3)
-        j1 = sched.inertia
+        sched = self.joint1.at(q2, q3)
+        j1 = float(sched["inertia"][0])
         if u_ff is None:
             u_ff = j1 * r_qdd[0] + ff[0]
         p = self._period
@@ -176,18 +204,15 @@ class DampedRigidController(ControllerBase):
         if self.damping:
             if c.estimate is None:
                 raise InputError("controller 'default' with damping needs the modal estimate")
-            s_ref = reference_state(self._n_modes + 1, r_q[0], r_qd[0], r_qdd[0], jerk, sched.modal_gain, u_ff)
-            u = u_ff - float(sched.gain @ (c.estimate.state - s_ref))
-            ki = sched.integral_gain if self.joint1_integral else 0.0
-            tau[0] = u - ki * self._xi
-            if ki:
-                self._xi = self._bounded(self._xi + p * e1, ki, u)
+            s_ref = reference_state(self._n_modes + 1, r_q[0], r_qd[0], r_qdd[0], jerk, sched["modal_gain"], u_ff)
+            tau[0] = self.lqi.torque(c.estimate.state, s_ref, u_ff, sched["k"][0], float(sched["ki"][0]), e1)
         else:
             e1d = qdl[0] - r_qd[0]
             tau[0] = (self.ctrl1_pd.torque_of(0, ql[0], qdl[0], r_q[0], r_qd[0], r_qdd[0], 0.0, j1) + ff[0]
                       - j1 * (self._kp1_extra * e1 + self._kd1_extra * e1d + self._ki1 * self._xi))
             if self._ki1:
-                self._xi = self._bounded(self._xi + p * e1, j1 * self._ki1, 0.0)
+                self._xi = bounded_integral(self._xi + p * e1, j1 * self._ki1, 0.0, self.integral_limit,
+                                            self._tau_max[0])
         lim = self._tau_max
         for j in range(self.n):
             t = tau[j]
@@ -202,13 +227,6 @@ class DampedRigidController(ControllerBase):
         y, yd = self._jf
         self._jf = [a00 * y + a01 * yd + self._jf_b[0] * qddd, a10 * y + a11 * yd + self._jf_b[1] * qddd]
         return self._jf[0]
-
-    def _bounded(self, xi: float, ki: float, u: float) -> float:
-        """``xi`` (rad*s) bounded so that ``ki xi`` stays within ``integral_limit`` N*m and the total torque
-        within the drive's limit (no wind-up)."""
-        room = max(self._tau_max[0] - abs(u), 0.0)
-        bound = min(self.integral_limit, room) / ki if ki > 0 else 0.0
-        return max(-bound, min(bound, xi))
 
     def stale(self, cycle: StaleCycle) -> Torques:
         """No feedback: repeat the last torque; the integral holds, the reference filter moves on."""
@@ -228,11 +246,17 @@ class JointPDController(ControllerBase):
 
     def __init__(self, bandwidth_hz: float | None = None, zeta: float = 0.9,
                  kp: float | Sequence[float] | None = None, kd: float | Sequence[float] | None = None) -> None:
-        self.bandwidth_hz = _positive("bandwidth_hz", bandwidth_hz)
-        self.zeta = _positive("zeta", zeta, allow_none=False)
+        self.bandwidth_hz = _positive_or_none("bandwidth_hz", bandwidth_hz)
+        self.zeta = _positive("zeta", zeta)
         if (kp is None) != (kd is None):
             raise InputError("controller parameters kp and kd: give both or neither")
         self.kp, self.kd = kp, kd
+
+    #: PD control has no vibration damping
+    damping = False
+
+    def describe(self) -> str:
+        return "PD with gravity compensation on every joint; no vibration damping"
 
     def prepare(self, setup: ControllerSetup) -> None:
         super().prepare(setup)

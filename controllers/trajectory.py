@@ -42,9 +42,11 @@ from __future__ import annotations
 
 import math
 from array import array
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -113,6 +115,8 @@ class PPolyTrajectory:
         self._t_end = float(x[moving[-1] + 1]) if moving.size else 0.0
         self._q_first = self._pp(0.0)
         self._q_last = self._pp(self._duration)
+        #: changes of the tip body along the trajectory (:class:`PayloadEvent`; the pick-and-place's picked part)
+        self.payload_events: tuple = ()
 
     # ------------------------------------------------------------------ protocol
     @property
@@ -279,7 +283,7 @@ class MoveSequence:
         """The time (s) reached so far."""
         return self._t[-1]
 
-    def _append(self, q: ArrayLike, duration: float, what: str) -> "MoveSequence":
+    def _append(self, q: ArrayLike, duration: float, what: str) -> MoveSequence:
         if not (math.isfinite(duration) and duration > 0):
             raise InputError(f"{what} duration {duration!r} s: must be > 0")
         q = np.broadcast_to(np.asarray(q, dtype=float), self._q[0].shape).copy()
@@ -287,15 +291,15 @@ class MoveSequence:
         self._q.append(q)
         return self
 
-    def move_to(self, q: ArrayLike, duration: float) -> "MoveSequence":
+    def move_to(self, q: ArrayLike, duration: float) -> MoveSequence:
         """Move to ``q`` (rad) in ``duration`` (s)."""
         return self._append(q, duration, "move")
 
-    def move_by(self, dq: ArrayLike, duration: float) -> "MoveSequence":
+    def move_by(self, dq: ArrayLike, duration: float) -> MoveSequence:
         """Move by ``dq`` (rad) in ``duration`` (s)."""
         return self._append(self._q[-1] + np.asarray(dq, dtype=float), duration, "move")
 
-    def dwell(self, duration: float) -> "MoveSequence":
+    def dwell(self, duration: float) -> MoveSequence:
         """Stand still for ``duration`` (s)."""
         return self._append(self._q[-1], duration, "dwell")
 
@@ -322,9 +326,19 @@ def _signed_move(cfg: RobotLimits, j: int, start: float, amount: float, what: st
                     f"{start:g} rad within its limits [{jp.position_min:g}, {jp.position_max:g}] rad")
 
 
+@dataclass(frozen=True)
+class PayloadEvent:
+    """The tip body changes at trajectory time ``t`` (s) by ``mass`` (kg) and ``inertia`` (kg*m^2 about the
+    bending axis): positive when a part is gripped, negative when it is released."""
+
+    t: float
+    mass: float
+    inertia: float = 0.0
+
+
 def pick_and_place(cfg: RobotLimits, *, swing: float | None = None, lower: Sequence[float] = (-0.24, -0.14),
                    move_time: float = 1.0, dwell: float = 0.5, rest: float = 2.0, start_hold: float = 0.0,
-                   kind: str = "quintic") -> PPolyTrajectory:
+                   kind: str = "quintic", pick_mass: float = 0.0, pick_inertia: float = 0.0) -> PPolyTrajectory:
     """The default pick-and-place cycle, from the joints' initial positions ``H``.
 
     5-bar: after ``start_hold`` s, swing q1 by ``swing`` (default pi/2 rad;
@@ -335,7 +349,15 @@ def pick_and_place(cfg: RobotLimits, *, swing: float | None = None, lower: Seque
     raise to ``H`` in ``move_time`` s; then ``rest`` s at ``H`` (keep it
     >= 1.5 s to measure residual vibration over the last second).
     Single link: the hub moves by ``swing`` (default pi/3 = 60 deg) and back.
+
+    ``pick_mass`` (kg) > 0: a part of that mass (and rotary inertia ``pick_inertia``, kg*m^2, about the
+    bending axis) is gripped at the start pose at rest (t = ``start_hold``, where the first move starts) and
+    released at the place pose (when the first move ends); the trajectory's ``payload_events`` lists the two
+    :class:`PayloadEvent` (the plant applies them; the controller is not told).
     """
+    for name, v in (("pick_mass", pick_mass), ("pick_inertia", pick_inertia)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise InputError(f"pick-and-place: {name} = {v!r} must be a number >= 0")
     h, lo, hi = _joint_arrays(cfg)
     if swing is None:
         swing = math.pi / 2 if cfg.kind == "fivebar" else math.pi / 3
@@ -349,7 +371,12 @@ def pick_and_place(cfg: RobotLimits, *, swing: float | None = None, lower: Seque
     if start_hold > 0:
         seq.dwell(start_hold)
     seq.move_to(place, move_time).dwell(dwell).move_to(h, move_time).dwell(rest)
-    return seq.build(kind, "pick-and-place")
+    traj = seq.build(kind, "pick-and-place")
+    if pick_mass > 0 or pick_inertia > 0:
+        t0 = float(start_hold)
+        traj.payload_events = (PayloadEvent(t0, float(pick_mass), float(pick_inertia)),
+                               PayloadEvent(t0 + float(move_time), -float(pick_mass), -float(pick_inertia)))
+    return traj
 
 
 def step_q1(cfg: RobotLimits, *, amplitude: float = 0.2, move_time: float = 0.2, start_hold: float = 0.5,
@@ -448,53 +475,135 @@ def chirp(cfg: RobotLimits, *, band_hz: Sequence[float] | None = None, sweep_tim
 
     ``band_hz``: default from 0.5 x the first to 1.5 x the second clamped-free mode of the
     configured strip (:func:`clamped_free_hz`, payload included): the band covers the link's
-    first two modes whatever the hub does.  The polynomial is a quintic Hermite interpolant of
+    first two modes whatever the hub does -- up to the loop rate / :data:`CHIRP_RATE_RATIO` (at a low
+    rate the band ends there, and the second mode may lie above it).  The polynomial is a quintic Hermite interpolant of
     the exact position, velocity and acceleration at knots ``knot_step`` s apart.
     """
-    if band_hz is None:
-        b = getattr(cfg, "beam", None)
-        if b is None:
-            raise InputError(f"{cfg.source}: chirp: give band_hz (the robot description has no flexible link)")
-        f = clamped_free_hz(b.length, b.ei, b.rho, b.payload_mass, 2)
-        band_hz = (0.5 * float(f[0]), 1.5 * float(f[1]))
-    f_lo, f_hi = (float(v) for v in band_hz)
-    if not (math.isfinite(f_lo) and math.isfinite(f_hi) and 0 < f_lo < f_hi):
-        raise InputError(f"chirp: band {f_lo:g}-{f_hi:g} Hz: needs 0 < f_lo < f_hi")
-    for name, v in (("sweep_time", sweep_time), ("amplitude", amplitude), ("taper", taper)):
-        if not (math.isfinite(v) and v > 0):
-            raise InputError(f"chirp: {name} = {v!r}: must be > 0")
-    if not (0 < speed_fraction <= 1 and 0 < torque_fraction <= 1):
-        raise InputError("chirp: speed_fraction and torque_fraction must be in (0, 1]")
+    _check_chirp_rate(cfg)
+    f_lo, f_hi = _chirp_band(cfg, band_hz)
+    _check_chirp_settings(sweep_time, amplitude, taper, speed_fraction, torque_fraction)
     h, lo, hi = _joint_arrays(cfg)
     room = min(h[0] - lo[0], hi[0] - h[0])
     a0 = min(float(amplitude), 0.5 * room)
     if not a0 > 0:
         raise InputError(f"{cfg.source}: chirp: joint q1 starts at its limit; no room to move")
     vmax = cfg.joints[0].velocity_max
-    inertia = None
-    if torque_fn is not None and torque_limit is not None:
-        z = np.zeros(cfg.n_joints)
-        e1 = z.copy()
-        e1[0] = 1.0
-        inertia = float(np.asarray(torque_fn(h, z, e1))[0] - np.asarray(torque_fn(h, z, z))[0])
-        tau1 = float(np.broadcast_to(np.asarray(torque_limit, dtype=float), (cfg.n_joints,))[0])
+    inertia, tau1 = _joint1_inertia(cfg, h, torque_fn, torque_limit)
     k = f_hi / f_lo
-    lnk = math.log(k)
+    amp = _chirp_amplitude(a0, speed_fraction * vmax, inertia, torque_fraction * tau1)
+    envelope = _chirp_envelope(amp, f_lo, k, sweep_time, taper)
+    s, motion = _chirp_knots(envelope, f_lo, k, sweep_time, knot_step)
+    pp = _chirp_ppoly(h, cfg.n_joints, s + start_hold, motion, start_hold, rest)
+    traj = ChirpTrajectory(pp, "chirp")
+    traj.band_hz = (f_lo, f_hi)
+    traj.sweep_time = float(sweep_time)
+    traj.start_hold = float(start_hold)
+    return traj
 
+
+def _chirp_band(cfg: RobotLimits, band_hz: Sequence[float] | None) -> tuple[float, float]:
+    """The chirp's band (f_lo, f_hi) in Hz: ``band_hz``, by default 0.5 x the first to 1.5 x the second
+    clamped-free mode of ``cfg``'s flexible link; InputError unless 0 < f_lo < f_hi, both finite."""
+    if band_hz is None:
+        b = getattr(cfg, "beam", None)
+        if b is None:
+            raise InputError(f"{cfg.source}: chirp: give band_hz (the robot description has no flexible link)")
+        f = clamped_free_hz(b.length, b.ei, b.rho, b.payload_mass, 2)
+        band_hz = (0.5 * float(f[0]), _loop_ceiling(cfg, 1.5 * float(f[1])))
+    f_lo, f_hi = (float(v) for v in band_hz)
+    if not (math.isfinite(f_lo) and math.isfinite(f_hi) and 0 < f_lo < f_hi):
+        raise InputError(f"chirp: band {f_lo:g}-{f_hi:g} Hz: needs 0 < f_lo < f_hi (the loop rate caps the top at "
+                         f"rate / {CHIRP_RATE_RATIO:g}: use a faster rate)")
+    return f_lo, f_hi
+
+
+#: the chirp's top frequency is at most the loop rate over this: ten samples a period, the drives' one-cycle delay
+#: costing at most 36 degrees of phase (faster, a loop at low rate drives the hub into its limits)
+CHIRP_RATE_RATIO = 10.0
+
+
+#: the slowest loop (Hz) a chirp runs at: below it the drives' one-cycle delay lets the strip's first resonance
+#: drive joint 1 past its speed limit or the gauge to full scale (measured on the sweep grid's plants, payload
+#: 0-0.5 kg, EI 0.7-1.3x: at 100 Hz 2 of 3 nominal-payload plants stop, at 200 Hz one of 12, at 250 Hz and above
+#: none; docs/analyses.md)
+CHIRP_MIN_RATE_HZ = 250.0
+
+
+def _check_chirp_rate(cfg: RobotLimits) -> None:
+    """InputError when the robot description's loop rate is below :data:`CHIRP_MIN_RATE_HZ`."""
+    rate = float(getattr(getattr(cfg, "bus", None), "rate_hz", 0.0) or 0.0)
+    if 0 < rate < CHIRP_MIN_RATE_HZ:
+        raise InputError(f"trajectory 'chirp' at {rate:g} Hz: needs a loop rate of at least {CHIRP_MIN_RATE_HZ:g} Hz "
+                         "(slower, the drives' one-cycle delay lets the strip's first resonance drive joint 1 past "
+                         "its limits)")
+
+
+def _loop_ceiling(cfg: RobotLimits, f_hi: float) -> float:
+    """``f_hi`` (Hz) capped at the loop rate / :data:`CHIRP_RATE_RATIO` (the robot description's ``bus.rate_hz``)."""
+    bus = getattr(cfg, "bus", None)
+    rate = float(getattr(bus, "rate_hz", 0.0) or 0.0)
+    return min(f_hi, rate / CHIRP_RATE_RATIO) if rate > 0 else f_hi
+
+
+def _check_chirp_settings(sweep_time: float, amplitude: float, taper: float, speed_fraction: float,
+                          torque_fraction: float) -> None:
+    """InputError unless sweep_time (s), amplitude (rad) and taper (s) are finite and > 0 and the speed and
+    torque fractions are in (0, 1]."""
+    for name, v in (("sweep_time", sweep_time), ("amplitude", amplitude), ("taper", taper)):
+        if not (math.isfinite(v) and v > 0):
+            raise InputError(f"chirp: {name} = {v!r}: must be > 0")
+    if not (0 < speed_fraction <= 1 and 0 < torque_fraction <= 1):
+        raise InputError("chirp: speed_fraction and torque_fraction must be in (0, 1]")
+
+
+def _joint1_inertia(cfg: RobotLimits, h: np.ndarray, torque_fn: TorqueFn | None,
+                    torque_limit: ArrayLike | None) -> tuple[float | None, float]:
+    """(J1, joint 1's torque limit): the joint-1 inertia at positions ``h`` (rad) from ``torque_fn`` (N*m per
+    rad/s^2, the torque of a unit joint-1 acceleration less the torque at rest) and the limit (N*m); (None, 0)
+    without a torque model and limit."""
+    if torque_fn is None or torque_limit is None:
+        return None, 0.0
+    z = np.zeros(cfg.n_joints)
+    e1 = z.copy()
+    e1[0] = 1.0
+    inertia = float(np.asarray(torque_fn(h, z, e1))[0] - np.asarray(torque_fn(h, z, z))[0])
+    tau1 = float(np.broadcast_to(np.asarray(torque_limit, dtype=float), (cfg.n_joints,))[0])
+    return inertia, tau1
+
+
+def _chirp_amplitude(a0: float, speed: float, inertia: float | None,
+                     torque: float) -> Callable[[np.ndarray], np.ndarray]:
+    """The amplitude (rad) at frequencies ``fr`` (Hz): ``a0`` (rad), ``speed / (2 pi f)`` (``speed``: the allowed
+    speed, rad/s) and, with a positive ``inertia`` (N*m per rad/s^2), ``torque / (J1 (2 pi f)^2)`` (``torque``:
+    the allowed torque, N*m), smoothly combined (a 4-norm of their inverses)."""
     def amp(fr: np.ndarray) -> np.ndarray:
         w = 2 * math.pi * fr
-        parts = [np.full_like(fr, a0) ** -4, (speed_fraction * vmax / w) ** -4]
+        parts = [np.full_like(fr, a0) ** -4, (speed / w) ** -4]
         if inertia is not None and inertia > 0:
-            parts.append((torque_fraction * tau1 / (inertia * w * w)) ** -4)
+            parts.append((torque / (inertia * w * w)) ** -4)
         return sum(parts) ** -0.25
+    return amp
 
+
+def _chirp_envelope(amp: Callable[[np.ndarray], np.ndarray], f_lo: float, k: float, sweep_time: float,
+                    taper: float) -> Callable[[np.ndarray], np.ndarray]:
+    """The envelope (rad) at times ``s`` (s into the sweep): the amplitude at the instantaneous frequency
+    ``f_lo k^(s / sweep_time)`` (Hz) times raised-cosine tapers of ``taper`` s at both ends."""
     def envelope(s: np.ndarray) -> np.ndarray:
         fr = f_lo * k ** (np.clip(s, 0.0, sweep_time) / sweep_time)
         up = np.clip(s / taper, 0.0, 1.0)
         down = np.clip((sweep_time - s) / taper, 0.0, 1.0)
         w = 0.25 * (1 - np.cos(np.pi * up)) * (1 - np.cos(np.pi * down))
         return w * amp(fr)
+    return envelope
 
+
+def _chirp_knots(envelope: Callable[[np.ndarray], np.ndarray], f_lo: float, k: float, sweep_time: float,
+                 knot_step: float) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Knot times ``s`` (s into the sweep, ``knot_step`` s apart) and joint 1's offset there: (q rad, qd rad/s,
+    qdd rad/s^2) of ``envelope(s) sin(phi(s))``, the envelope's derivatives by central differences, all three
+    zero at both ends."""
+    lnk = math.log(k)
     n_knots = int(math.ceil(sweep_time / knot_step))
     s = np.linspace(0.0, sweep_time, n_knots + 1)
     d = 1e-5
@@ -509,9 +618,15 @@ def chirp(cfg: RobotLimits, *, band_hz: Sequence[float] | None = None, sweep_tim
     q = e * sp
     qd = e1 * sp + e * w1 * cp
     qdd = e2 * sp + 2 * e1 * w1 * cp + e * w2 * cp - e * w1 * w1 * sp
-    n = cfg.n_joints
-    t = s + start_hold
-    y = np.zeros((len(s), 3, n))
+    return s, (q, qd, qdd)
+
+
+def _chirp_ppoly(h: np.ndarray, n: int, t: np.ndarray, motion: tuple[np.ndarray, np.ndarray, np.ndarray],
+                 start_hold: float, rest: float) -> PPoly:
+    """The quintic Hermite interpolant through joint 1's (q, qd, qdd) ``motion`` about ``h`` (rad) at times ``t``
+    (s), the other joints at ``h``; a knot at rest at 0 with ``start_hold`` > 0 and ``rest`` s after the end."""
+    q, qd, qdd = motion
+    y = np.zeros((len(t), 3, n))
     y[:, 0, :] = h
     y[:, 0, 0] += q
     y[:, 1, 0] = qd
@@ -528,12 +643,7 @@ def chirp(cfg: RobotLimits, *, band_hz: Sequence[float] | None = None, sweep_tim
         last[0, 0] = h
         pieces.append(last)
         times.append(np.array([t[-1] + rest]))
-    pp = PPoly.from_bernstein_basis(BPoly.from_derivatives(np.concatenate(times), np.concatenate(pieces)))
-    traj = ChirpTrajectory(pp, "chirp")
-    traj.band_hz = (f_lo, f_hi)
-    traj.sweep_time = float(sweep_time)
-    traj.start_hold = float(start_hold)
-    return traj
+    return PPoly.from_bernstein_basis(BPoly.from_derivatives(np.concatenate(times), np.concatenate(pieces)))
 
 
 _REGISTRY: dict[str, tuple[Callable[..., PPolyTrajectory], str]] = {
@@ -601,6 +711,7 @@ def _read_rows(path: Path, cfg: RobotLimits) -> tuple[list[str], np.ndarray, lis
 
 
 def _parse_rows(path: Path, f: Any, cfg: RobotLimits) -> tuple[list[str], np.ndarray, list[int]]:
+    """The header, values (rows, cols) and line numbers of the lines of trajectory file ``f`` (named ``path``)."""
     n = cfg.n_joints
     pos_cols = ["t"] + [f"q{i + 1}" for i in range(n)]
     vel_cols = [f"qd{i + 1}" for i in range(n)]
@@ -615,26 +726,9 @@ def _parse_rows(path: Path, f: Any, cfg: RobotLimits) -> tuple[list[str], np.nda
             continue
         cells = [c.strip() for c in body.split(",")]
         if header is None:
-            names = [c.lower() for c in cells]
-            if names not in (pos_cols, pos_cols + vel_cols):
-                looks_numeric = all(_is_number(c) for c in cells)
-                what = "no header line" if looks_numeric else f"header {', '.join(cells)!r}"
-                raise InputError(f"{path}:{ln}: {what}; expected {expected} for a {cfg.kind} robot "
-                                 f"with {n} joint{'s' if n > 1 else ''}")
-            header = names
+            header = _parse_header(path, ln, cells, (pos_cols, pos_cols + vel_cols), expected, cfg)
             continue
-        if len(cells) != len(header):
-            raise InputError(f"{path}:{ln}: {len(cells)} columns; the header has {len(header)} "
-                             f"({', '.join(header)})")
-        row = []
-        for name, cell in zip(header, cells):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise InputError(f"{path}:{ln}: column {name} = {cell!r}: not a number") from None
-            if not math.isfinite(v):
-                raise InputError(f"{path}:{ln}: column {name} = {cell!r}: must be finite")
-            row.append(v)
+        row = _parse_row(path, ln, cells, header)
         if not lines and row[0] != 0.0:
             raise InputError(f"{path}:{ln}: column t = {cells[0]}: the first point must be at t = 0")
         if lines and not row[0] > t_last:
@@ -649,6 +743,37 @@ def _parse_rows(path: Path, f: Any, cfg: RobotLimits) -> tuple[list[str], np.nda
         raise InputError(f"{path}: {len(lines)} data row(s); a trajectory needs at least two (t = 0 and an end)")
     data = np.frombuffer(values, dtype=float).reshape(len(lines), len(header)).copy()
     return header, data, lines.tolist()
+
+
+def _parse_header(path: Path, ln: int, cells: list[str], allowed: tuple[list[str], ...], expected: str,
+                  cfg: RobotLimits) -> list[str]:
+    """The column names of header line ``cells`` (line ``ln`` of ``path``, lower case), one of ``allowed``; else
+    an InputError saying what was ``expected``."""
+    names = [c.lower() for c in cells]
+    if names not in allowed:
+        n = cfg.n_joints
+        looks_numeric = all(_is_number(c) for c in cells)
+        what = "no header line" if looks_numeric else f"header {', '.join(cells)!r}"
+        raise InputError(f"{path}:{ln}: {what}; expected {expected} for a {cfg.kind} robot "
+                         f"with {n} joint{'s' if n > 1 else ''}")
+    return names
+
+
+def _parse_row(path: Path, ln: int, cells: list[str], header: list[str]) -> list[float]:
+    """The values of data line ``cells`` (line ``ln`` of ``path``; t in s, positions in rad, velocities in rad/s),
+    one per ``header`` column, each a finite number; else an InputError."""
+    if len(cells) != len(header):
+        raise InputError(f"{path}:{ln}: {len(cells)} columns; the header has {len(header)} ({', '.join(header)})")
+    row = []
+    for name, cell in zip(header, cells, strict=False):
+        try:
+            v = float(cell)
+        except ValueError:
+            raise InputError(f"{path}:{ln}: column {name} = {cell!r}: not a number") from None
+        if not math.isfinite(v):
+            raise InputError(f"{path}:{ln}: column {name} = {cell!r}: must be finite")
+        row.append(v)
+    return row
 
 
 def _is_number(s: str) -> bool:

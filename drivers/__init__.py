@@ -15,11 +15,13 @@ Modules
                    ``open_network`` (a connected ``canopen.Network`` that ignores 29-bit frames).
 ``sync``           ``SyncProducer``: prebuilt SYNC frames sent by the loop.
 ``heartbeat``      ``HeartbeatProducer`` (the master's) and ``HeartbeatConsumer`` (supervision of devices).
+``producer``       ``CyclicProducer``: the master's SYNC, heartbeat and held RPDOs from a process (or thread) of
+                   their own in real-time runs, which a stall of the loop cannot stop.
 ``emcy``           ``EmcyMonitor``: EMCY records with their meaning.
 ``device``         ``CanopenDevice``: NMT reset/boot-up, identity, SDO with read-back, PDO set-up (CiA 301).
 ``cia402``         ``Cia402Drive`` (start-up in cyclic synchronous torque) and ``PowerControl``
                    (the power state machine through the cyclic controlword).
-``gauge``          ``StrainGauge``: the CiA 401 strain-gauge node.
+``gauge``          ``StrainGauge``: the strain-gauge node (CiA 401 or CiA 404; INTEGER16/32 or REAL32 value).
 ``cyclic_io``      ``CyclicIO`` / ``Feedback``: SYNC, TPDOs decoded to SI, RPDOs encoded from SI.
 ``master``         ``Master`` / ``MasterSetup``: the robot's devices started up and run as one cyclic I/O unit.
 ``cycle``          the frames of one control cycle from a ``MasterSetup`` (for the bus-load count).

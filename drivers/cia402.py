@@ -24,11 +24,18 @@ from typing import Any
 import canopen
 from canopen.objectdictionary import ObjectDictionary
 
-from .cia402_states import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_QUICK_STOP, CW_SHUTDOWN, State,
-                            controlword_towards, decode_statusword)
-from .device import DRIVE_EDS, CanopenDevice, DeviceReport, StartupOptions, describe_layout
+from .cia402_states import (
+    CW_DISABLE_VOLTAGE,
+    CW_ENABLE_OPERATION,
+    CW_QUICK_STOP,
+    CW_SHUTDOWN,
+    State,
+    controlword_towards,
+    decode_statusword,
+)
+from .device import DRIVE_EDS, CanopenDevice, DevicePdo, DeviceReport, StartupOptions, describe_layout
 from .errors import ConfigurationError, DeviceError, StateTimeout
-from .objects import MODE_CST, Obj, PdoSpec, SUPPORTED_MODES_CST_BIT, drive_rpdos, drive_tpdos
+from .objects import MODE_CST, SUPPORTED_MODES_CST_BIT, MappingMode, Obj, PdoSpec, TpdoLayout, drive_rpdos, drive_tpdos
 from .units import JointScaling
 
 #: TPDO objects the cyclic path reads from each drive: (index, sub) -> name
@@ -52,7 +59,6 @@ FIXED_COMMAND_VALUES: dict[tuple[int, int], int] = {
     (Obj.MODES_OF_OPERATION, 0): MODE_CST,
 }
 #: how a drive's PDO mapping is set up: written by the harness, or the drive's own verified and used
-MAPPING_MODES = ("write", "verify")
 #: CiA 402 abort connection option codes (0x6007)
 ABORT_CONNECTION_OPTIONS = {0: "no action", 1: "fault signal", 2: "disable voltage", 3: "quick stop"}
 
@@ -89,7 +95,7 @@ class DriveSetup:
     master_heartbeat_timeout_ms: int = 300
     abort_connection_option: int = 3
     shared_rpdo: bool = False
-    tpdo_layout: str = "classic"
+    tpdo_layout: TpdoLayout = TpdoLayout.CLASSIC
     statusword_inhibit_us: int = 5000
     statusword_event_ms: int = 100
     slot: int = 0
@@ -97,7 +103,7 @@ class DriveSetup:
     expected_vendor: int | None = None
     expected_product: int | None = None
     eds: Any = DRIVE_EDS
-    mapping: str = "write"
+    mapping: MappingMode = MappingMode.WRITE
     tpdos: tuple[PdoSpec, ...] = ()
     rpdos: tuple[PdoSpec, ...] = ()
 
@@ -105,8 +111,11 @@ class DriveSetup:
         if self.abort_connection_option not in ABORT_CONNECTION_OPTIONS:
             raise ValueError(f"abort connection option {self.abort_connection_option}: must be one of "
                              + ", ".join(f"{k} ({v})" for k, v in ABORT_CONNECTION_OPTIONS.items()))
-        if self.mapping not in MAPPING_MODES:
-            raise ValueError(f"mapping {self.mapping!r}: must be one of {', '.join(MAPPING_MODES)}")
+        try:
+            object.__setattr__(self, "mapping", MappingMode(self.mapping))
+        except ValueError:
+            raise ValueError(f"mapping {self.mapping!r}: must be one of "
+                             f"{', '.join(m.value for m in MappingMode)}") from None
 
     def default_layout(self) -> tuple[tuple[PdoSpec, ...], tuple[PdoSpec, ...]]:
         """The harness's PDO layout for this drive on the predefined connection set: (TPDOs, RPDOs)."""
@@ -166,22 +175,37 @@ class Cia402Drive(CanopenDevice):
             self.initial_state = decode_statusword(self.read(Obj.STATUSWORD))
         except DeviceError:
             self.initial_state = None
-        verify = o.verify_only or s.mapping == "verify"
+        verify = o.verify_only or s.mapping is MappingMode.VERIFY
         if verify:
             tp, rp = self.read_pdos("tpdo"), self.read_pdos("rpdo")
         else:
             want_t, want_r = s.layout()
             tp, rp = self.apply_layout("tpdo", want_t), self.apply_layout("rpdo", want_r)
-        self.tpdos = self.select_tpdos(tp, FEEDBACK_OBJECTS, event_ok=STATUS_OBJECTS, optional=LOG_ONLY_OBJECTS)
-        self.rpdos = self.select_rpdos(rp, COMMAND_OBJECTS, {k: "fixed" for k in FIXED_COMMAND_VALUES})
+        self.tpdos, self.rpdos = self.accept_mapping(tp, rp, verify)
         self.report.tpdos, self.report.rpdos = self.tpdos, self.rpdos
-        if verify:
-            want_t, want_r = s.layout()
-            for used, wanted in ((self.tpdos, want_t), (self.rpdos, want_r)):
+        return self.report
+
+    def accept_mapping(self, tp: list[DevicePdo], rp: list[DevicePdo],
+                       own: bool = True) -> tuple[tuple[PdoSpec, ...], tuple[PdoSpec, ...]]:
+        """The rule for a drive's PDOs, the start-up's and ``fivebar-hil check``'s alike: the TPDOs and RPDOs of
+        the cyclic path among the enabled ones read from the drive (``tp``, ``rp``), or a
+        :class:`~drivers.errors.MappingError` naming what the cyclic path cannot use.
+
+        Feedback: statusword (in a TPDO sent every SYNC, or an event-driven one), position and velocity actual
+        in TPDOs sent every SYNC, torque actual optional; commands: controlword and target torque each in exactly
+        one enabled RPDO, besides them only dummies and objects the master fills with fixed values (modes of
+        operation = CST); every PDO byte-aligned 8/16/32-bit objects (REAL32 too), at most 8 bytes, 11-bit
+        COB-IDs.  ``own``: the drive's own mapping (a note says which PDOs are used when they differ from the
+        harness's layout)."""
+        tpdos = self.select_tpdos(tp, FEEDBACK_OBJECTS, event_ok=STATUS_OBJECTS, optional=LOG_ONLY_OBJECTS)
+        rpdos = self.select_rpdos(rp, COMMAND_OBJECTS, {k: "fixed" for k in FIXED_COMMAND_VALUES})
+        if own:
+            want_t, want_r = self.setup.layout()
+            for used, wanted in ((tpdos, want_t), (rpdos, want_r)):
                 if [describe_layout(x) for x in used] != [describe_layout(x) for x in wanted]:
                     self.report.notes.append("using the device's own mapping: "
                                              + "; ".join(f"{x.name} {describe_layout(x)}" for x in used))
-        return self.report
+        return tpdos, rpdos
 
     def _wait_mode(self, mode: int, deadline: float) -> None:
         while True:
@@ -221,6 +245,8 @@ class PowerControl:
         self._may_reset_fault = False
         #: a fault appeared that this controller will not reset by itself
         self.fault_latched = False
+        #: times the drive left FAULT (a fault reset of this controller took)
+        self.faults_cleared = 0
 
     def request(self, target: State, now: float | None = None) -> None:
         """Go to ``target``: OPERATION ENABLED, READY TO SWITCH ON, SWITCH ON DISABLED or QUICK STOP ACTIVE."""
@@ -259,6 +285,7 @@ class PowerControl:
                 self.fault_latched = True
             if self.state is State.FAULT:  # left FAULT: the one fault reset of this request is used up
                 self._may_reset_fault = False
+                self.faults_cleared += 1
             self.state = state
             self._since = now
         if state is State.FAULT and self.fault_latched:

@@ -117,49 +117,61 @@ def command_of(controlword: int, previous: int = 0) -> Command:
     return Command.NONE
 
 
+_S, _C = State, Command
+
+#: CiA 402 device transitions (the standard's numbers in the comments; 13, fault detected, is raised by the
+#: device): the next state per (state, command); a command not listed for a state leaves the device in that
+#: state.  QUICK STOP ACTIVE depends on whether the stop is done: _QUICK_STOP_ACTIVE.
+_TRANSITIONS: dict[State, dict[Command, State]] = {
+    _S.NOT_READY_TO_SWITCH_ON: dict.fromkeys(Command, _S.SWITCH_ON_DISABLED),  # 1: initialised
+    _S.SWITCH_ON_DISABLED: {
+        _C.SHUTDOWN: _S.READY_TO_SWITCH_ON,                                    # 2
+    },
+    _S.READY_TO_SWITCH_ON: {
+        _C.SWITCH_ON: _S.SWITCHED_ON,                                          # 3
+        _C.ENABLE_OPERATION: _S.OPERATION_ENABLED,                             # 3 + 4 in one step
+        _C.DISABLE_VOLTAGE: _S.SWITCH_ON_DISABLED,                             # 7
+        _C.QUICK_STOP: _S.SWITCH_ON_DISABLED,                                  # 7
+    },
+    _S.SWITCHED_ON: {
+        _C.ENABLE_OPERATION: _S.OPERATION_ENABLED,                             # 4
+        _C.SHUTDOWN: _S.READY_TO_SWITCH_ON,                                    # 6
+        _C.DISABLE_VOLTAGE: _S.SWITCH_ON_DISABLED,                             # 10
+        _C.QUICK_STOP: _S.SWITCH_ON_DISABLED,                                  # 10
+    },
+    _S.OPERATION_ENABLED: {
+        _C.SWITCH_ON: _S.SWITCHED_ON,                                          # 5: disable operation
+        _C.SHUTDOWN: _S.READY_TO_SWITCH_ON,                                    # 8
+        _C.DISABLE_VOLTAGE: _S.SWITCH_ON_DISABLED,                             # 9
+        _C.QUICK_STOP: _S.QUICK_STOP_ACTIVE,                                   # 11
+    },
+    _S.FAULT_REACTION_ACTIVE: dict.fromkeys(Command, _S.FAULT),                # 14: reaction done
+    _S.FAULT: {
+        _C.FAULT_RESET: _S.SWITCH_ON_DISABLED,                                 # 15
+    },
+}
+
+#: QUICK STOP ACTIVE's transitions, by whether the drive has stopped (quick-stop option codes 1-3: it then
+#: leaves for SWITCH ON DISABLED whatever the command); a command not listed leaves it in QUICK STOP ACTIVE
+_QUICK_STOP_ACTIVE: dict[bool, dict[Command, State]] = {
+    True: dict.fromkeys(Command, _S.SWITCH_ON_DISABLED),                       # 12: stopped
+    False: {
+        _C.DISABLE_VOLTAGE: _S.SWITCH_ON_DISABLED,                             # 12
+        _C.ENABLE_OPERATION: _S.OPERATION_ENABLED,                             # 16
+    },
+}
+
+
 def next_state(state: State, command: Command, quick_stop_done: bool = True) -> State:
-    """The device's next power state for ``command`` (transitions 2-16 of CiA 402).
+    """The device's next power state for ``command`` (transitions 1-16 of CiA 402: _TRANSITIONS).
 
     ``quick_stop_done``: in QUICK STOP ACTIVE, the drive has stopped and (for the
     quick-stop option codes 1-3 the simulated drives use) leaves for SWITCH ON DISABLED.
     FAULT REACTION ACTIVE always ends in FAULT; faults themselves are raised by the device.
     """
-    s, c = state, command
-    if s is State.NOT_READY_TO_SWITCH_ON:
-        return State.SWITCH_ON_DISABLED
-    if s is State.FAULT_REACTION_ACTIVE:
-        return State.FAULT
-    if s is State.FAULT:
-        return State.SWITCH_ON_DISABLED if c is Command.FAULT_RESET else s
-    if c is Command.DISABLE_VOLTAGE:
-        return State.SWITCH_ON_DISABLED
-    if s is State.QUICK_STOP_ACTIVE:
-        if c is Command.ENABLE_OPERATION and not quick_stop_done:
-            return State.OPERATION_ENABLED
-        return State.SWITCH_ON_DISABLED if quick_stop_done else s
-    if c is Command.QUICK_STOP:
-        return State.QUICK_STOP_ACTIVE if s is State.OPERATION_ENABLED else State.SWITCH_ON_DISABLED
-    if s is State.SWITCH_ON_DISABLED:
-        return State.READY_TO_SWITCH_ON if c is Command.SHUTDOWN else s
-    if s is State.READY_TO_SWITCH_ON:
-        if c is Command.SWITCH_ON:
-            return State.SWITCHED_ON
-        if c is Command.ENABLE_OPERATION:  # transitions 3 + 4 in one step
-            return State.OPERATION_ENABLED
-        return s
-    if s is State.SWITCHED_ON:
-        if c is Command.ENABLE_OPERATION:
-            return State.OPERATION_ENABLED
-        if c is Command.SHUTDOWN:
-            return State.READY_TO_SWITCH_ON
-        return s
-    if s is State.OPERATION_ENABLED:
-        if c is Command.SWITCH_ON:  # disable operation
-            return State.SWITCHED_ON
-        if c is Command.SHUTDOWN:
-            return State.READY_TO_SWITCH_ON
-        return s
-    return s
+    if state is State.QUICK_STOP_ACTIVE:
+        return _QUICK_STOP_ACTIVE[bool(quick_stop_done)].get(command, state)
+    return _TRANSITIONS[state].get(command, state)
 
 
 def controlword_towards(state: State, target: State = State.OPERATION_ENABLED, previous: int = 0) -> int:

@@ -69,7 +69,7 @@ def _drive_label(i: int, node_id: int) -> str:
     return f"drive {i + 1} (node {node_id})"
 
 
-def cycle_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
+def cycle_frames(setup: MasterSetup) -> tuple[CycleFrame, ...]:
     """The frames sent once per cycle: SYNC, then the TPDOs, then the RPDOs.
 
     In the shared-RPDO layout (``DriveSetup.shared_rpdo``) one RPDO with one
@@ -107,7 +107,7 @@ def cycle_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
     return tuple(frames)
 
 
-def event_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
+def event_frames(setup: MasterSetup) -> tuple[CycleFrame, ...]:
     """Event-driven PDOs of the master (not sent every cycle).
 
     Shared layout: each drive's controlword RPDO2, sent when its controlword
@@ -122,7 +122,7 @@ def event_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
     return tuple(out)
 
 
-def heartbeat_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
+def heartbeat_frames(setup: MasterSetup) -> tuple[CycleFrame, ...]:
     """Heartbeats of every device (each at its set-up's ``heartbeat_ms``) and of the master (``setup.heartbeat_ms``)."""
     nodes = [(f"drive {i + 1}", d.node_id, d.heartbeat_ms) for i, d in enumerate(setup.drives)]
     if setup.gauge is not None:
@@ -132,7 +132,7 @@ def heartbeat_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
                             "heartbeat", None, ms / 1000.0, ms / 1000.0) for who, node, ms in nodes)
 
 
-def status_frames(setup: "MasterSetup") -> tuple[CycleFrame, ...]:
+def status_frames(setup: MasterSetup) -> tuple[CycleFrame, ...]:
     """The drives' event-driven TPDOs (compact layout: the statusword), with their worst-case spacing.
 
     ``period_s`` is the inhibit time (no two frames closer than that); ``None`` for

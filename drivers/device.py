@@ -18,18 +18,19 @@ import re
 import struct
 import threading
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import canopen
-from canopen.objectdictionary import ODVariable, ObjectDictionary, datatypes
+from canopen.objectdictionary import ObjectDictionary, ODVariable, datatypes
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from canopen.sdo.exceptions import SdoError as CanopenSdoError
 
-from .network import PollingQueue, receiver_of
 from .errors import BootupTimeout, DeviceError, IdentityError, MappingError, ReadbackError, SdoError, StateTimeout
-from .objects import (HEARTBEAT_BASE, MapEntry, Nmt, NmtState, Obj, PdoSpec, TRANS_SYNC_EVERY)
+from .network import PollingQueue, receiver_of
+from .objects import HEARTBEAT_BASE, TRANS_SYNC_EVERY, MapEntry, Nmt, NmtState, Obj, PdoSpec
 from .pdo_codec import PdoCodec, PdoLayoutError, entry_from_word, is_dummy
 
 EDS_DIR = Path(__file__).resolve().parent / "eds"
@@ -86,6 +87,12 @@ def _standard(index: int, sub: int) -> tuple[int | None, str]:
             return _U8, f"{name} highest sub-index"
         return t, name
     return None, ""
+
+
+#: SDO abort codes that say an object or sub-index does not exist (CiA 301): 0x06020000, 0x06090011
+ABSENT_ABORTS = frozenset({0x06020000, 0x06090011})
+#: SDO abort code "attempt to write a read only object" (CiA 301)
+READ_ONLY_ABORT = 0x06010002
 
 
 def sdo_abort_text(exc: SdoAbortedError) -> str:
@@ -226,6 +233,10 @@ class CanopenDevice:
             self.node.sdo.responses = PollingQueue(rx)
         self.identity: Identity | None = None
         self.report = DeviceReport(self.node_id)
+        #: the sub-index of 0x1016 that holds the master's heartbeat, once the start-up wrote it (None: not written)
+        self.consumer_sub: int | None = None
+        #: objects the EDS lists that the device answered "does not exist" for (index, sub)
+        self.absent: set[tuple[int, int]] = set()
         self._hb = threading.Condition()
         self._hb_seq = 0
         self._hb_state: int | None = None
@@ -276,7 +287,9 @@ class CanopenDevice:
         try:
             data = self.node.sdo.upload(index, sub)
         except SdoAbortedError as e:
-            raise self.fail(f"reading {self.label(index, sub)}: {sdo_abort_text(e)}", SdoError) from None
+            err = SdoError(self.node_id, f"reading {self.label(index, sub)}: {sdo_abort_text(e)}")
+            err.abort_code = e.code
+            raise err from None
         except (SdoCommunicationError, CanopenSdoError) as e:
             raise self.fail(f"reading {self.label(index, sub)}: no valid SDO response within "
                             f"{self.options.sdo_timeout:g} s ({e})", SdoError) from None
@@ -297,7 +310,9 @@ class CanopenDevice:
         try:
             self.node.sdo.download(index, sub, data)
         except SdoAbortedError as e:
-            raise self.fail(f"writing {value} to {self.label(index, sub)}: {sdo_abort_text(e)}", SdoError) from None
+            err = SdoError(self.node_id, f"writing {value} to {self.label(index, sub)}: {sdo_abort_text(e)}")
+            err.abort_code = e.code
+            raise err from None
         except (SdoCommunicationError, CanopenSdoError) as e:
             raise self.fail(f"writing {value} to {self.label(index, sub)}: no valid SDO response within "
                             f"{self.options.sdo_timeout:g} s ({e})", SdoError) from None
@@ -312,12 +327,39 @@ class CanopenDevice:
         return got
 
     def write_optional(self, index: int, sub: int, value: int, why: str, show: str = "{}") -> bool:
-        """:meth:`write_verified` if the EDS has the object, else a note in the report; True if written."""
+        """:meth:`write_verified` if the device has the object, else a note in the report; True if written.
+
+        Absent: not in the EDS, or listed there but the device answers that it does not exist (SDO abort
+        0x06020000 / 0x06090011: firmware without the optional object): noted, recorded in :attr:`absent`."""
         if not self.has(index, sub):
             self.report.notes.append(f"{self.label(index, sub)} not in the EDS: {why} not configured")
             return False
-        self.write_verified(index, sub, value, show)
+        try:
+            self.write_verified(index, sub, value, show)
+        except SdoError as e:
+            code = e.abort_code
+            if code == READ_ONLY_ABORT:
+                return self._read_only(index, sub, value, why, show)
+            if code not in ABSENT_ABORTS:
+                raise
+            self.absent.add((index, sub))
+            self.report.notes.append(f"{self.label(index, sub)} listed in the EDS but absent from the device (SDO "
+                                     f"abort 0x{code:08X}): {why} not configured")
+            return False
+        if index == Obj.CONSUMER_HEARTBEAT:
+            self.consumer_sub = sub
         return True
+
+    def _read_only(self, index: int, sub: int, value: int, why: str, show: str) -> bool:
+        """An optional object the device does not let the master write (SDO abort 0x06010002): fine when it
+        already holds ``value``, else a note with what it holds."""
+        held = self.read(index, sub)
+        if held == value:
+            return True
+        self.report.notes.append(f"{self.label(index, sub)} is read-only on this device and holds "
+                                 f"{show.format(held)} (the configuration's {show.format(value)}): {why} as the "
+                                 "device has it")
+        return False
 
     # ------------------------------------------------------------ NMT and boot-up
     def _on_nmt_state(self, state: int) -> None:
@@ -431,6 +473,8 @@ class CanopenDevice:
         if is_dummy(e):
             return e
         var = self.od.get_variable(index, sub) if index in self.od else None
+        if var is not None and var.data_type == datatypes.REAL32:
+            return MapEntry(index, sub, word & 0xFF, True, real=True)
         if var is not None and var.data_type is not None:
             return entry_from_word(word, signed=var.data_type in datatypes.SIGNED_TYPES)
         t, _ = _standard(index, sub)
@@ -460,13 +504,7 @@ class CanopenDevice:
         """Configure one PDO (CiA 301 procedure) and read it back; returns what the device holds."""
         comm, mapping = _PDO_KINDS[kind]
         ci, mi = comm + number - 1, mapping + number - 1
-        if not (self.has(ci) and self.has(mi)):
-            raise self.fail(f"the EDS has no {kind}{number} (0x{ci:04X}/0x{mi:04X}) for {describe_layout(spec)}",
-                            MappingError)
-        for s in range(1, len(spec.entries) + 1):
-            if not self.has(mi, s):
-                raise self.fail(f"{kind}{number}: the EDS has no mapping entry 0x{mi:04X}:{s:02X} for "
-                                f"{describe_layout(spec)}", MappingError)
+        self._check_pdo_objects(kind, number, ci, mi, spec)
         cur = self.read(ci, 1)
         rtr = cur & COB_NO_RTR
         try:
@@ -476,13 +514,7 @@ class CanopenDevice:
                 self.write(ci, 1, spec.cob_id | rtr | COB_INVALID)
             self.write(ci, 2, spec.transmission_type)
             if kind == "tpdo" and not spec.synchronous:
-                for sub, value, what in ((3, spec.inhibit_100us, "inhibit time"), (5, spec.event_timer_ms,
-                                                                                  "event timer")):
-                    if self.has(ci, sub):
-                        self.write(ci, sub, value)
-                    elif value:
-                        raise self.fail(f"{kind}{number}: the EDS has no {what} 0x{ci:04X}:{sub:02X} for "
-                                        f"{describe_layout(spec)}", MappingError)
+                self._write_tpdo_timing(number, ci, spec)
             self.write(mi, 0, 0)
             for s, e in enumerate(spec.entries, start=1):
                 self.write(mi, s, e.word)
@@ -497,6 +529,27 @@ class CanopenDevice:
             raise self.fail(f"{got.label}: wrote {describe_layout(spec)}, reads back "
                             f"{describe_layout(got.spec)}{state}", ReadbackError)
         return got
+
+    def _check_pdo_objects(self, kind: str, number: int, ci: int, mi: int, spec: PdoSpec) -> None:
+        """Raise MappingError unless the EDS has PDO ``kind``/``number``'s communication object ``ci`` and mapping
+        object ``mi`` with a mapping entry for each of ``spec``'s entries."""
+        if not (self.has(ci) and self.has(mi)):
+            raise self.fail(f"the EDS has no {kind}{number} (0x{ci:04X}/0x{mi:04X}) for {describe_layout(spec)}",
+                            MappingError)
+        for s in range(1, len(spec.entries) + 1):
+            if not self.has(mi, s):
+                raise self.fail(f"{kind}{number}: the EDS has no mapping entry 0x{mi:04X}:{s:02X} for "
+                                f"{describe_layout(spec)}", MappingError)
+
+    def _write_tpdo_timing(self, number: int, ci: int, spec: PdoSpec) -> None:
+        """Write an event-driven TPDO's inhibit time (0x18xx:03, 100 us) and event timer (0x18xx:05, ms) where the
+        EDS has them; MappingError when a non-zero one has no object to go to."""
+        for sub, value, what in ((3, spec.inhibit_100us, "inhibit time"), (5, spec.event_timer_ms, "event timer")):
+            if self.has(ci, sub):
+                self.write(ci, sub, value)
+            elif value:
+                raise self.fail(f"tpdo{number}: the EDS has no {what} 0x{ci:04X}:{sub:02X} for "
+                                f"{describe_layout(spec)}", MappingError)
 
     def disable_pdo(self, kind: str, number: int) -> DevicePdo:
         """Invalidate a PDO's COB-ID (bit 31) if it is valid; read back."""

@@ -13,6 +13,9 @@ class DeviceError(Exception):
     ``message`` is one line saying what is wrong (object, expected and actual values).
     """
 
+    #: the CiA 301 SDO abort code of an aborted SDO transfer (:class:`SdoError`), else None
+    abort_code: int | None = None
+
     def __init__(self, node_id: int | None, message: str):
         self.node_id = node_id
         self.message = message
@@ -28,7 +31,8 @@ class IdentityError(DeviceError):
 
 
 class SdoError(DeviceError):
-    """An SDO transfer was aborted by the device or got no response."""
+    """An SDO transfer was aborted by the device (``abort_code``, CiA 301) or got no response (``abort_code``
+    None)."""
 
 
 class ReadbackError(DeviceError):
@@ -45,6 +49,10 @@ class MappingError(DeviceError):
 
 class StateTimeout(DeviceError):
     """A state (NMT or CiA 402 power state) was not reached in time."""
+
+
+class DriveFault(StateTimeout):
+    """A drive stays in FAULT through the master's fault reset (its error code in the message)."""
 
 
 class BusError(Exception):

@@ -26,9 +26,9 @@ from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Callable, Iterable, Mapping
 
 import can
 import canopen
@@ -239,7 +239,7 @@ class HeartbeatConsumer:
 
     @classmethod
     def for_nodes(cls, network: canopen.Network, nodes: Iterable[int], timeout: float,
-                  clock: Clock = WALL) -> "HeartbeatConsumer":
+                  clock: Clock = WALL) -> HeartbeatConsumer:
         """A consumer with the same consumer time ``timeout`` (s) for all ``nodes``."""
         return cls(network, {n: timeout for n in nodes}, clock)
 

@@ -37,6 +37,14 @@ torque to every drive at once, one cycle per period until each drive reports
 a state without torque, then disable voltage (0x0000) until it confirms
 SWITCH ON DISABLED; bounded in cycles, and a drive that stops answering is not
 waited for.
+
+A SYNC producer of its own (``producer``, :mod:`drivers.producer`; real-time runs): the master heartbeat
+comes from it from the start-up on (on SocketCAN the kernel's broadcast manager keeps it), and the SYNC from
+the power sequence's first cycle to the end of the safe stop; the cycles follow its SYNCs
+(:meth:`drivers.cyclic_io.CyclicIO.follow_sync`) and it repeats the last RPDOs at a SYNC the loop does not
+answer.  Leaving (:meth:`Master.close`): the SYNC stops, every device the safe stop left without torque gets
+its consumer heartbeat entry of the master (0x1016) written back to 0, and only then does the master
+heartbeat stop, so that no device raises a heartbeat error after a clean stop.
 """
 from __future__ import annotations
 
@@ -44,26 +52,27 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any, Sequence
+from typing import Any
 
 import can
 import canopen
 import numpy as np
 
 from .cia402 import Cia402Drive, DriveSetup, PowerControl
-from .clock import CLOCK_EPS, WALL, Clock, SyncClock
 from .cia402_states import CW_DISABLE_VOLTAGE, CW_QUICK_STOP, State, decode_statusword
+from .clock import CLOCK_EPS, WALL, Clock, SyncClock
 from .cyclic_io import CyclicIO, Feedback
 from .device import CanopenDevice, DeviceReport, StartupOptions
 from .emcy import EmcyMonitor, EmcyRecord
-from .errors import ConfigurationError, StateTimeout
+from .errors import ConfigurationError, DeviceError, DriveFault, StateTimeout
 from .gauge import GaugeSetup, StrainGauge
-from .heartbeat import (HeartbeatConsumer, HeartbeatEvent, HeartbeatEventKind, HeartbeatProducer,
-                        heartbeat_times_problem)
+from .heartbeat import HeartbeatConsumer, HeartbeatEvent, HeartbeatEventKind, HeartbeatProducer, heartbeat_times_problem
 from .network import bus_of, receiver_of
-from .objects import NmtState
+from .objects import Nmt, NmtState, Obj, emcy_meaning
+from .producer import CyclicProducer, ProducerError
 from .sync import SyncProducer
 
 __all__ = ["Master", "MasterSetup", "CyclicIO", "Feedback", "BusAlert", "BusAlertKind", "BusErrorMonitor",
@@ -74,6 +83,8 @@ CAN_ERR_BUSOFF = 0x00000040
 #: power states in which a CiA 402 drive produces no torque
 NO_TORQUE_STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON,
                     State.SWITCHED_ON, State.FAULT)
+#: SDO aborts of a write the device refuses in its present state (CiA 301: 0x08000020-0x08000022)
+_STATE_ABORTS = frozenset({0x08000020, 0x08000021, 0x08000022})
 #: states that end the safe stop of a drive once disable voltage (0x0000) has been sent
 _STOPPED_STATES = (State.NOT_READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED, State.FAULT)
 
@@ -192,15 +203,96 @@ class SafeStopReport:
     complete: bool = False
     controlwords: dict = field(default_factory=dict)
 
-    def problems(self) -> list[str]:
-        """One line per drive the stop could not confirm (empty when all is well)."""
+    def problems(self) -> list[tuple[int | None, str]]:
+        """(node, one line) per drive the stop could not confirm, (None, line) for the bus; empty when all is
+        well."""
         names = {CW_QUICK_STOP: "quick stop", CW_DISABLE_VOLTAGE: "disable voltage"}
-        out = [f"node {n}: no answer during the safe stop (its last command: "
-               f"{names.get(self.controlwords.get(n, CW_QUICK_STOP), 'quick stop')})" for n in self.silent]
-        out += [f"node {n}: quick stop not finished within the limit; disabled (torque off)" for n in self.coasted]
+        out: list[tuple[int | None, str]] = [
+            (n, f"node {n}: no answer during the safe stop (its last command: "
+                f"{names.get(self.controlwords.get(n, CW_QUICK_STOP), 'quick stop')})") for n in self.silent]
+        out += [(n, f"node {n}: quick stop not finished within the limit; disabled (torque off)")
+                for n in self.coasted]
         if self.send_errors:
-            out.append(f"bus: {self.send_errors} frames of the safe stop not sent")
+            out.append((None, f"bus: {self.send_errors} frames of the safe stop not sent"))
         return out
+
+
+class _SafeStop:
+    """One safe stop's bookkeeping (:meth:`Master.safe_stop`), per drive in joint order: the controlword sent,
+    the stop cycle whose RPDO first carried 0x0000, whether it is done, the SYNCs in a row without its
+    statusword; and the RPDO sends that failed in a row.  Fills ``rep`` as it goes."""
+
+    def __init__(self, io: CyclicIO, nodes: list[int], rep: SafeStopReport):
+        n = len(nodes)
+        self.io, self.nodes, self.rep, self.n = io, nodes, rep, n
+        self.zero = np.zeros(n)                        # N*m, every RPDO of the stop
+        self.cw = [CW_QUICK_STOP] * n
+        self.disabled_at: list[int | None] = [None] * n
+        self.done = [False] * n
+        self.quiet = [0] * n
+        self.coasted: set[int] = set()
+        self.failures = 0
+        rep.states = {node: "no answer" for node in nodes}
+
+    def send(self, i: int) -> None:
+        """The RPDOs of stop cycle ``i`` (zero torque, the controlwords); a refused send counts as a failure."""
+        try:
+            self.io.send_commands(self.zero, self.cw)
+        except can.CanError:
+            self.rep.send_errors += self.n
+            self.failures += 1
+            return
+        self.failures = 0
+        for j in range(self.n):
+            if self.cw[j] == CW_DISABLE_VOLTAGE and self.disabled_at[j] is None:
+                self.disabled_at[j] = i
+
+    def sync(self, budget: float) -> tuple[float, Feedback | None]:
+        """SYNC, then the feedback (waiting ``budget`` s at most, from the SYNC or, following a SYNC producer, from
+        when it was taken): (SYNC time, monotonic s; the feedback, None when the SYNC was refused: then the time
+        is now)."""
+        try:
+            t_sync = self.io.send_sync()
+        except can.CanError:
+            self.rep.send_errors += 1
+            self.failures += 1
+            return time.monotonic(), None
+        self.rep.cycles += 1
+        start = max(t_sync, time.monotonic()) if self.io.sync.external is not None else t_sync
+        return t_sync, self.io.wait_feedback(start + budget)
+
+    def observe(self, i: int, fb: Feedback | None, max_qs: int) -> None:
+        """Stop cycle ``i``'s statuswords: a drive in a state without torque is sent 0x0000 (done once it shows
+        a stopped state after 0x0000 went out); one still ramping at cycle ``max_qs`` is disabled (coasted)."""
+        rep, nodes = self.rep, self.nodes
+        for j in range(self.n):
+            sw = fb.statusword_of(j) if fb is not None else None
+            if sw is None:
+                self.quiet[j] += 1
+                continue
+            self.quiet[j] = 0
+            state = decode_statusword(sw)
+            rep.states[nodes[j]] = state.value
+            at = self.disabled_at[j]
+            if at is not None and at < i and state in _STOPPED_STATES:
+                self.done[j] = True
+            elif state in NO_TORQUE_STATES:
+                self.cw[j] = CW_DISABLE_VOLTAGE
+            elif i >= max_qs:                # still ramping at the limit: torque off
+                self.cw[j] = CW_DISABLE_VOLTAGE
+                self.coasted.add(nodes[j])
+
+    def settled(self, silent_cycles: int) -> bool:
+        """Every drive done or silent for ``silent_cycles`` SYNCs in a row."""
+        return all(self.done[j] or self.quiet[j] >= silent_cycles for j in range(self.n))
+
+    def finish(self, silent_cycles: int) -> None:
+        """The report's silent and coasted drives, last controlwords and completeness."""
+        rep, nodes = self.rep, self.nodes
+        rep.silent = [nodes[j] for j in range(self.n) if not self.done[j] and self.quiet[j] >= silent_cycles]
+        rep.coasted = sorted(self.coasted)
+        rep.controlwords = dict(zip(nodes, self.cw, strict=False))
+        rep.complete = all(self.done)
 
 
 @dataclass(frozen=True)
@@ -237,7 +329,8 @@ class Master:
     """
 
     def __init__(self, network: canopen.Network, setup: MasterSetup, options: StartupOptions = StartupOptions(), *,
-                 transition_timeout: float = 0.5, sync_counter: int = 0, lockstep: bool = False):
+                 transition_timeout: float = 0.5, sync_counter: int = 0, lockstep: bool = False,
+                 producer: CyclicProducer | None = None):
         if not isinstance(setup, MasterSetup):
             raise TypeError(f"Master needs a MasterSetup, not {type(setup).__name__}")
         self.network = network
@@ -264,11 +357,20 @@ class Master:
         self.emcy = EmcyMonitor(network, [d.node_id for d in self.devices])
         self.power = [PowerControl(d.node_id, transition_timeout) for d in self.drives]
         self._alerts: deque[Any] = deque(maxlen=256)
+        self._alerts_lock = threading.Lock()
         self.peers.add_callback(self._alert)
         self.emcy.add_callback(self._alert)
         self.bus_errors = BusErrorMonitor(bus, clock=self.clock)
         self._bus_listening = False
         self.io: CyclicIO | None = None
+        #: the SYNC producer of its own (real-time runs; None: the loop sends the SYNC)
+        self.producer = None if lockstep else producer
+        #: who sends the master heartbeat: "producer", or the :class:`HeartbeatProducer`'s mode
+        self.heartbeat_source = ""
+        #: drives the last safe stop left in a state without torque (node IDs)
+        self._stopped: set[int] = set()
+        #: what leaving did (one line each): consumer heartbeat entries written back, or why not
+        self.leave_notes: list[str] = []
 
     @property
     def n_joints(self) -> int:
@@ -280,7 +382,7 @@ class Master:
 
         See :meth:`begin_cycles` for the receive path of the cyclic run."""
         rx = receiver_of(self.network)
-        self.heartbeat.start(rx)
+        self._start_heartbeat(rx)
         self.peers.start()
         self.emcy.start()
         if not self._bus_listening and self.network.notifier is not None:
@@ -289,7 +391,7 @@ class Master:
         self.peers.unmonitor()
         before = [d.request_reset() for d in self.devices]
         deadline = time.monotonic() + self.options.bootup_timeout
-        for d, b in zip(self.devices, before):
+        for d, b in zip(self.devices, before, strict=False):
             d.wait_bootup(b, deadline)
         for d in self.devices:
             d.configure()
@@ -300,6 +402,56 @@ class Master:
             d.nmt_start(self.setup.heartbeat_ms / 1000.0)
         self.peers.monitor()
         return [d.report for d in self.devices]
+
+    def _start_heartbeat(self, rx) -> None:
+        """The master heartbeat: the kernel's on SocketCAN, else the producer's when there is one, else a timer."""
+        p = self.producer
+        if p is not None:
+            try:
+                p.start()
+                if type(bus_of(self.network)).__name__ != "SocketcanBus":
+                    p.heartbeat(True)
+                    self.heartbeat_source = "producer"
+                    return
+            except ProducerError as e:
+                raise ConfigurationError(self.setup.master_node_id, str(e)) from None
+        self.heartbeat.start(rx)
+        self.heartbeat_source = self.heartbeat.mode
+
+    def _follow_producer(self) -> None:
+        """The producer's SYNC from now on (the power sequence's first cycle): a one-line error when its first
+        SYNC does not reach the master's bus handle."""
+        p, io = self.producer, self._cyclic_io()
+        if p is None or io.sync.external is not None:
+            return
+        try:
+            p.start_sync(time.monotonic() + self.period)
+        except ProducerError as e:
+            raise ConfigurationError(self.setup.master_node_id, str(e)) from None
+        io.follow_sync(p)
+        try:
+            io.send_sync()
+        except can.CanError:
+            raise ConfigurationError(self.setup.master_node_id, f"the SYNC producer ({p.kind.value}) sends, but its "
+                                     f"SYNC does not reach the master's bus handle within {io.sync_timeout:g} s: this "
+                                     "interface does not show one handle's frames to another; set [bus] "
+                                     "sync_producer = \"loop\"") from None
+
+    @property
+    def following(self) -> bool:
+        """The cycles follow the SYNC producer's SYNCs."""
+        return self.io is not None and self.io.sync.external is not None
+
+    def stop_sync(self) -> None:
+        """No more SYNC from the producer (after the safe stop); the cycles' SYNC is the master's again."""
+        p = self.producer
+        if p is not None and p.syncing:
+            try:
+                p.stop_sync()
+            except ProducerError:
+                pass
+        if self.io is not None and self.io.sync.external is not None:
+            self.io.follow_sync(None)
 
     def begin_cycles(self) -> None:
         """From now on the calling thread reads the bus (call :meth:`idle` instead of sleeping between cycles)."""
@@ -343,16 +495,49 @@ class Master:
         now = self.clock.now()
         return [p.update(fb.statusword_of(j), now) for j, p in enumerate(self.power)]
 
+    def _cyclic_io(self) -> CyclicIO:
+        if self.io is None:
+            raise RuntimeError("the master's cycles before startup()")
+        return self.io
+
+    def send_sync(self) -> float:
+        """A cycle's first step: the SYNC; its send time (monotonic s)."""
+        return self._cyclic_io().send_sync()
+
+    def wait_feedback(self, deadline: float, timers: bool = True, busy_until: float | None = None) -> Feedback:
+        """A cycle's second step: its TPDOs decoded (SI), waiting until ``deadline`` (monotonic s) at most.
+
+        ``timers``: the bus's timers (the master heartbeat) may run in the wait; ``busy_until``: poll
+        without sleeping until then (see :meth:`drivers.cyclic_io.CyclicIO.wait_feedback`)."""
+        return self._cyclic_io().wait_feedback(deadline, timers=timers, busy_until=busy_until)
+
+    def send_commands(self, torque_nm: np.ndarray | Sequence[float], fb: Feedback,
+                      torque_when_enabled: bool = False) -> float:
+        """A cycle's last step: the RPDOs with ``torque_nm`` (N*m, joint order) and the controlwords the power
+        controllers give for ``fb``'s statuswords; the time the last RPDO was sent (monotonic s).
+
+        ``torque_when_enabled``: zero torque unless every drive is OPERATION ENABLED (the loop's cycles; the
+        power sequence sends its holding torque before, so that it acts from the SYNC a drive is enabled)."""
+        io = self._cyclic_io()
+        cws = self.controlwords(fb)
+        if torque_when_enabled and not all(p.operation_enabled for p in self.power):
+            torque_nm = np.zeros(self.n_joints)
+        return io.send_commands(torque_nm, cws)
+
     def cycle(self, torque_nm: np.ndarray | Sequence[float], feedback_budget: float | None = None) -> Feedback:
         """One cycle: SYNC, feedback (waiting at most ``feedback_budget`` s, default half a period),
         controlwords from the power controllers, RPDOs with ``torque_nm`` (N*m)."""
-        if self.io is None:
-            raise RuntimeError("Master.cycle() before startup()")
         budget = 0.5 * self.period if feedback_budget is None else feedback_budget
-        t = self.io.send_sync()
-        fb = self.io.wait_feedback(t + budget)
-        self.io.send_commands(torque_nm, self.controlwords(fb))
+        fb = self.wait_feedback(self.taken(self.send_sync()) + budget)
+        self.send_commands(torque_nm, fb)
         return fb
+
+    def taken(self, t_sync: float) -> float:
+        """Where a feedback budget counts from for a SYNC sent at ``t_sync`` (monotonic s): the SYNC itself, or,
+        following the producer, the moment this thread took it if that was later (a slow machine: the power
+        sequence and the safe stop wait for the TPDOs of a SYNC they took late; the real-time loop's deadlines
+        stay on the SYNC)."""
+        return max(t_sync, time.monotonic()) if self.following else t_sync
 
     def run_power_sequence(self, target: State = State.OPERATION_ENABLED, timeout: float = 2.0,
                            feedback_budget: float | None = None, torque_fn=None) -> Feedback:
@@ -367,6 +552,59 @@ class Master:
         timeout, or after ``timeout`` s overall; both on :attr:`clock`).
         """
         self.request_power(target)
+        self._follow_producer()
+        cleared = [p.faults_cleared for p in self.power]
+        try:
+            fb = self._power_cycles(target, timeout, feedback_budget, torque_fn)
+            self._forget_cleared_faults([p.node_id for p, c in zip(self.power, cleared, strict=True)
+                                         if p.faults_cleared > c])
+            return fb
+        except StateTimeout as e:
+            stuck = [j for j, p in enumerate(self.power) if p.node_id == e.node_id
+                     and p.state in (State.FAULT, State.FAULT_REACTION_ACTIVE)]
+            if stuck:
+                raise self._fault_refusal(stuck[0]) from None
+            raise
+
+    def _forget_cleared_faults(self, nodes: list[int]) -> None:
+        """Drives the power sequence brought out of FAULT (a drive that booted in FAULT and took the fault reset):
+        their earlier EMCYs are no alert once the error register 0x1001 reads 0 (a drive that sends no error-reset
+        EMCY of its own)."""
+        for d in self.drives:
+            if d.node_id not in nodes:
+                continue
+            try:
+                if d.read(Obj.ERROR_REGISTER) != 0:
+                    continue
+            except DeviceError:
+                continue
+            with self._alerts_lock:
+                kept = [a for a in self._alerts if not (isinstance(a, EmcyRecord) and a.node == d.node_id)]
+                self._alerts.clear()
+                self._alerts.extend(kept)
+
+    def _fault_refusal(self, j: int) -> DriveFault:
+        """Drive ``j`` (0-based) stays in FAULT through the power sequence's fault reset: one line with its error
+        code (0x603F, else its last EMCY)."""
+        drive, node = self.drives[j], self.drives[j].node_id
+        code: int | None = None
+        if drive.has(Obj.ERROR_CODE):
+            try:
+                code = drive.read(Obj.ERROR_CODE)
+            except DeviceError:
+                code = None
+        where = "error code 0x603F"
+        if not code:                   # not readable, or 0 (a drive that keeps its code elsewhere): its EMCY
+            active = self.emcy.active(node)
+            if active:
+                code, where = active[-1].code, "last EMCY"
+        shown = f"{where} = 0x{code:04X} ({emcy_meaning(code)})" if code is not None else \
+            "error code unknown (0x603F not readable, no EMCY)"
+        return DriveFault(node, f"CiA 402: in FAULT and the fault reset (controlword bit 7) does not clear it: "
+                                f"{shown}; the drive is not run")
+
+    def _power_cycles(self, target: State, timeout: float, feedback_budget: float | None, torque_fn) -> Feedback:
+        """The power sequence's cycles (see :meth:`run_power_sequence`)."""
         zero = np.zeros(self.n_joints)
         t_next = time.monotonic()
         end = self.clock.now() + timeout
@@ -380,6 +618,8 @@ class Master:
                 lagging = [p for p in self.power if not p.reached][0]
                 raise StateTimeout(lagging.node_id, f"CiA 402: not {target.value} within {timeout:g} s "
                                                     f"(state {lagging.state.value if lagging.state else 'unknown'})")
+            if self.following:
+                continue               # the producer's next SYNC paces the sequence
             t_next += self.period
             if t_next > time.monotonic():
                 self.idle(t_next)
@@ -392,9 +632,15 @@ class Master:
             if not (event.monitored and (event.kind in (HeartbeatEventKind.BOOTUP, HeartbeatEventKind.EXPIRED)
                                          or leaving)):
                 return
-        if isinstance(event, EmcyRecord) and event.is_reset:
-            return
-        self._alerts.append(event)
+        with self._alerts_lock:
+            if isinstance(event, EmcyRecord) and event.is_reset:
+                # the node's earlier errors are cleared (a drive that booted in FAULT and was reset)
+                kept = [a for a in self._alerts if not (isinstance(a, EmcyRecord) and a.node == event.node)]
+                if len(kept) != len(self._alerts):
+                    self._alerts.clear()
+                    self._alerts.extend(kept)
+                return
+            self._alerts.append(event)
 
     def poll_alerts(self, now: float | None = None) -> list[Any]:
         """Supervision events since the last call, oldest first: :class:`~drivers.heartbeat.HeartbeatEvent`
@@ -408,11 +654,11 @@ class Master:
             now = self.clock.now()     # one reading for both checks
         self.peers.poll(now)
         bus = self.bus_errors.check(now)
-        if bus is not None:
-            self._alerts.append(bus)
-        out = []
-        while self._alerts:
-            out.append(self._alerts.popleft())
+        with self._alerts_lock:
+            if bus is not None:
+                self._alerts.append(bus)
+            out = list(self._alerts)
+            self._alerts.clear()
         return out
 
     def check(self, now: float | None = None) -> list[str]:
@@ -451,75 +697,28 @@ class Master:
         if io is None:
             rep.complete = True
             return rep
-        n = len(self.drives)
-        nodes = [d.node_id for d in self.drives]
-        zero = np.zeros(n)
-        cw = [CW_QUICK_STOP] * n
-        disabled_at: list[int | None] = [None] * n   # stop cycle whose RPDO first carried 0x0000
-        done = [False] * n
-        quiet = [0] * n
-        coasted: set[int] = set()
-        rep.states = {node: "no answer" for node in nodes}
-        failures = 0
-
-        def send(i: int) -> bool:
-            nonlocal failures
-            try:
-                io.send_commands(zero, cw)
-            except can.CanError:
-                rep.send_errors += n
-                failures += 1
-                return False
-            failures = 0
-            for j in range(n):
-                if cw[j] == CW_DISABLE_VOLTAGE and disabled_at[j] is None:
-                    disabled_at[j] = i
-            return True
-
+        if self.producer is not None and io.sync.external is not None and not self.producer.alive:
+            io.follow_sync(None)       # the producer is gone: the safe stop sends its own SYNCs
+        run = _SafeStop(io, [d.node_id for d in self.drives], rep)
         budget = self.period if feedback_budget is None else feedback_budget
-        send(0)
+        run.send(0)
         max_qs = max(1, math.ceil(quick_stop_timeout / self.period - 1e-9))
         for i in range(1, max_qs + confirm_cycles + 1):
-            if failures >= 3:
+            if run.failures >= 3:
                 break      # the bus takes nothing: the drives' own heartbeat reaction is all that is left
-            try:
-                t_sync = io.send_sync()
-            except can.CanError:
-                rep.send_errors += 1
-                failures += 1
-                t_sync = time.monotonic()
-                fb = None
-            else:
-                rep.cycles += 1
-                fb = io.wait_feedback(t_sync + budget)
-            for j in range(n):
-                sw = fb.statusword_of(j) if fb is not None else None
-                if sw is None:
-                    quiet[j] += 1
-                    continue
-                quiet[j] = 0
-                state = decode_statusword(sw)
-                rep.states[nodes[j]] = state.value
-                at = disabled_at[j]
-                if at is not None and at < i and state in _STOPPED_STATES:
-                    done[j] = True
-                elif state in NO_TORQUE_STATES:
-                    cw[j] = CW_DISABLE_VOLTAGE
-                elif i >= max_qs:                # still ramping at the limit: torque off
-                    cw[j] = CW_DISABLE_VOLTAGE
-                    coasted.add(nodes[j])
-            if all(done[j] or quiet[j] >= silent_cycles for j in range(n)):
+            t_sync, fb = run.sync(budget)
+            run.observe(i, fb, max_qs)
+            if run.settled(silent_cycles):
                 break
-            send(i)
+            run.send(i)
             if pace:
                 self.idle(t_sync + self.period)
         rx = self.receiver
         if rx is not None:
             rx.flush()
-        rep.silent = [nodes[j] for j in range(n) if not done[j] and quiet[j] >= silent_cycles]
-        rep.coasted = sorted(coasted)
-        rep.controlwords = dict(zip(nodes, cw))
-        rep.complete = all(done)
+        run.finish(silent_cycles)
+        self.stop_sync()
+        self._stopped = {n for n, st in rep.states.items() if st in {s.value for s in NO_TORQUE_STATES}}
         rep.duration_s = time.monotonic() - t0
         return rep
 
@@ -538,6 +737,35 @@ class Master:
             except ValueError:
                 pass
             self._bus_listening = False
+        self.stop_sync()
+        self.release_consumers()
         self.heartbeat.stop()
+        if self.producer is not None:
+            self.producer.close()
         self.peers.stop()
         self.emcy.stop()
+
+    def release_consumers(self) -> None:
+        """Write each device's consumer heartbeat entry of the master (0x1016, written at start-up) back to 0, so
+        that it does not raise a heartbeat error once the master heartbeat stops: every device but a drive the
+        last safe stop did not leave without torque (that one keeps supervising: its 0x6007 reaction stays armed).
+        What was done goes to :attr:`leave_notes`."""
+        for d in self.devices:
+            sub = d.consumer_sub
+            if sub is None:
+                continue
+            if d in self.drives and d.node_id not in self._stopped:
+                self.leave_notes.append(f"node {d.node_id}: consumer heartbeat 0x1016:{sub:02X} left armed (the "
+                                        "safe stop did not confirm it without torque)")
+                continue
+            try:
+                try:
+                    d.write_verified(Obj.CONSUMER_HEARTBEAT, sub, 0, "0x{:08X}")
+                except DeviceError as e:
+                    if e.abort_code not in _STATE_ABORTS:
+                        raise
+                    d.nmt_send(Nmt.PRE_OPERATIONAL)   # a device that takes 0x1016 only in PRE-OPERATIONAL
+                    d.write_verified(Obj.CONSUMER_HEARTBEAT, sub, 0, "0x{:08X}")
+                d.consumer_sub = None
+            except DeviceError as e:
+                self.leave_notes.append(f"consumer heartbeat not released: {e}")

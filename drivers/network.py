@@ -8,7 +8,7 @@ configuration files (``~/can.conf``, ``/etc/can.conf``, ``~/.can``,
 ``~/.canrc``).  :func:`resolve_bus` asks python-can the same question without
 opening anything: which interface, channel and bitrate a command would get, and
 from where.  The command-line flags follow python-can's tools:
-``-i/--interface``, ``-c/--channel``, ``-b/--bitrate`` (:func:`add_bus_arguments`).
+``-i/--interface``, ``-c/--channel``, ``-b/--bitrate`` (:func:`drivers.bus_options.add_bus_arguments`).
 
 ``open_network`` puts a :class:`canopen.Network` on the bus.  CANopen uses
 11-bit identifiers only; the network's listener here drops 29-bit frames so
@@ -47,14 +47,16 @@ sender (an in-process plant on python-can's ``virtual`` bus).
 from __future__ import annotations
 
 import argparse
+import errno
 import gc
 import logging
 import os
 import queue
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import can
 import canopen
@@ -135,22 +137,8 @@ def resolve_bus(interface: str | None = None, channel: str | int | None = None,
     if bitrate is not None and (isinstance(bitrate, bool) or int(bitrate) != bitrate or int(bitrate) <= 0):
         raise BusError(f"bitrate {bitrate!r}: must be a whole number of bit/s > 0")
     given = bus_kwargs(interface, channel, bitrate)
-    env = [k for k in CAN_ENVIRONMENT if os.environ.get(k)]
-    if "interface" in given:
-        source = "command line"
-    elif env:
-        source = f"environment ({', '.join(env)})"
-    else:
-        source = "python-can configuration"
-    try:
-        config = dict(can.util.load_config(config=dict(given)))
-    except can.CanInterfaceNotImplementedError as e:
-        if "None" not in str(e):
-            raise BusError(f"unknown CAN interface ({source}): {e}; python-can knows: "
-                           + ", ".join(sorted(can.VALID_INTERFACES))) from None
-        config = None
-    except (ValueError, TypeError) as e:
-        raise BusError(f"python-can configuration ({source}): {e}") from None
+    source = _bus_source(given)
+    config = _load_bus_config(given, source)
     if config is None and given.get("channel") is not None:
         raise BusError(f"channel {given['channel']} given without an interface: add -i/--interface, "
                        "CAN_INTERFACE or a python-can configuration file")
@@ -160,16 +148,47 @@ def resolve_bus(interface: str | None = None, channel: str | int | None = None,
         probe = dict(can.util.load_config(config={**given, "interface": "virtual"}))
         configured = probe.get("bitrate")
     for b in (config or {}).get("bitrate"), configured:
-        if b is None:
-            continue
-        try:
-            ok = int(b) > 0
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise BusError(f"bitrate {b!r} ({source}): must be a whole number of bit/s > 0")
+        _check_configured_bitrate(b, source)
     return BusChoice(given, config, source if config is not None else "none",
                      None if configured is None else int(configured))
+
+
+def _bus_source(given: dict[str, Any]) -> str:
+    """Where the bus settings come from: the command line (an interface given), the environment, python-can's
+    configuration."""
+    env = [k for k in CAN_ENVIRONMENT if os.environ.get(k)]
+    if "interface" in given:
+        return "command line"
+    if env:
+        return f"environment ({', '.join(env)})"
+    return "python-can configuration"
+
+
+def _load_bus_config(given: dict[str, Any], source: str) -> dict | None:
+    """python-can's configuration for ``given`` (None when no interface is set anywhere); BusError for an unknown
+    interface or a configuration python-can rejects (``source``: where the settings come from, for the message)."""
+    try:
+        return dict(can.util.load_config(config=dict(given)))
+    except can.CanInterfaceNotImplementedError as e:
+        if "None" not in str(e):
+            raise BusError(f"unknown CAN interface ({source}): {e}; python-can knows: "
+                           + ", ".join(sorted(can.VALID_INTERFACES))) from None
+        return None
+    except (ValueError, TypeError) as e:
+        raise BusError(f"python-can configuration ({source}): {e}") from None
+
+
+def _check_configured_bitrate(b: Any, source: str) -> None:
+    """BusError unless a bitrate from python-can's configuration (``b``, bit/s; None: not set) is a whole number
+    > 0."""
+    if b is None:
+        return
+    try:
+        ok = int(b) > 0
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise BusError(f"bitrate {b!r} ({source}): must be a whole number of bit/s > 0")
 
 
 def open_bus(interface: str | None = None, channel: str | int | None = None,
@@ -190,9 +209,19 @@ def open_bus(interface: str | None = None, channel: str | int | None = None,
         else:
             why = f"cannot open the CAN bus ({shown}): {e}"
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as e:
-        why = f"cannot open the CAN bus ({shown}): {type(e).__name__}: {e}"
+        why = f"cannot open the CAN bus ({shown}): {type(e).__name__}: {e}" + _hint(e)
     _collect_quietly()
     raise BusError(why)
+
+
+def _hint(e: BaseException) -> str:
+    """What to do about an error opening a bus, where the error says it (one clause, or empty)."""
+    if isinstance(e, OSError) and e.errno == errno.EAFNOSUPPORT:
+        return ("; this kernel has no SocketCAN (load it: modprobe can-raw vcan; or use the harness's local bus, "
+                "-i local -c DIR, or the embedded plant)")
+    if isinstance(e, OSError) and e.errno == errno.ENODEV:
+        return "; no such CAN device (ip link show; for a virtual one: ip link add dev vcan0 type vcan)"
+    return ""
 
 
 def _collect_quietly() -> None:
@@ -485,22 +514,7 @@ def open_network(bus: can.BusABC, notifier_cycle: float = 0.1) -> canopen.Networ
     return network
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser, note: str = "") -> None:
-    """Add python-can's ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate`` options (all optional).
-
-    ``note``: a sentence appended to the group's description (e.g. what happens with no bus at all).
-    """
-    g = parser.add_argument_group("CAN bus (python-can)",
-                                  "Options not given come from python-can: the environment variables "
-                                  "CAN_INTERFACE, CAN_CHANNEL, CAN_BITRATE, then its configuration file "
-                                  "(~/can.conf, /etc/can.conf, ~/.can, ~/.canrc)." + (f" {note}" if note else ""))
-    g.add_argument("-i", "--interface", default=None,
-                   help="python-can interface, e.g. socketcan, virtual, pcan, kvaser")
-    g.add_argument("-c", "--channel", default=None, help="channel, e.g. can0, vcan0")
-    g.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate in bit/s")
-
-
 def open_bus_from_args(args: argparse.Namespace) -> can.BusABC:
-    """``open_bus`` with the options added by :func:`add_bus_arguments`."""
+    """``open_bus`` with the options added by :func:`drivers.bus_options.add_bus_arguments`."""
     return open_bus(getattr(args, "interface", None), getattr(args, "channel", None),
                     getattr(args, "bitrate", None))

@@ -6,7 +6,7 @@ identifier from here, so a COB-ID or an object index is written once.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 
 # ----------------------------------------------------------------- CiA 301 COB-ID bases
 NMT_COB_ID = 0x000
@@ -107,12 +107,13 @@ TRANS_EVENT = 255
 # ----------------------------------------------------------------- PDO layouts
 @dataclass(frozen=True)
 class MapEntry:
-    """One mapped object: index, subindex, size in bits, signedness."""
+    """One mapped object: index, subindex, size in bits, signedness; ``real``: a REAL32 (IEEE 754 single)."""
 
     index: int
     subindex: int
     bits: int
     signed: bool
+    real: bool = False
 
     @property
     def word(self) -> int:
@@ -175,14 +176,27 @@ def drive_rpdos(node_id: int, shared: bool = False, slot: int | None = None, n_d
             PdoSpec("rpdo2", rpdo_cob_id(node_id, 2), TRANS_EVENT, (CONTROLWORD,)))
 
 
-#: TPDO layouts of a drive (config ``[bus] tpdo_layout``)
-TPDO_LAYOUTS = ("compact", "classic")
 #: default inhibit time (us) and event timer (ms) of the compact layout's statusword TPDO
 STATUSWORD_INHIBIT_US = 5000
 STATUSWORD_EVENT_MS = 100
 
 
-def drive_tpdos(node_id: int, layout: str = "classic", statusword_inhibit_us: int = STATUSWORD_INHIBIT_US,
+class MappingMode(StrEnum):
+    """How a drive's PDO mapping is had."""
+
+    WRITE = "write"                #: the master writes its layout
+    VERIFY = "verify"              #: the drive's own mapping is read and used
+
+
+class TpdoLayout(StrEnum):
+    """How a drive's feedback is laid out in its TPDOs (see :func:`drive_tpdos`)."""
+
+    COMPACT = "compact"    #: position + velocity every SYNC, the statusword event-driven
+    CLASSIC = "classic"    #: statusword + position + torque actual, then velocity, both every SYNC
+
+
+def drive_tpdos(node_id: int, layout: TpdoLayout | str = TpdoLayout.CLASSIC,
+                statusword_inhibit_us: int = STATUSWORD_INHIBIT_US,
                 statusword_event_ms: int = STATUSWORD_EVENT_MS) -> tuple[PdoSpec, ...]:
     """TPDOs of a drive.
 
@@ -192,21 +206,43 @@ def drive_tpdos(node_id: int, layout: str = "classic", statusword_inhibit_us: in
     us, at least every ``statusword_event_ms`` ms); TPDO2 = position, velocity (8 bytes),
     every SYNC; no torque actual.
     """
-    if layout == "compact":
+    try:
+        layout = TpdoLayout(layout)
+    except ValueError:
+        raise ValueError(f"TPDO layout {layout!r}: must be one of {', '.join(m.value for m in TpdoLayout)}") from None
+    if layout is TpdoLayout.COMPACT:
         if statusword_inhibit_us % 100:
             raise ValueError(f"statusword inhibit time {statusword_inhibit_us} us: must be a multiple of 100 us")
         return (PdoSpec("tpdo1", tpdo_cob_id(node_id, 1), TRANS_EVENT, (STATUSWORD,),
                         statusword_inhibit_us // 100, statusword_event_ms),
                 PdoSpec("tpdo2", tpdo_cob_id(node_id, 2), TRANS_SYNC_EVERY, (POSITION_ACTUAL, VELOCITY_ACTUAL)))
-    if layout != "classic":
-        raise ValueError(f"TPDO layout {layout!r}: must be one of {', '.join(TPDO_LAYOUTS)}")
     return (PdoSpec("tpdo1", tpdo_cob_id(node_id, 1), TRANS_SYNC_EVERY, (STATUSWORD, POSITION_ACTUAL, TORQUE_ACTUAL)),
             PdoSpec("tpdo2", tpdo_cob_id(node_id, 2), TRANS_SYNC_EVERY, (VELOCITY_ACTUAL,)))
 
 
-def gauge_tpdos(node_id: int) -> tuple[PdoSpec, ...]:
-    """TPDO of the strain-gauge node: TPDO1 = ADC counts of the bridge (0x6401:01), every SYNC."""
-    return (PdoSpec("tpdo1", tpdo_cob_id(node_id, 1), TRANS_SYNC_EVERY, (STRAIN_COUNTS,)),)
+def gauge_tpdos(node_id: int, value: MapEntry = STRAIN_COUNTS) -> tuple[PdoSpec, ...]:
+    """TPDO of the strain-gauge node: TPDO1 = its measured value (default the ADC counts of the bridge, 0x6401:01),
+    every SYNC."""
+    return (PdoSpec("tpdo1", tpdo_cob_id(node_id, 1), TRANS_SYNC_EVERY, (value,)),)
+
+
+#: the data types a gauge's measured value may have: name -> (bits, signed, real)
+VALUE_TYPES: dict[str, tuple[int, bool, bool]] = {"INTEGER16": (16, True, False), "INTEGER32": (32, True, False),
+                                                  "REAL32": (32, True, True)}
+#: CiA 404 measuring devices: process value of analogue input 1 (the profile's default for a gauge)
+AI_PROCESS_VALUE = 0x7130
+PROFILE_MEASURING = 404
+#: the default measured value of a gauge per device profile: (index, sub-index)
+GAUGE_VALUE_DEFAULTS = {PROFILE_IO: (Obj.ANALOG_INPUT_16, 1), PROFILE_MEASURING: (AI_PROCESS_VALUE, 1)}
+
+
+def value_entry(index: int, sub: int, type_name: str) -> MapEntry:
+    """The mapping entry of a measured value of data type ``type_name`` (:data:`VALUE_TYPES`)."""
+    try:
+        bits, signed, real = VALUE_TYPES[type_name]
+    except KeyError:
+        raise ValueError(f"value type {type_name!r}: must be one of {', '.join(VALUE_TYPES)}") from None
+    return MapEntry(index, sub, bits, signed, real)
 
 
 # ----------------------------------------------------------------- EMCY

@@ -7,8 +7,8 @@ objects.  Decoding a PDO is one ``Struct.unpack`` call; encoding one ``pack``.
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from .objects import DUMMY_INT16, DUMMY_UINT16, DUMMY_UINT32, MapEntry, PdoSpec
 
@@ -27,8 +27,8 @@ def is_dummy(entry: MapEntry) -> bool:
 
 
 def struct_code(entry: MapEntry) -> str:
-    """The ``struct`` format character of a mapped entry (8/16/32 bits, signed or not)."""
-    code = _CODES.get((entry.bits, entry.signed))
+    """The ``struct`` format character of a mapped entry (8/16/32 bits, signed or not; REAL32)."""
+    code = "f" if entry.real and entry.bits == 32 else _CODES.get((entry.bits, entry.signed))
     if code is None:
         raise PdoLayoutError(f"entry 0x{entry.index:04X}:{entry.subindex:02X} has {entry.bits} bits; "
                              "only 8, 16 and 32 are supported")
@@ -57,11 +57,11 @@ class PdoCodec:
     value_slots: tuple[int, ...]
 
     @classmethod
-    def compile(cls, spec: PdoSpec) -> "PdoCodec":
+    def compile(cls, spec: PdoSpec) -> PdoCodec:
         fmt = "<"
         keys, slots = [], []
         for i, e in enumerate(spec.entries):
-            code = _CODES.get((e.bits, e.signed))
+            code = "f" if e.real and e.bits == 32 else _CODES.get((e.bits, e.signed))
             if code is None:
                 raise PdoLayoutError(f"{spec.name} (COB-ID 0x{spec.cob_id:03X}): entry "
                                      f"0x{e.index:04X}:{e.subindex:02X} has {e.bits} bits; only 8, 16 and 32 are "
@@ -101,6 +101,6 @@ class PdoCodec:
         if len(self.value_slots) == len(self.spec.entries):
             return self.struct.pack(*values)
         full = [0] * len(self.spec.entries)
-        for slot, v in zip(self.value_slots, values):
+        for slot, v in zip(self.value_slots, values, strict=False):
             full[slot] = v
         return self.struct.pack(*full)

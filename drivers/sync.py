@@ -1,11 +1,16 @@
 """The SYNC producer: one prebuilt frame per counter value, sent with ``bus.send`` from the control loop.
 
+Or, in a real-time run with a producer of its own (:mod:`drivers.producer`), followed: :meth:`SyncProducer.follow`
+hands the SYNC to that producer, and the cycle's "send" becomes a wait for its next SYNC
+(:meth:`drivers.cyclic_io.CyclicIO.send_sync`); :attr:`SyncProducer.count` is then the producer's count.
+
 All harness timestamps use :func:`time.monotonic` (seconds).
 """
 from __future__ import annotations
 
 import time
-from typing import Callable
+from collections.abc import Callable
+from typing import Any
 
 import can
 
@@ -35,6 +40,12 @@ class SyncProducer:
         self.count = 0
         #: called with the number (1-based) of each SYNC just before it goes out (the lockstep heartbeat)
         self.before_send: list[Callable[[int], None]] = []
+        #: the producer that sends the SYNC instead (:class:`drivers.producer.CyclicProducer`), or None
+        self.external: Any = None
+
+    def follow(self, producer: Any) -> None:
+        """From now on ``producer`` sends the SYNC (None: this one again); :attr:`count` follows its count."""
+        self.external = producer
 
     @property
     def counter(self) -> int | None:

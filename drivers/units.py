@@ -38,6 +38,12 @@ class JointScaling:
         return 2.0 * math.pi / (self.encoder_increments * self.gear_ratio)
 
     @cached_property
+    def rad_s_per_velocity_unit(self) -> float:
+        """Joint speed of one unit of the velocity actual value 0x606C (rad/s): the factor the cyclic decoding and
+        a CAN database of the bus apply."""
+        return self.velocity_divisor * self.rad_per_increment
+
+    @cached_property
     def nm_per_permille(self) -> float:
         """Joint torque of one per-mille of rated motor torque (N*m)."""
         return self.rated_torque * self.gear_ratio / 1000.0
@@ -80,11 +86,14 @@ class GaugeScaling:
     """Strain gauge chain: surface strain <-> signed ADC counts.
 
     ``strain_per_count``: surface strain of one ADC count (gauge factor, bridge,
-    amplifier and ADC together); ``adc_bits``: signed ADC resolution.
+    amplifier and ADC together), or of one unit of whatever the node sends (mV/V, microstrain, a CiA 404
+    process value); ``adc_bits``: signed ADC resolution.  ``full_scale``: the value (in the node's units) at
+    which the node saturates, in place of the ADC's range (0: never; None: the ADC's range).
     """
 
     strain_per_count: float
     adc_bits: int = 16
+    full_scale: float | None = None
 
     @property
     def count_min(self) -> int:
@@ -101,5 +110,8 @@ class GaugeScaling:
         """Strain -> ADC counts, rounded and saturated at the ADC's range."""
         return _clip(int(round(strain / self.strain_per_count)), self.count_min, self.count_max)
 
-    def is_saturated(self, counts: int) -> bool:
+    def is_saturated(self, counts: float) -> bool:
+        fs = self.full_scale
+        if fs is not None:
+            return fs > 0 and abs(counts) >= fs
         return counts <= self.count_min or counts >= self.count_max

@@ -30,6 +30,15 @@
   harness first in the odd ones), so that both sides see the same stretch of the machine's
   load; the percentiles are over the pooled cycles, and ``rounds`` lists each pair of blocks'
   own command-latency ratios (the spread a single block would have shown).
+* ``compare`` (``--compare A,B``: only this): the per-cycle compute of two controllers, alternating in the
+  same run, on the feedback of a real bus-less run and on the compute benchmark's synthetic feedback;
+* ``live`` (``--live``: only this, with ``--files`` that too): ``fivebar-hil timing --rate RATE`` with ``--live 0``
+  and a Foxglove WebSocket client subscribed to every channel (a process of its own) against the same without
+  ``--live``, ``--rounds`` blocks of ``--seconds / --rounds`` each side, alternating; the command latency's p99
+  (and p50) pooled over the blocks, ratio with / without, and each round's own ratio;
+* ``files`` (``--files``: only this): the wall time of a lockstep ``fivebar-hil run`` (the default move, its
+  plots) with its extra files (``bus.dbc``, ``cycles.mf4``, ``run.mcap``) against ``--no-extra-files``,
+  ``--rounds`` runs each (3 in the full set), alternating; the ratio of the medians;
 * ``memory`` (``--memory SECONDS``: only this): a real-time ``fivebar-hil run
   --realtime --trajectory hold --duration SECONDS`` as its own process, its resident memory (VmRSS of the
   run and of its plant process, MiB) sampled every second; the growth after the first
@@ -56,19 +65,18 @@ def _best_of(fn, n: int, repeats: int = 5) -> float:
     return best
 
 
-def compute_ratio(n: int = 3000) -> dict:
+def compute_ratio(n: int = 3000, controller: str | None = None) -> dict:
     from filterpy.kalman import KalmanFilter
 
     from controllers.trajectory import named_trajectory
-
-    from .config import load_config
-    from .control import build_host
-    from .design import design_loop
+    from fivebar_hil.config import load_config
+    from fivebar_hil.control.design import design_loop
+    from fivebar_hil.control.host import build_host
 
     cfg = load_config()
     design = design_loop(cfg)
     traj = named_trajectory("pick-and-place", cfg)
-    mgr = build_host(cfg, design, traj)
+    mgr = build_host(cfg, design, traj, controller)
     mgr.prepare(n + 2)
     q0 = np.array([j.initial_position for j in cfg.joints])
     qd = np.zeros(3)
@@ -110,9 +118,73 @@ def compute_ratio(n: int = 3000) -> dict:
             "filterpy_predict_update_us": t_bare * 1e6, "ratio": t_ours / t_bare}
 
 
+def compute_replay(controllers: tuple[str, str] = ("default", "lqi"), rounds: int = 4, seed: int = 7) -> dict:
+    """Per-cycle compute (us: :meth:`ControllerHost.update` + ``finish`` + ``refill``) of two controllers fed the
+    feedback of a real closed-loop run (the bus-less default move of the nominal plant under the first
+    controller, seed ``seed``), cycle by cycle.  The two are timed alternately, ``rounds`` times each (ABAB..,
+    best of 3 per round); ``ratio`` = the first's median over the second's.  Unlike :func:`compute_ratio`
+    (constant joint rates and strain noise, where an on-line stiffness estimate never settles), the
+    controllers see what they see in a run."""
+    from controllers.trajectory import named_trajectory
+    from fivebar_hil.config import load_config
+    from fivebar_hil.control.design import design_loop
+    from fivebar_hil.control.host import build_host
+    from fivebar_hil.runners.sim import simulate
+
+    cfg = load_config()
+    design = design_loop(cfg)
+    traj = named_trajectory("pick-and-place", cfg)
+    rec = simulate(cfg, seed=seed, controller=controllers[0])
+    q = np.stack([rec.column(f"q{j}") for j in (1, 2, 3)], axis=1)
+    qd = np.stack([rec.column(f"qd{j}") for j in (1, 2, 3)], axis=1)
+    strain = rec.column("strain")
+    n = len(strain)
+    hosts = {name: build_host(cfg, design, traj, name) for name in controllers}
+
+    def one(name: str) -> float:
+        h = hosts[name]
+        h.prepare(n + 2)
+        clock = time.perf_counter
+        t0 = clock()
+        for k in range(n):
+            h.update(k, q[k], qd[k], float(strain[k]))
+            h.finish()
+            h.refill(k)
+        return (clock() - t0) / n
+
+    times: dict[str, list[float]] = {name: [] for name in controllers}
+    for r in range(rounds):
+        for name in (controllers if r % 2 == 0 else controllers[::-1]):
+            times[name].append(min(one(name) for _ in range(3)) * 1e6)
+    med = {name: float(np.median(v)) for name, v in times.items()}
+    return {"cycles": n, "us": {k: [round(x, 2) for x in v] for k, v in times.items()}, "median_us": med,
+            "ratio": med[controllers[0]] / med[controllers[1]]}
+
+
+def compare(names: tuple[str, str], rounds: int) -> dict:
+    """``--compare A,B``: per-cycle compute of two controllers, alternating, on a real run's feedback
+    (:func:`compute_replay`) and on :func:`compute_ratio`'s synthetic feedback."""
+    synthetic: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(rounds):
+        for n in (names if r % 2 == 0 else names[::-1]):
+            synthetic[n].append(compute_ratio(controller=n)["compute_us"])
+    med = {n: float(np.median(v)) for n, v in synthetic.items()}
+    return {"controllers": list(names), "replay": compute_replay(names, rounds=rounds),
+            "synthetic": {"us": synthetic, "median_us": med, "ratio": med[names[0]] / med[names[1]]}}
+
+
+def format_compare(res: dict) -> str:
+    a, b = res["controllers"]
+    rp, sy = res["replay"], res["synthetic"]
+    return (f"per-cycle compute on a real run's feedback: {a} {rp['median_us'][a]:.1f} us, {b} "
+            f"{rp['median_us'][b]:.1f} us, ratio {rp['ratio']:.2f} ({len(rp['us'][a])} alternating rounds)\n"
+            f"on the compute benchmark's synthetic feedback: {a} {sy['median_us'][a]:.1f} us, {b} "
+            f"{sy['median_us'][b]:.1f} us, ratio {sy['ratio']:.2f}")
+
+
 def model_speed(seconds: float = 10.0) -> dict:
-    from .config import load_config
-    from .plant.physics import make_mechanics
+    from fivebar_hil.config import load_config
+    from fivebar_hil.plant.physics import make_mechanics
 
     cfg = load_config()
     m = make_mechanics(cfg)
@@ -138,7 +210,7 @@ def _plain_sleep_errors(period: float, n: int) -> np.ndarray:
 def sync_period_ratio(rate: float = 500.0, seconds: float = 5.0) -> dict:
     import tempfile
 
-    from .session import Session, SessionOptions
+    from fivebar_hil.runners.session import Session, SessionOptions
 
     period = 1.0 / rate
     plain = _plain_sleep_errors(period, int(seconds * rate))
@@ -153,7 +225,7 @@ def sync_period_ratio(rate: float = 500.0, seconds: float = 5.0) -> dict:
 
 def pacer_ratio(rate: float = 500.0, seconds: float = 4.0) -> dict:
     """The pacer alone (absolute schedule, sleep then spin, the loop's real-time settings) against plain sleep."""
-    from .realtime import Pacer, enter_realtime, leave_realtime
+    from fivebar_hil.machine.realtime import Pacer, enter_realtime, leave_realtime
 
     period = 1.0 / rate
     n = int(seconds * rate)
@@ -173,19 +245,53 @@ def pacer_ratio(rate: float = 500.0, seconds: float = 4.0) -> dict:
             "policy": rc.policy}
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m fivebar_hil.bench", description=__doc__.splitlines()[0])
     p.add_argument("--json", action="store_true")
     p.add_argument("--floor", action="store_true", help="only the floor benchmark (harness vs bare master/responder)")
-    p.add_argument("--rate", type=float, default=1000.0, help="rate of the floor benchmark (Hz, default 1000)")
+    p.add_argument("--rate", type=float, default=1000.0,
+                   help="rate of the floor and live benchmarks (Hz, default 1000)")
     p.add_argument("--seconds", type=float, default=3.0,
-                   help="length of each side of a floor measurement, all its rounds together (s, default 3)")
+                   help="length of each side of a floor or live measurement, all its rounds together (s, default 3)")
     p.add_argument("--rounds", type=int, default=FLOOR_ROUNDS,
-                   help=f"blocks each side of a floor measurement is run in, alternating (default {FLOOR_ROUNDS})")
+                   help=f"blocks (runs) each side of a measurement is run in, alternating (default {FLOOR_ROUNDS})")
+    p.add_argument("--compare", default=None, metavar="A,B",
+                   help="only the per-cycle compute of controllers A and B (e.g. default,lqi), alternating, on a real "
+                        "run's feedback and on the compute benchmark's synthetic feedback")
     p.add_argument("--memory", type=float, default=None, metavar="SECONDS",
                    help="only the memory benchmark: RSS of a real-time run of this length (s)")
+    p.add_argument("--live", action="store_true",
+                   help="only the live view's benchmark: timing --rate RATE with and without --live, alternating")
+    p.add_argument("--files", action="store_true",
+                   help="only the extra files' benchmark: a lockstep run with and without them, alternating")
     p.add_argument("--in-namespace", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--live-client", metavar="URL", default=None, help=argparse.SUPPRESS)
+    return p
+
+
+def _live_and_files(a: argparse.Namespace) -> int:
+    """``--live`` and/or ``--files``: those benchmarks only."""
+    res = {}
+    if a.live:
+        res["live"] = live_ratio(a.rate, a.seconds, a.rounds)
+    if a.files:
+        res["files"] = files_ratio(a.rounds)
+    if a.json:
+        print(json.dumps(res))
+    else:
+        if "live" in res:
+            print(format_live(res["live"]))
+        if "files" in res:
+            print(format_files(res["files"]))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
     a = p.parse_args(argv)
+    if a.live_client is not None:
+        live_client(a.live_client)
+        return 0
     problem = floor_arguments_problem(a.rate, a.seconds, a.rounds)
     if problem:
         p.error(problem)
@@ -195,6 +301,15 @@ def main(argv: list[str] | None = None) -> int:
         res = memory_growth(a.memory)
         print(json.dumps(res) if a.json else format_memory(res))
         return 0 if res["exit_status"] == 0 else 1
+    if a.compare is not None:
+        names = tuple(x.strip() for x in a.compare.split(","))
+        if len(names) != 2 or not all(names):
+            p.error(f"--compare {a.compare!r}: expected two controller names, A,B")
+        cmp_ = compare((names[0], names[1]), a.rounds)
+        print(json.dumps(cmp_) if a.json else format_compare(cmp_))
+        return 0
+    if a.live or a.files:
+        return _live_and_files(a)
     if a.in_namespace:          # the cross-process half, already inside the private namespace
         print(json.dumps(floor_process(a.rate, a.seconds, a.rounds)))
         return 0
@@ -211,26 +326,32 @@ def main(argv: list[str] | None = None) -> int:
            "sync": sync_period_ratio(), "sync_200hz": sync_period_ratio(rate=200.0),
            "floor_embedded": floor_embedded(a.rate, a.seconds, a.rounds),
            "floor_in_process": floor_in_process(a.rate, a.seconds, a.rounds),
-           "floor_process": floor_process_in_namespace(a.rate, a.seconds, a.rounds)}
-    if a.json:
-        print(json.dumps(res))
-    else:
-        c, m = res["compute"], res["model"]
-        print(f"per-cycle compute {c['compute_us']:.1f} us ({c['feedback_to_command_us']:.1f} us of it between "
-              f"feedback and command) vs filterpy predict+update {c['filterpy_predict_update_us']:.1f} us: "
-              f"ratio {c['ratio']:.2f}")
-        print(f"full model, {m['modes']} modes: {m['simulated_s']:.0f} s simulated in {m['cpu_s']:.3f} s CPU "
-              f"({m['realtime_factor']:.0f}x real time)")
-        pc = res["pacer"]
-        print(f"period error p99 at {pc['rate_hz']:g} Hz: pacer alone ({pc['policy']}) {pc['pacer_p99_us']:.1f} us vs "
-              f"plain time.sleep {pc['plain_sleep_p99_us']:.1f} us: ratio {pc['ratio']:.2f}")
-        for key in ("sync", "sync_200hz"):
-            y = res[key]
-            print(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop with the embedded plant "
-                  f"{y['loop_p99_us']:.1f} us "
-                  f"vs plain time.sleep {y['plain_sleep_p99_us']:.1f} us: ratio {y['ratio']:.2f}")
-        _print_floors(res)
+           "floor_process": floor_process_in_namespace(a.rate, a.seconds, a.rounds),
+           "live": live_ratio(a.rate, a.seconds, a.rounds), "files": files_ratio()}
+    print(json.dumps(res) if a.json else _full_text(res))
     return 0
+
+
+def _full_text(res: dict) -> str:
+    c, m = res["compute"], res["model"]
+    lines = [f"per-cycle compute {c['compute_us']:.1f} us ({c['feedback_to_command_us']:.1f} us of it between "
+             f"feedback and command) vs filterpy predict+update {c['filterpy_predict_update_us']:.1f} us: "
+             f"ratio {c['ratio']:.2f}",
+             f"full model, {m['modes']} modes: {m['simulated_s']:.0f} s simulated in {m['cpu_s']:.3f} s CPU "
+             f"({m['realtime_factor']:.0f}x real time)"]
+    pc = res["pacer"]
+    lines.append(f"period error p99 at {pc['rate_hz']:g} Hz: pacer alone ({pc['policy']}) {pc['pacer_p99_us']:.1f} us "
+                 f"vs plain time.sleep {pc['plain_sleep_p99_us']:.1f} us: ratio {pc['ratio']:.2f}")
+    for key in ("sync", "sync_200hz"):
+        y = res[key]
+        lines.append(f"SYNC period error p99 at {y['rate_hz']:g} Hz: loop with the embedded plant "
+                     f"{y['loop_p99_us']:.1f} us vs plain time.sleep {y['plain_sleep_p99_us']:.1f} us: "
+                     f"ratio {y['ratio']:.2f}")
+    lines += [format_floor("embedded plant (its own process)", res["floor_embedded"]),
+              format_floor("embedded plant in-process", res["floor_in_process"]),
+              format_floor("plant process (fivebar-hil plant)", res["floor_process"]),
+              format_live(res["live"]), format_files(res["files"])]
+    return "\n".join(lines)
 
 
 def _print_floors(res: dict) -> None:
@@ -251,8 +372,7 @@ def _floor_frames(cfg) -> tuple[list, list]:
     import can
 
     from drivers.cycle import cycle_frames
-
-    from .devices import master_setup
+    from fivebar_hil.devices import master_setup
 
     frames = cycle_frames(master_setup(cfg))
     tpdos = [can.Message(arbitration_id=f.cob_id, is_extended_id=False, data=bytes(f.dlc))
@@ -310,7 +430,7 @@ def floor_master(bus, tpdos, rpdo, rate: float, seconds: float, compute_s: float
     misses; the harness has its devices' start-up before its first cycle."""
     import can
 
-    from .realtime import Pacer, enter_realtime, leave_realtime
+    from fivebar_hil.machine.realtime import Pacer, enter_realtime, leave_realtime
 
     period = 1.0 / rate
     n = int(seconds * rate)
@@ -345,7 +465,7 @@ def _harness(rate: float, seconds: float, interface: str | None = None, channel:
              plant_process: bool | None = None) -> dict:
     import tempfile
 
-    from .session import Session, SessionOptions
+    from fivebar_hil.runners.session import Session, SessionOptions
 
     with tempfile.TemporaryDirectory() as d:
         s = Session(SessionOptions(trajectory="hold", duration=seconds, realtime=True, rate=rate, log_dir=d,
@@ -377,14 +497,15 @@ def _responder_process(interface: str, channel: str, seconds: float):
     code = ("import can,sys,time; from fivebar_hil.bench import floor_responder, _floor_frames;"
             "from fivebar_hil.config import load_config; t,_=_floor_frames(load_config());"
             f"b=can.Bus(interface={interface!r}, channel={channel!r}); end=time.monotonic()+{seconds + 30};"
-            "from fivebar_hil.realtime import realtime_threads; realtime_threads();"
+            "from fivebar_hil.machine.realtime import realtime_threads; realtime_threads();"
             "print('ready', flush=True); floor_responder(b, t, lambda: time.monotonic() > end)")
-    from .plant.process import plant_cpus
+    from fivebar_hil.plant.process import plant_cpus
 
     cpus = plant_cpus()
     resp = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
                             preexec_fn=(lambda: os.sched_setaffinity(0, cpus)) if cpus else None)
-    resp.stdout.readline()
+    if resp.stdout is not None:
+        resp.stdout.readline()
     return resp
 
 
@@ -392,7 +513,7 @@ def _floor_across_processes(interface: str, channel: str, rate: float, seconds: 
     """The floor with the bare responder in a process of its own and the bare master here, on one bus."""
     import can
 
-    from .config import load_config
+    from fivebar_hil.config import load_config
 
     tpdos, rpdo = _floor_frames(load_config())
     resp = _responder_process(interface, channel, seconds)
@@ -467,7 +588,7 @@ def interleaved(floor, harness, rounds: int, name: str = "floor") -> dict:
             hs.append(harness())
             fs.append(floor())
     per = []
-    for h, f in zip(hs, fs):
+    for h, f in zip(hs, fs, strict=False):
         q = _ratios(h, f)
         per.append({"command_latency_ratio": q["command_latency_us"]["ratio"],
                     "feedback_latency_ratio": q["feedback_latency_us"]["ratio"],
@@ -498,7 +619,7 @@ def floor_in_process(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1
 
     import can
 
-    from .config import load_config
+    from fivebar_hil.config import load_config
 
     tpdos, rpdo = _floor_frames(load_config())
     block = seconds / rounds
@@ -523,8 +644,8 @@ def floor_in_process(rate: float = 1000.0, seconds: float = 3.0, rounds: int = 1
 
 def _plant_harness(rate: float, seconds: float) -> dict:
     """One harness block against ``fivebar-hil plant`` started for it (udp_multicast on :data:`_NS_GROUP`)."""
-    from .config import load_config
-    from .plant.process import PlantProcess
+    from fivebar_hil.config import load_config
+    from fivebar_hil.plant.process import PlantProcess
 
     plant = PlantProcess(load_config(), late_rpdo_limit=0, interface="udp_multicast", channel=_NS_GROUP)
     plant.start()                        # pinned where the bare responder runs (plant_cpus)
@@ -670,13 +791,13 @@ def memory_growth(seconds: float, sample_s: float = 1.0) -> dict:
     settle, end = start + min(60.0, seconds / 6.0), start + seconds
 
     def growth(values: list) -> dict:
-        inside = [v for ti, v in zip(t, values) if v is not None and settle <= ti <= end]
+        inside = [v for ti, v in zip(t, values, strict=False) if v is not None and settle <= ti <= end]
         if not inside:
             return {"settled": None, "end": None, "peak": None, "growth": None}
         return {"settled": inside[0], "end": inside[-1], "peak": max(inside), "growth": inside[-1] - inside[0]}
     return {"seconds": seconds, "exit_status": rc, "samples": len(t), "loop_started_s": round(start, 1),
             "settled_at_s": round(settle, 1), "loop_rss_mib": growth(loop_rss), "plant_rss_mib": growth(plant_rss),
-            "series": [[round(ti, 1), a, b] for ti, a, b in zip(t, loop_rss, plant_rss)],
+            "series": [[round(ti, 1), a, b] for ti, a, b in zip(t, loop_rss, plant_rss, strict=False)],
             "cycles": summary.get("cycles"), "stopped_by": summary.get("stopped_by"),
             "deadline_misses": summary.get("deadline_misses")}
 
@@ -690,6 +811,188 @@ def format_memory(r: dict) -> str:
             f"loop RSS {f(lo['settled'])} MiB at {r['settled_at_s']:g} s -> {f(lo['end'])} MiB at the loop's end "
             f"(growth {f(lo['growth'])} MiB, peak {f(lo['peak'])}); plant process {f(pl['settled'])} -> "
             f"{f(pl['end'])} MiB (growth {f(pl['growth'])} MiB)")
+
+
+
+# ---------------------------------------------------------------------- the live view and the extra files
+def _cli(*args: str) -> list[str]:
+    import sys
+
+    return [sys.executable, "-m", "fivebar_hil.cli", *args]
+
+
+def _env() -> dict:
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def live_client(url: str) -> None:
+    """A Foxglove WebSocket client (``foxglove.websocket.v1``) subscribed to every channel, counting what it gets
+    until the server closes; prints ``subscribed`` once subscribed, then the count as JSON (``--live-client``)."""
+    import asyncio
+    import sys
+
+    import websockets
+
+    async def go() -> int:
+        n = 0
+        from websockets.typing import Subprotocol
+
+        async with websockets.connect(url, subprotocols=[Subprotocol("foxglove.websocket.v1")]) as ws:
+            await ws.recv()                                  # serverInfo
+            adv = json.loads(await ws.recv())
+            subs = [{"id": i, "channelId": c["id"]} for i, c in enumerate(adv["channels"])]
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+            print("subscribed", flush=True)
+            try:
+                async for m in ws:
+                    n += isinstance(m, bytes)
+            except websockets.ConnectionClosed:
+                pass
+        return n
+    n = asyncio.run(go())
+    sys.stdout.write(json.dumps({"messages": n}) + "\n")
+
+
+def _timing_block(rate: float, seconds: float, live: bool) -> dict:
+    """One ``fivebar-hil timing --rate RATE`` of ``seconds`` (``--live 0`` with a client subscribed to every
+    channel, in a process of its own): its cycles' command and feedback latencies (us), misses, messages."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="fivebar-bench-live-") as d:
+        cmd = _cli("timing", "--rate", f"{rate:g}", "--duration", f"{seconds:g}", "--report", os.path.join(d, "t"),
+                   "--json", "--no-extra-files", "--max-missing-cycles", "1000") + (["--live", "0"] if live else [])
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+        client = None
+        assert proc.stderr is not None
+        if live:
+            for line in proc.stderr:
+                if line.startswith("live: "):
+                    url = line.split()[1]
+                    client = subprocess.Popen(_cli_bench("--live-client", url), stdout=subprocess.PIPE, text=True,
+                                              env=_env())
+                    assert client.stdout is not None
+                    client.stdout.readline()            # subscribed: before the loop's first cycle
+                    break
+        out, err = proc.communicate()
+        messages = None
+        if client is not None:
+            cout, _ = client.communicate(timeout=60)
+            messages = json.loads(cout.strip().splitlines()[-1])["messages"] if cout.strip() else 0
+        from fivebar_hil.records.runlog import read_cycles
+
+        try:
+            from pathlib import Path
+
+            cols = read_cycles(Path(d) / "t" / "cycles.csv")
+        except Exception:  # noqa: BLE001 - the run failed: say why
+            raise RuntimeError(f"timing run failed: {err[-500:]}") from None
+        rep = json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+    return {"command_latency_us": cols["command_latency_us"], "feedback_latency_us": cols["feedback_latency_us"],
+            "misses": int(np.nansum(cols["miss"])), "cycles": len(cols["cycle"]), "messages": messages,
+            "live": rep.get("live")}
+
+
+def _cli_bench(*args: str) -> list[str]:
+    import sys
+
+    return [sys.executable, "-m", "fivebar_hil.bench", *args]
+
+
+def live_ratio(rate: float = 1000.0, seconds: float = 8.0, rounds: int = 4) -> dict:
+    """``fivebar-hil timing --rate RATE`` with ``--live`` (a client subscribed to every channel) and without,
+    ``rounds`` blocks of ``seconds / rounds`` each, alternating (without first in the even rounds); the
+    command latency's p50 / p99 pooled over the blocks, ratio with / without."""
+    block = seconds / rounds
+    with_live: list[dict] = []
+    without: list[dict] = []
+    for r in range(rounds):
+        _progress(f"live: round {r + 1} of {rounds}")
+        order = (False, True) if r % 2 == 0 else (True, False)
+        for live in order:
+            (with_live if live else without).append(_timing_block(rate, block, live))
+    out: dict = {"rate_hz": rate, "seconds_each": seconds, "rounds": rounds}
+    for m in ("command_latency_us", "feedback_latency_us"):
+        a = _pcts(np.concatenate([b[m] for b in with_live]))
+        b = _pcts(np.concatenate([b[m] for b in without]))
+        out[m] = {"live": a, "without": b, "ratio": {p: a[p] / b[p] for p in ("p50", "p99") if p in a and b.get(p)}}
+    out["per_round_p99_ratio"] = [
+        _pcts(x["command_latency_us"]).get("p99", math.nan) / _pcts(y["command_latency_us"]).get("p99", math.nan)
+        for x, y in zip(with_live, without, strict=True)]
+    out["misses"] = {"live": sum(b["misses"] for b in with_live), "without": sum(b["misses"] for b in without)}
+    out["cycles"] = {"live": sum(b["cycles"] for b in with_live), "without": sum(b["cycles"] for b in without)}
+    out["messages_received"] = sum(b["messages"] or 0 for b in with_live)
+    out["messages_dropped"] = sum((b["live"] or {}).get("messages_dropped", 0) for b in with_live)
+    return out
+
+
+def _lockstep_run_wall(extra: bool, duration: float | None) -> tuple[float, float]:
+    """The wall time and the CPU time (s, the run and every process it waited for) of one ``fivebar-hil run``
+    (lockstep, the default move, plots) as a process of its own, with the extra files or ``--no-extra-files``."""
+    import resource
+    import subprocess
+    import tempfile
+
+    def cpu() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
+    with tempfile.TemporaryDirectory(prefix="fivebar-bench-files-") as d:
+        cmd = _cli("run", "--log-dir", os.path.join(d, "run"), "--json") + ([] if extra else ["--no-extra-files"])
+        if duration is not None:
+            cmd += ["--duration", f"{duration:g}"]
+        t0, c0 = time.monotonic(), cpu()
+        r = subprocess.run(cmd, capture_output=True, text=True, env=_env())
+        wall, used = time.monotonic() - t0, cpu() - c0
+        if r.returncode != 0:
+            raise RuntimeError(f"run failed: {r.stderr[-500:]}")
+        files = json.loads(r.stdout.strip().splitlines()[-1])["files"]
+        if extra and not {"dbc", "mf4", "mcap"} <= set(files):
+            raise RuntimeError(f"the extra files were not written: {sorted(files)}")
+    return wall, used
+
+
+def files_ratio(rounds: int = 3, duration: float | None = None) -> dict:
+    """The wall time of a lockstep ``fivebar-hil run`` with its extra files (bus.dbc, cycles.mf4, run.mcap)
+    against ``--no-extra-files``, ``rounds`` runs each, alternating; ratio of the medians (and of each pair).
+    Also their CPU time (the run with the processes it waited for): what the files cost where no CPU is idle
+    for their writer (the wall time's ratio counts on the other CPU being free)."""
+    runs: dict[bool, list[tuple[float, float]]] = {True: [], False: []}
+    for r in range(rounds):
+        _progress(f"files: round {r + 1} of {rounds}")
+        for extra in ((False, True) if r % 2 == 0 else (True, False)):
+            runs[extra].append(_lockstep_run_wall(extra, duration))
+    with_files, without = [w for w, _ in runs[True]], [w for w, _ in runs[False]]
+    med_with, med_without = float(np.median(with_files)), float(np.median(without))
+    cpu_with, cpu_without = float(np.median([c for _, c in runs[True]])), float(np.median([c for _, c in runs[False]]))
+    return {"rounds": rounds, "wall_s": {"with": with_files, "without": without},
+            "median_s": {"with": med_with, "without": med_without}, "ratio": med_with / med_without,
+            "per_round_ratio": [a / b for a, b in zip(with_files, without, strict=True)],
+            "cpu_median_s": {"with": cpu_with, "without": cpu_without}, "cpu_ratio": cpu_with / cpu_without}
+
+
+def format_live(r: dict) -> str:
+    c, f = r["command_latency_us"], r["feedback_latency_us"]
+    nan = math.nan
+    return (f"live view at {r['rate_hz']:g} Hz ({r['rounds']} rounds, {r['seconds_each']:g} s each side): command "
+            f"latency p99 {c['live'].get('p99', nan):.0f} us with --live vs {c['without'].get('p99', nan):.0f}"
+            f" us without: ratio {c['ratio'].get('p99', math.nan):.3f} (p50 {c['ratio'].get('p50', math.nan):.3f}); "
+            f"feedback p99 ratio {f['ratio'].get('p99', math.nan):.3f}; misses {r['misses']['live']} vs "
+            f"{r['misses']['without']} of {r['cycles']['live']}; the client got {r['messages_received']} messages "
+            f"({r['messages_dropped']} dropped); per round p99 ratios "
+            + ", ".join(f"{v:.2f}" for v in r["per_round_p99_ratio"]))
+
+
+def format_files(r: dict) -> str:
+    m = r["median_s"]
+    c = r["cpu_median_s"]
+    return (f"extra files: lockstep run {m['with']:.2f} s with bus.dbc, cycles.mf4, run.mcap vs {m['without']:.2f} s "
+            f"without (median of {r['rounds']}): ratio {r['ratio']:.3f}; per round "
+            + ", ".join(f"{v:.2f}" for v in r["per_round_ratio"])
+            + f"; CPU {c['with']:.2f} vs {c['without']:.2f} s: ratio {r['cpu_ratio']:.3f}")
 
 
 if __name__ == "__main__":  # pragma: no cover

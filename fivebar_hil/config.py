@@ -24,10 +24,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from enum import Enum, StrEnum
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
+
+from drivers.objects import MappingMode, TpdoLayout
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -37,6 +41,13 @@ else:  # pragma: no cover - exercised on 3.10 only
 
 class ConfigError(ValueError):
     """A configuration problem, with a one-line message naming where it is."""
+
+
+class RobotKind(StrEnum):
+    """What robot a description is (``kind``)."""
+
+    FIVEBAR = "fivebar"            #: three drives, links 1-4, the beam the elastic portion of link 4
+    SINGLE_LINK = "single_link"    #: one drive on a hub, the beam clamped to it
 
 
 def _f(default: Any, unit: str, doc: str, *, gt: float | None = None, ge: float | None = None,
@@ -137,8 +148,9 @@ class DriveParams:
     eds: str = _f("", "-", "the drive's EDS file (relative to the TOML file; empty: the packaged fivebar_drive.eds)")
     vendor_id: int = _f(0, "-", "expected vendor ID 0x1018:01 (0: not checked)", ge=0, le=0xFFFFFFFF)
     product_code: int = _f(0, "-", "expected product code 0x1018:02 (0: not checked)", ge=0, le=0xFFFFFFFF)
-    mapping: str = _f("write", "-", "PDO mapping: 'write' (the harness writes its layout) or 'verify' (the "
-                                    "drive's own mapping is read and used)", choices=("write", "verify"))
+    mapping: MappingMode = _f(MappingMode.WRITE, "-", "PDO mapping: 'write' (the harness writes its layout) or "
+                                                      "'verify' (the drive's own mapping is read and used)",
+                              choices=tuple(MappingMode))
     tpdo_numbers: tuple = _f((), "-", "TPDO numbers (1-512) for the layout's TPDOs, in order (empty: 1, 2, ...)",
                              ge=1, le=512, items="int")
     tpdo_cob_ids: tuple = _f((), "-", "COB-IDs (11-bit) of the layout's TPDOs, in order (empty: 0x180 + node, ...)",
@@ -147,6 +159,9 @@ class DriveParams:
                              ge=1, le=512, items="int")
     rpdo_cob_ids: tuple = _f((), "-", "COB-IDs (11-bit) of the layout's RPDOs, in order (empty: 0x200 + node, ...)",
                              ge=1, le=0x7FF, items="int")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mapping", MappingMode(self.mapping))
 
 
 @dataclass(frozen=True)
@@ -164,6 +179,42 @@ class GaugeParams:
     eds: str = _f("", "-", "the node's EDS file (relative to the TOML file; empty: the packaged strain_gauge.eds)")
     vendor_id: int = _f(0, "-", "expected vendor ID 0x1018:01 (0: not checked)", ge=0, le=0xFFFFFFFF)
     product_code: int = _f(0, "-", "expected product code 0x1018:02 (0: not checked)", ge=0, le=0xFFFFFFFF)
+    profile: int = _f(401, "-", "device profile 0x1000 must show: 401 (analogue I/O) or 404 (measuring device)",
+                      choices=(401, 404))
+    value_index: int = _f(0, "-", "object of the measured value the TPDO carries (0: the profile's, 0x6401 for CiA "
+                                  "401, 0x7130 for CiA 404)", ge=0, le=0xFFFF)
+    value_subindex: int = _f(1, "-", "sub-index of the measured value", ge=0, le=0xFF)
+    value_type: str = _f("INTEGER16", "-", "data type of the measured value", choices=("INTEGER16", "INTEGER32",
+                                                                                         "REAL32"))
+    unit: str = _f("counts", "-", "what the value counts, times scale: 'counts' (ADC counts: the bridge chain "
+                                  "above gives the strain), 'mV/V' (bridge output: strain = 4 v / (arms k) / 1000), "
+                                  "'strain', 'microstrain'", choices=("counts", "mV/V", "strain", "microstrain"))
+    scale: float = _f(1.0, "-", "factor on the value before its unit (a CiA 404 decimal scaling, 0.001 for a value "
+                                "in 1/1000 of the unit)", gt=0.0)
+    full_scale: float = _f(0.0, "-", "unit 'counts': unused (the ADC's range saturates); other units: the value "
+                                     "(as sent) at which the node saturates, 0 = never", ge=0.0)
+    mapping: MappingMode = _f(MappingMode.WRITE, "-", "PDO mapping: 'write' (TPDO1 = the value) or 'verify' (the "
+                                                      "node's own mapping is read and used)",
+                              choices=tuple(MappingMode))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "mapping", MappingMode(self.mapping))
+
+    @property
+    def value(self) -> tuple[int, int]:
+        """(index, sub-index) of the measured value."""
+        return (self.value_index or (0x7130 if self.profile == 404 else 0x6401), self.value_subindex)
+
+    @property
+    def strain_per_unit(self) -> float:
+        """Strain represented by one unit of the value the node sends (strain/unit): ``scale`` times the unit's."""
+        if self.unit == "counts":
+            per = self.strain_per_count
+        elif self.unit == "mV/V":
+            per = 1e-3 * 4.0 / (self.bridge_arms * self.gauge_factor)
+        else:
+            per = 1e-6 if self.unit == "microstrain" else 1.0
+        return self.scale * per
 
     @property
     def strain_per_count(self) -> float:
@@ -187,9 +238,9 @@ class BusParams:
     bus_load_budget: float = _f(0.7, "-", "worst-case bus load allowed", gt=0.0, le=1.0)
     shared_rpdo: bool = _f(True, "-", "one RPDO COB-ID shared by all drives (one torque slot each); controlwords "
                                       "in event-driven RPDO2s (false: controlword + torque in each drive's RPDO1)")
-    tpdo_layout: str = _f("compact", "-", "drive TPDOs: 'compact' = position + velocity every SYNC, statusword "
-                                          "event-driven; 'classic' = statusword + position + torque actual, then "
-                                          "velocity, both every SYNC", choices=("compact", "classic"))
+    tpdo_layout: TpdoLayout = _f(TpdoLayout.COMPACT, "-", "drive TPDOs: 'compact' = position + velocity every "
+                                 "SYNC, statusword event-driven; 'classic' = statusword + position + torque actual, "
+                                 "then velocity, both every SYNC", choices=tuple(TpdoLayout))
     statusword_inhibit_us: int = _f(5000, "us", "compact layout: inhibit time of the statusword TPDO (0x1800:03, a "
                                                 "multiple of 100 us)", ge=0, le=6553500)
     statusword_event_ms: int = _f(100, "ms", "compact layout: event timer of the statusword TPDO (0x1800:05; "
@@ -197,6 +248,18 @@ class BusParams:
     busy_wait_us: int = _f(300, "us", "real-time runs: for this long after each SYNC the loop polls the bus for the "
                                       "cycle's TPDOs without sleeping (0 = it sleeps until each frame; never with "
                                       "the embedded plant in the loop's process)", ge=0, le=1_000_000)
+    transition_timeout_ms: int = _f(500, "ms", "the longest a drive may take for one CiA 402 power transition "
+                                               "(enable, fault reset) before the start-up gives up naming it; at "
+                                               "least 10 SYNC periods; the whole power sequence gets 6 of them, at "
+                                               "least 3 s", ge=10, le=60_000)
+    sync_producer: str = _f("auto", "-", "real-time runs: who sends the master's SYNC, heartbeat and held RPDOs: "
+                                         "'process' (a process of its own at real-time priority), 'thread' (a thread "
+                                         "with a bus handle of its own), 'loop' (the loop's thread), 'auto' "
+                                         "(process; the loop on python-can's in-process virtual bus)",
+                            choices=("auto", "process", "thread", "loop"))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tpdo_layout", TpdoLayout(self.tpdo_layout))
 
     @property
     def period(self) -> float:
@@ -229,7 +292,7 @@ class RobotConfig:
     """
 
     name: str = _f("fivebar-default", "-", "description name")
-    kind: str = _f("fivebar", "-", "robot kind", choices=("fivebar", "single_link"))
+    kind: RobotKind = _f(RobotKind.FIVEBAR, "-", "robot kind", choices=tuple(RobotKind))
     gravity: float = _f(9.81, "m/s^2", "gravitational acceleration", ge=0.0)
     beam: BeamParams = field(default_factory=BeamParams)
     links: tuple = field(default_factory=tuple)
@@ -240,10 +303,13 @@ class RobotConfig:
     controller: ControllerChoice = field(default_factory=ControllerChoice)
     source: str = "<defaults>"
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", RobotKind(self.kind))
+
     @property
     def n_joints(self) -> int:
         """Number of motor joints (3 for the 5-bar, 1 for the single link)."""
-        return 3 if self.kind == "fivebar" else 1
+        return 3 if self.kind is RobotKind.FIVEBAR else 1
 
 
 # --------------------------------------------------------------------------- loading
@@ -253,24 +319,43 @@ _LISTS = {"links": LinkParams, "joints": JointParams, "drives": DriveParams}
 
 
 def _check_value(path: str, where: str, key: str, value: Any, f: dataclasses.Field) -> Any:
+    """``value`` of ``[where] key`` checked against the field's type, range and choices (one-line ConfigError)."""
     meta = f.metadata
-    unit = meta.get("unit", "")
     want = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
 
     def fail(why: str) -> ConfigError:
         return ConfigError(f"{path}: [{where}] {key} = {value!r}: {why}")
 
-    if want == "bool":
-        if not isinstance(value, bool):
-            raise fail("must be true or false")
-        return value
-    if want == "str":
-        if not isinstance(value, str):
-            raise fail("must be a string")
-        if meta.get("choices") and value not in meta["choices"]:
-            raise fail("must be one of " + ", ".join(repr(c) for c in meta["choices"]))
-        return value
-    if want == "tuple" and meta.get("items") == "int":
+    choices = meta.get("choices")
+    if choices and isinstance(choices[0], Enum):
+        return _check_enum(value, type(choices[0]), fail)
+    check = _CHECKS.get(want, _check_number)
+    return check(value, meta, want, fail)
+
+
+def _check_enum(value: Any, kind: type[Enum], fail: Callable[[str], ConfigError]) -> Enum:
+    if not isinstance(value, str) or value not in {m.value for m in kind}:
+        raise fail("must be one of " + ", ".join(repr(m.value) for m in kind))
+    return kind(value)
+
+
+def _check_bool(value: Any, meta: Mapping, want: str, fail: Callable[[str], ConfigError]) -> bool:
+    if not isinstance(value, bool):
+        raise fail("must be true or false")
+    return value
+
+
+def _check_str(value: Any, meta: Mapping, want: str, fail: Callable[[str], ConfigError]) -> str:
+    if not isinstance(value, str):
+        raise fail("must be a string")
+    if meta.get("choices") and value not in meta["choices"]:
+        raise fail("must be one of " + ", ".join(repr(c) for c in meta["choices"]))
+    return value
+
+
+def _check_tuple(value: Any, meta: Mapping, want: str, fail: Callable[[str], ConfigError]) -> tuple:
+    unit = meta.get("unit", "")
+    if meta.get("items") == "int":
         if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
             raise fail("must be a list of whole numbers")
         for v in value:
@@ -279,13 +364,21 @@ def _check_value(path: str, where: str, key: str, value: Any, f: dataclasses.Fie
         if len(set(value)) != len(value):
             raise fail("must not repeat a value")
         return tuple(value)
-    if want == "tuple":
-        if (not isinstance(value, list) or len(value) != 3
-                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
-            raise fail(f"must be a list of three numbers ({unit})")
-        if not all(math.isfinite(v) and v >= 0 for v in value):
-            raise fail(f"must be three finite non-negative numbers ({unit})")
-        return tuple(float(v) for v in value)
+    if (not isinstance(value, list) or len(value) != 3
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+        raise fail(f"must be a list of three numbers ({unit})")
+    if not all(math.isfinite(v) and v >= 0 for v in value):
+        raise fail(f"must be three finite non-negative numbers ({unit})")
+    return tuple(float(v) for v in value)
+
+
+#: the bounds of a number field: metadata key and its comparison
+_BOUNDS = (("gt", ">", lambda v, b: v > b), ("ge", ">=", lambda v, b: v >= b),
+           ("lt", "<", lambda v, b: v < b), ("le", "<=", lambda v, b: v <= b))
+
+
+def _check_number(value: Any, meta: Mapping, want: str, fail: Callable[[str], ConfigError]) -> float | int:
+    unit = meta.get("unit", "")
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise fail(f"must be a number ({unit})")
     if want == "int":
@@ -297,22 +390,15 @@ def _check_value(path: str, where: str, key: str, value: Any, f: dataclasses.Fie
         value = float(value)
     if not math.isfinite(value):
         raise fail(f"must be finite ({unit})")
-    lim = []
-    if meta.get("gt") is not None and not value > meta["gt"]:
-        lim.append(f"> {meta['gt']:g}")
-    if meta.get("ge") is not None and not value >= meta["ge"]:
-        lim.append(f">= {meta['ge']:g}")
-    if meta.get("lt") is not None and not value < meta["lt"]:
-        lim.append(f"< {meta['lt']:g}")
-    if meta.get("le") is not None and not value <= meta["le"]:
-        lim.append(f"<= {meta['le']:g}")
-    if lim:
-        rng = [f"{op} {meta[k]:g}" for k, op in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<="))
-               if meta.get(k) is not None]
+    if any(meta.get(k) is not None and not ok(value, meta[k]) for k, _, ok in _BOUNDS):
+        rng = [f"{op} {meta[k]:g}" for k, op, _ in _BOUNDS if meta.get(k) is not None]
         raise fail(f"must be {' and '.join(rng)} ({unit})")
     if meta.get("choices") and value not in meta["choices"]:
         raise fail("must be one of " + ", ".join(str(c) for c in meta["choices"]))
     return value
+
+
+_CHECKS: dict[str, Callable[..., Any]] = {"bool": _check_bool, "str": _check_str, "tuple": _check_tuple}
 
 
 def _build(cls: type, table: Any, path: str, where: str, base: Any = None) -> Any:
@@ -343,36 +429,56 @@ def _controller_table(table: Any, path: str, base: ControllerChoice | None) -> C
     return ControllerChoice(name, params)
 
 
-def _validate_robot(cfg: RobotConfig, path: str) -> None:
+def _check_shape(cfg: RobotConfig, path: str) -> None:
+    """As many [[joints]] and [[drives]] as the robot has joints; a 5-bar: four [[links]] forming a
+    parallelogram (link 3 as long as link 1, link 4 as link 2, to 1e-9 m)."""
     n = cfg.n_joints
     if len(cfg.joints) != n:
         raise ConfigError(f"{path}: [[joints]] has {len(cfg.joints)} entries; a {cfg.kind} robot needs {n}")
     if len(cfg.drives) != n:
         raise ConfigError(f"{path}: [[drives]] has {len(cfg.drives)} entries; a {cfg.kind} robot needs {n}")
-    if cfg.kind == "fivebar" and len(cfg.links) != 4:
+    if cfg.kind is not RobotKind.FIVEBAR:
+        return
+    if len(cfg.links) != 4:
         raise ConfigError(f"{path}: [[links]] has {len(cfg.links)} entries; a fivebar robot needs 4")
-    if cfg.kind == "fivebar":
-        l1, l2, l3, l4 = (lk.length for lk in cfg.links)
-        if abs(l3 - l1) > 1e-9 or abs(l4 - l2) > 1e-9:
-            raise ConfigError(f"{path}: [[links]] lengths {l1}, {l2}, {l3}, {l4}: a parallelogram needs "
-                              "link 3 as long as link 1 and link 4 (A to D) as long as link 2")
+    l1, l2, l3, l4 = (lk.length for lk in cfg.links)
+    if abs(l3 - l1) > 1e-9 or abs(l4 - l2) > 1e-9:
+        raise ConfigError(f"{path}: [[links]] lengths {l1}, {l2}, {l3}, {l4}: a parallelogram needs "
+                          "link 3 as long as link 1 and link 4 (A to D) as long as link 2")
+
+
+def _check_node_ids(cfg: RobotConfig, path: str) -> None:
+    """The drives' and the gauge's node IDs distinct, the master's none of them."""
     ids = [d.node_id for d in cfg.drives] + [cfg.gauge.node_id]
     if len(set(ids)) != len(ids):
         raise ConfigError(f"{path}: node IDs {ids} of [[drives]] and [gauge] must be distinct")
     if cfg.bus.master_node_id in ids:
         raise ConfigError(f"{path}: [bus] master_node_id = {cfg.bus.master_node_id}: collides with a device node ID")
+
+
+def _check_joint_ranges(cfg: RobotConfig, path: str) -> None:
+    """Each joint's position_min < position_max (rad) and its initial_position within them."""
     for i, j in enumerate(cfg.joints):
         if not j.position_min < j.position_max:
             raise ConfigError(f"{path}: [[joints]] #{i + 1}: position_min must be < position_max")
         if not j.position_min <= j.initial_position <= j.position_max:
             raise ConfigError(f"{path}: [[joints]] #{i + 1} initial_position = {j.initial_position!r}: "
                               "must lie within [position_min, position_max]")
+
+
+def _check_pdo_lists(cfg: RobotConfig, path: str) -> None:
+    """A drive that lists both PDO numbers and COB-IDs (TPDOs, RPDOs) lists as many of each."""
     for i, d in enumerate(cfg.drives):
         for kind in ("tpdo", "rpdo"):
             nums, cobs = getattr(d, f"{kind}_numbers"), getattr(d, f"{kind}_cob_ids")
             if nums and cobs and len(nums) != len(cobs):
                 raise ConfigError(f"{path}: [drives #{i + 1}] {kind}_numbers = {list(nums)} and {kind}_cob_ids = "
                                   f"{[hex(c) for c in cobs]}: need as many COB-IDs as PDO numbers")
+
+
+def _check_beam_and_bus(cfg: RobotConfig, path: str) -> None:
+    """The gauge on the beam (gauge_position < length, m); the statusword TPDO's inhibit time a multiple of
+    100 us and its event timer (ms) 0 or at least the inhibit time; the SYNC window (us) within the period."""
     if cfg.beam.gauge_position >= cfg.beam.length:
         raise ConfigError(f"{path}: [beam] gauge_position = {cfg.beam.gauge_position!r}: must be < length")
     if cfg.bus.statusword_inhibit_us % 100:
@@ -384,6 +490,17 @@ def _validate_robot(cfg: RobotConfig, path: str) -> None:
     if cfg.bus.sync_window_us > 1e6 / cfg.bus.rate_hz:
         raise ConfigError(f"{path}: [bus] sync_window_us = {cfg.bus.sync_window_us}: must not exceed the "
                           f"cycle period {1e6 / cfg.bus.rate_hz:g} us")
+
+
+#: the checks across fields of a robot description, in the order they are made (the first failing one is raised)
+_ROBOT_CHECKS: tuple[Callable[[RobotConfig, str], None], ...] = (
+    _check_shape, _check_node_ids, _check_joint_ranges, _check_pdo_lists, _check_beam_and_bus)
+
+
+def _validate_robot(cfg: RobotConfig, path: str) -> None:
+    """Raise ConfigError (one line, naming ``path`` and the table) at the first of :data:`_ROBOT_CHECKS` that fails."""
+    for check in _ROBOT_CHECKS:
+        check(cfg, path)
 
 
 def config_from_dict(data: Mapping[str, Any], path: str = "<dict>",
@@ -473,8 +590,3 @@ def load_config(path: str | Path | None = None) -> RobotConfig:
 
 
 BUILTIN = ("fivebar", "fivebar_classic", "single_link")
-
-
-def describe_fields(cls: type) -> list[tuple[str, str, str]]:
-    """(name, unit, doc) for each documented field of a parameter dataclass."""
-    return [(f.name, f.metadata["unit"], f.metadata["doc"]) for f in dataclasses.fields(cls) if f.metadata]

@@ -11,15 +11,16 @@ mapping mode (``write`` or ``verify``) and the PDO numbers and COB-IDs.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
 
-from drivers.cia402 import DriveSetup
-from drivers.device import DRIVE_EDS, GAUGE_EDS
-from drivers.gauge import GaugeSetup
-from drivers.master import MasterSetup
 from drivers.units import GaugeScaling, JointScaling
+from fivebar_hil.config import ConfigError, DriveParams, GaugeParams, RobotConfig
 
-from .config import ConfigError, DriveParams, GaugeParams, RobotConfig
+if TYPE_CHECKING:          # imported where used: the scaling alone does not need the CANopen stack (canopen)
+    from drivers.cia402 import DriveSetup
+    from drivers.gauge import GaugeSetup
+    from drivers.master import MasterSetup
 
 
 def joint_scaling(d: DriveParams) -> JointScaling:
@@ -29,8 +30,14 @@ def joint_scaling(d: DriveParams) -> JointScaling:
 
 
 def gauge_scaling(g: GaugeParams) -> GaugeScaling:
-    """Strain <-> ADC counts of the gauge node."""
+    """Strain <-> ADC counts of the gauge node's bridge chain (what the simulated gauge produces)."""
     return GaugeScaling(g.strain_per_count, g.adc_bits)
+
+
+def gauge_value_scaling(g: GaugeParams) -> GaugeScaling:
+    """Strain per unit of the value the gauge node sends (``unit``, ``scale``) and its saturation: the ADC's range
+    for counts, ``full_scale`` otherwise."""
+    return GaugeScaling(g.strain_per_unit, g.adc_bits, None if g.unit == "counts" else g.full_scale)
 
 
 def cycle_period_us(cfg: RobotConfig) -> int:
@@ -57,6 +64,9 @@ def _renumbered(cfg: RobotConfig, joint: int, kind: str, specs: tuple, numbers: 
 
 def drive_setup(cfg: RobotConfig, joint: int, **overrides: Any) -> DriveSetup:
     """The set-up of the drive of joint ``joint`` (0-based); ``overrides``: fields of :class:`DriveSetup`."""
+    from drivers.cia402 import DriveSetup
+    from drivers.device import DRIVE_EDS
+
     d = cfg.drives[joint]
     b = cfg.bus
     base = DriveSetup(node_id=d.node_id, scaling=joint_scaling(d), cycle_period_us=cycle_period_us(cfg),
@@ -77,8 +87,13 @@ def drive_setup(cfg: RobotConfig, joint: int, **overrides: Any) -> DriveSetup:
 
 def gauge_setup(cfg: RobotConfig, **overrides: Any) -> GaugeSetup:
     """The set-up of the strain-gauge node; ``overrides``: fields of :class:`GaugeSetup`."""
+    from drivers.device import GAUGE_EDS
+    from drivers.gauge import GaugeSetup
+
     b = cfg.bus
-    base = GaugeSetup(node_id=cfg.gauge.node_id, scaling=gauge_scaling(cfg.gauge),
+    g = cfg.gauge
+    base = GaugeSetup(node_id=g.node_id, scaling=gauge_value_scaling(g), profile=g.profile, value=g.value,
+                      value_type=g.value_type, mapping=g.mapping,
                       cycle_period_us=cycle_period_us(cfg), heartbeat_ms=b.heartbeat_ms,
                       master_node_id=b.master_node_id, master_heartbeat_timeout_ms=b.heartbeat_consumer_ms,
                       expected_vendor=cfg.gauge.vendor_id or None, expected_product=cfg.gauge.product_code or None,
@@ -93,6 +108,8 @@ def master_setup(cfg: RobotConfig, *, drive_overrides: Sequence[Mapping[str, Any
     ``drive_overrides[j]`` / ``gauge_overrides``: fields of :class:`DriveSetup` /
     :class:`GaugeSetup` to change (e.g. ``eds``, ``expected_vendor``); ``with_gauge=False``: no gauge node.
     """
+    from drivers.master import MasterSetup
+
     n = cfg.n_joints
     ovr = list(drive_overrides) if drive_overrides is not None else [{}] * n
     if len(ovr) != n:

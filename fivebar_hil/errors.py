@@ -7,8 +7,7 @@ from __future__ import annotations
 
 from controllers.errors import InputError
 from drivers.errors import BusError
-
-from .config import ConfigError
+from fivebar_hil.config import ConfigError
 
 
 class UserError(InputError):

@@ -25,6 +25,7 @@ import ctypes
 import itertools
 import os
 import sys
+import tempfile
 
 import can.util
 import psutil
@@ -33,6 +34,9 @@ import pytest
 #: the developer's python-can environment, removed for the suite
 _REMOVED = {k: os.environ.pop(k) for k in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
             if k in os.environ}
+#: the machine's real-time lock and plant registry (fivebar_hil.machine.sharing) in a folder of the suite's own:
+#: a real-time run elsewhere on the machine neither refuses the suite's nor is refused by them
+os.environ["FIVEBAR_HIL_LOCK_DIR"] = tempfile.mkdtemp(prefix="fivebar-tests-lock-")
 #: python-can's configuration files, not read in the test process
 _CONFIG_FILES = tuple(can.util.CONFIG_FILES)
 can.util.CONFIG_FILES = []
@@ -111,6 +115,19 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if BUS_FIXTURES.intersection(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.bus)
+    if config.getoption("--benchmark-smoke"):
+        # a benchmark that does not know the smoke mode would run its full measurement: it is told to
+        unaware = [item.nodeid for item in items if item.get_closest_marker("benchmark")
+                   and "benchmark_smoke" not in getattr(item, "fixturenames", ())]
+        if unaware:
+            raise pytest.UsageError("--benchmark-smoke: benchmarks without the benchmark_smoke fixture "
+                                    "(vcan_tests/smoke.py): " + ", ".join(unaware))
+
+
+@pytest.fixture
+def benchmark_smoke(request: pytest.FixtureRequest) -> bool:
+    """True under ``--benchmark-smoke``: the benchmark runs once and short and checks its figures' shape only."""
+    return bool(request.config.getoption("--benchmark-smoke"))
 
 
 @pytest.fixture(scope="session")

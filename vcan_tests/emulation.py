@@ -8,8 +8,10 @@ tested on the host.  Every wall-clock allowance the bus tests make for the VM co
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+from collections.abc import Iterator
 
 #: running inside the emulated VM
 EMULATED = bool(os.environ.get("FIVEBAR_VM"))
@@ -26,10 +28,23 @@ def consumer_ms(default_ms: int | None = None) -> int | None:
     return int(STALL_S * 1000) if EMULATED else default_ms
 
 
+def transition_ms(host_ms: int | None = None) -> int | None:
+    """``[bus] transition_timeout_ms`` for a run against drives in another process: ``host_ms`` on the host (None:
+    the harness's default); in the VM the default 500 ms and one stall of the drive's virtual CPU (a drive
+    written in Python, starved beside a CPU hog, answered a transition after more than 0.5 s there)."""
+    return int(500 + STALL_S * 1000) if EMULATED else host_ms
+
+
 def late_rpdo_limit(rate_hz: float) -> int | None:
     """The drives' late-RPDO limit (RPDOs in a row after the sync window) for a real-time run at ``rate_hz``:
     None (the plant's default) on the host; in the VM as many periods as a stall lasts."""
     return math.ceil(STALL_S * rate_hz) if EMULATED else None
+
+
+def missing_cycles(rate_hz: float, host_cycles: int) -> int:
+    """How many cycles in a row a real-time run at ``rate_hz`` may go without usable feedback
+    (``--max-missing-cycles``): ``host_cycles`` on the host; in the VM one stall of the loop's virtual CPU more."""
+    return host_cycles + math.ceil(STALL_S * rate_hz) if EMULATED else host_cycles
 
 
 def timeout_s(host_s: float) -> float:
@@ -40,3 +55,38 @@ def timeout_s(host_s: float) -> float:
 def answer_timeout_s(host_s: float) -> float:
     """How long to wait for a device's answer (s): ``host_s`` on the host; in the VM one stall longer."""
     return host_s + STALL_S
+
+
+def outlast_s(consumer_ms: int, host_s: float) -> float:
+    """How long to watch for a heartbeat consumer time of ``consumer_ms`` to run out (s): ``host_s`` (longer than
+    it) on the host; in the VM at least the consumer time and one stall."""
+    return max(host_s, consumer_ms / 1000 + STALL_S)
+
+
+def window_us(host_us: int) -> int:
+    """A time window a frame sent at once must fall inside (us): ``host_us`` on the host, in the VM one stall
+    longer."""
+    return host_us + int(STALL_S * 1e6)
+
+
+#: SCHED_FIFO priority of the test's fake devices in the VM (None on the host): above the real-time run's (the
+#: loop 80, its SYNC producer 85), as drives are hardware of their own that a master's process never takes the
+#: CPU from; under emulation a fake drive beside a real-time run made no progress for 10 s (statusword unchanged
+#: while the master sent its controlword)
+DEVICE_PRIORITY = 90 if EMULATED else None
+
+
+@contextlib.contextmanager
+def device_threads() -> Iterator[None]:
+    """Threads started inside the block (a fake device's receive and heartbeat threads) get SCHED_FIFO at
+    :data:`DEVICE_PRIORITY` in the VM (they inherit the starting thread's policy); the calling thread gets its
+    own back after.  Nothing on the host."""
+    if DEVICE_PRIORITY is None:
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(DEVICE_PRIORITY))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)

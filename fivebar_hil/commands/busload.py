@@ -8,9 +8,12 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from typing import TYPE_CHECKING
 
-from ..busload import BusLoadReport, FrameLoad, check_rate, format_bitrate, over_budget_message, percent
-from ..config import load_config
+from fivebar_hil.commands import values
+
+if TYPE_CHECKING:
+    from fivebar_hil.analysis.busload import BusLoadReport, FrameLoad
 
 _WHEN = {
     "sync": "every cycle",
@@ -19,15 +22,15 @@ _WHEN = {
 }
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "busload", help="worst-case CAN bus load of the control cycle",
-        description="Count the bits of every frame of one control cycle (worst-case bit stuffing, 11-bit IDs) "
-                    "and say whether the rate fits the bus-load budget. Exit status 0: fits; 1: over budget; "
-                    "2: bad input.")
+def configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options of ``fivebar-hil busload`` on its parser ``p``."""
+    p.description = ("Count the bits of every frame of one control cycle (worst-case bit stuffing, 11-bit IDs) "
+                     "and say whether the rate fits the bus-load budget. Exit status 0: fits; 1: over budget; "
+                     "2: bad input.")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="robot description (TOML file, or 'fivebar' / 'single_link'; default: fivebar)")
-    p.add_argument("--rate", metavar="HZ", type=float, default=None, help="control (SYNC) rate in Hz (default: config)")
+    p.add_argument("--rate", metavar="HZ", type=values.number("--rate", 0, 10000, unit="Hz"),
+                   default=None, help="control (SYNC) rate in Hz (default: config)")
     p.add_argument("--bitrate", metavar="BPS", type=int, default=None, help="CAN bitrate in bit/s (default: config)")
     p.add_argument("--shared-rpdo", action=argparse.BooleanOptionalAction, default=None,
                    help="one RPDO shared by all drives, one torque slot each; controlword in an event-driven RPDO2 "
@@ -42,6 +45,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def _row(f: FrameLoad, bitrate: int, when: str) -> str:
+
     return (f"{f.name:<32} 0x{f.cob_id:03X} {f.dlc:>4} {f.bits_worst:>6} {f.bits_nominal:>8} "
             f"{f.wire_time(bitrate) * 1e6:>9.1f}  {when}")
 
@@ -53,6 +57,8 @@ def _us(seconds: float) -> str:
 
 
 def format_report(r: BusLoadReport) -> str:
+    from fivebar_hil.analysis.busload import format_bitrate, over_budget_message, percent
+
     """The human-readable table, summary lines and verdict."""
     o = r.order
     layout = ("shared RPDO" if r.shared_rpdo else "per-drive RPDOs") + f", {r.tpdo_layout} TPDOs"
@@ -66,9 +72,9 @@ def format_report(r: BusLoadReport) -> str:
     for f in r.events:
         lines.append(_row(f, r.bitrate, "on controlword changes only: not counted per cycle"))
     for f in r.heartbeats:
-        per_cycle = f.bits_worst / f.frame.period_s / r.rate_hz
-        lines.append(_row(f, r.bitrate, f"every {f.frame.period_s * 1e3:g} ms: averaged, "
-                                        f"{per_cycle:.2f} bits per cycle"))
+        period = f.frame.period_s or 1.0 / r.rate_hz            # a heartbeat always has its producer time
+        per_cycle = f.bits_worst / period / r.rate_hz
+        lines.append(_row(f, r.bitrate, f"every {period * 1e3:g} ms: averaged, {per_cycle:.2f} bits per cycle"))
     for f in r.status:
         spacing = f.frame.period_s or 1.0 / r.rate_hz
         per_cycle = f.bits_worst / spacing / r.rate_hz
@@ -112,6 +118,9 @@ def format_report(r: BusLoadReport) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from fivebar_hil.analysis.busload import check_rate
+    from fivebar_hil.config import load_config
+
     cfg = load_config(args.config)
     report = check_rate(cfg, rate_hz=args.rate, bitrate=args.bitrate, shared_rpdo=args.shared_rpdo,
                         budget=args.budget, tpdo_layout=args.tpdo_layout)

@@ -5,7 +5,7 @@ controller had, the rate) of a run that excited joint 1 -- best ``fivebar-hil ru
 chirp --no-damping`` (with damping on, the controller feeds the gauge's noise back into joint 1,
 which biases the second mode by about 1 %) -- and identifies the strip's first two clamped-free
 frequencies and damping ratios and the equivalent bending stiffness EI
-(:mod:`fivebar_hil.identify`).  ``--write-config FILE`` writes a config override with the
+(:mod:`fivebar_hil.analysis.identify`).  ``--write-config FILE`` writes a config override with the
 corrected keys (``[beam] youngs_modulus`` for EI at the same cross-section, ``damping_ratio``),
 starting ``base = "<builtin>"`` when the run's description was a builtin one, else holding the
 run's whole description with those keys corrected.  ``--json`` prints ``{"modes": [{"hz", "zeta"}],
@@ -20,12 +20,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..errors import UserError
+from fivebar_hil.errors import UserError
 
 
-def add_parser(sub: Any) -> argparse.ArgumentParser:
-    p = sub.add_parser("identify", help="identify the flexible link's modes and EI from a run (trajectory chirp)",
-                       description=__doc__.splitlines()[0].split(": ", 1)[1])
+def configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options of ``fivebar-hil identify`` on its parser ``p``."""
+    p.description = __doc__.splitlines()[0].split(": ", 1)[1]
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (cycles.csv, run.json)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--write-config", metavar="FILE", help="write a config override with EI and damping corrected")
@@ -35,8 +35,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 def override_text(record: dict, ident, where: str) -> str:
     """The TOML override: ``base`` (builtin) or the whole description, with EI and the damping corrected."""
-    from ..config import BUILTIN
-    from ..runrecord import config_from_record
+    from fivebar_hil.config import BUILTIN
+    from fivebar_hil.records.runrecord import config_from_record
 
     cfg = config_from_record(record["config"], where)
     src = str(record.get("config_source", ""))
@@ -109,8 +109,9 @@ def _plot(cycles: dict, ident, rate: float, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..identify import identify, read_cycles
-    from ..runrecord import config_from_record, read_record
+    from fivebar_hil.analysis.identify import identify
+    from fivebar_hil.records.runlog import read_cycles
+    from fivebar_hil.records.runrecord import config_from_record, read_record
 
     d = Path(args.run_dir)
     if not d.is_dir():
@@ -141,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({**out, "files": {k: v for k, v in files.items() if v}}))
         return 0
     print(f"identified from {d} ({ident.fit['samples']} cycles at {rate:g} Hz, R^2 {ident.fit['r2']:.6f}):")
-    for i, (m, fc) in enumerate(zip(ident.modes, ident.config_hz)):
+    for i, (m, fc) in enumerate(zip(ident.modes, ident.config_hz, strict=False)):
         print(f"  mode {i + 1}: {m.hz:.4f} Hz (+/- {m.hz_std:.2g}), zeta {m.zeta:.4g} (+/- {m.zeta_std:.2g}); "
               f"the config's {fc:.4f} Hz ({100 * (m.hz / fc - 1):+.2f} %)")
     print(f"  EI: {ident.ei:.5g} N*m^2 (the config's {ident.ei_config:.5g}, "

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from ..config import load_config
-from ..errors import UserError
+from fivebar_hil.config import load_config
+from fivebar_hil.errors import UserError
 
 #: number of hub inertias from which the sweep is reported with a progress note on stderr
 _PROGRESS_FROM = 200
@@ -30,10 +30,9 @@ _SPAN_DECADES = 3
 _PLOT_MODES = 6
 
 
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(
-        "modes", help="natural frequencies of the single flexible link vs hub inertia (paper Fig. 6)",
-        description=__doc__.splitlines()[0].split(": ", 1)[1])
+def configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options of ``fivebar-hil modes`` on its parser ``p``."""
+    p.description = __doc__.splitlines()[0].split(": ", 1)[1]
     p.add_argument("--config", metavar="FILE", default="single_link",
                    help="robot description: 'single_link' (default), 'fivebar' or a TOML file")
     p.add_argument("--length", type=float, metavar="M", help="elastic length L (m)")
@@ -120,8 +119,8 @@ def _plot_path(text: str) -> Path:
 
 def _sweep(beam: _Beam, inertias: Any, paper_form: bool, progress: bool = False) -> dict[str, np.ndarray]:
     """Model, paper-form and continuum frequencies (Hz), one row per hub inertia."""
-    from ..model.beam import clamped_free_modes
-    from ..model.single_link import exact_frequencies_hz, natural_frequencies_hz
+    from fivebar_hil.model.beam import clamped_free_modes
+    from fivebar_hil.model.single_link import exact_frequencies_hz, natural_frequencies_hz
 
     modes = clamped_free_modes(beam.length, beam.ei, beam.rho, beam.n_modes, beam.payload_mass,
                                beam.payload_inertia)
@@ -140,7 +139,7 @@ def _sweep(beam: _Beam, inertias: Any, paper_form: bool, progress: bool = False)
 
 
 def _result(beam: _Beam, paper_form: bool, progress: bool) -> dict[str, Any]:
-    from ..model.single_link import clamped_free_hz, pinned_free_hz
+    from fivebar_hil.model.single_link import clamped_free_hz, pinned_free_hz
 
     f = _sweep(beam, beam.hub_inertia, paper_form, progress)
     res: dict[str, Any] = {
@@ -178,7 +177,7 @@ def _table(res: dict[str, Any]) -> str:
         head += f" {'paper Hz':>12} {'error %':>9}"
     lines += [head, "-" * len(head)]
     for k, ih in enumerate(res["hub_inertia"]):
-        for i, (fm, fe) in enumerate(zip(res["model_hz"][k], res["exact_hz"][k])):
+        for i, (fm, fe) in enumerate(zip(res["model_hz"][k], res["exact_hz"][k], strict=False)):
             row = (f"{ih:12.5g} {ih / ib:10.4g} {i + 1:4d} {fm:12.4f} {fe:12.4f} "
                    f"{100.0 * (fm / fe - 1.0):+9.4f}")
             if paper:
@@ -189,6 +188,7 @@ def _table(res: dict[str, Any]) -> str:
 
 
 def _plot(beam: _Beam, res: dict[str, Any], path: Path, paper_form: bool, progress: bool) -> None:
+    """The frequencies against the hub inertia (kg m^2) and the model's error (%) as a PNG at ``path``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -205,27 +205,50 @@ def _plot(beam: _Beam, res: dict[str, Any], path: Path, paper_form: bool, progre
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     fig, (ax, ex) = plt.subplots(2, 1, figsize=(8.5, 8.0), sharex=True,
                                  gridspec_kw={"height_ratios": [2.2, 1.0], "hspace": 0.08})
-    step = max(1, len(ih) // 25)
     for i in range(k):
-        c = colors[i % len(colors)]
-        ax.plot(ih, f["model"][:, i], "-", color=c, lw=1.8, label=f"mode {i + 1} (model)")
-        ax.plot(ih[::step], f["exact"][::step, i], "o", mfc="none", mec="k", ms=4.5, mew=0.8)
-        if paper_form:
-            ax.plot(ih, f["paper"][:, i], "-.", color=c, lw=1.2)
-        # the limits, each drawn over the half of the sweep it is the asymptote of
-        mid = math.sqrt(ih[0] * ih[-1])
-        ax.hlines(res["clamped_free_hz"][i], mid / 10.0, ih[-1] * 1.6, color=c, ls="--", lw=1.0)
-        ax.hlines(res["pinned_free_hz"][i], ih[0] / 1.6, mid * 10.0, color=c, ls=(0, (1.5, 2.5)), lw=1.2)
-        err = np.abs(f["model"][:, i] / f["exact"][:, i] - 1.0) * 100.0
-        ex.plot(ih, np.maximum(err, 1e-12), "-", color=c, lw=1.5)
-        if paper_form:
-            perr = np.abs(f["paper"][:, i] / f["exact"][:, i] - 1.0) * 100.0
-            ex.plot(ih, np.maximum(perr, 1e-12), "-.", color=c, lw=1.1)
+        _draw_mode(ax, ex, i, colors[i % len(colors)], ih, f, res, paper_form)
     for v in given if len(given) < 3 else ():
         for a in (ax, ex):
             a.axvline(v, color="0.4", lw=0.8, ls=":")
         ax.annotate(f"I_h = {v:.3g}", (v, 0.0), xycoords=("data", "axes fraction"), xytext=(3, 4),
                     textcoords="offset points", fontsize=8, color="0.3")
+    _frequency_axes(ax, beam, f, res, paper_form)
+    _error_axes(ex, f, k, paper_form)
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, dpi=120, bbox_inches="tight", format="png")
+    finally:
+        plt.close(fig)
+    try:
+        path.write_bytes(buf.getvalue())
+    except OSError as e:
+        raise UserError(f"--plot {path}: cannot write: {e.strerror or e}") from None
+
+
+def _draw_mode(ax: Any, ex: Any, i: int, c: str, ih: np.ndarray, f: dict[str, np.ndarray], res: dict[str, Any],
+               paper_form: bool) -> None:
+    """Mode ``i`` in colour ``c`` over the hub inertias ``ih`` (kg m^2): the model's frequency (Hz) and every
+    n-th exact one on ``ax`` with the two limits, the model's error (%) on ``ex``; the paper's form with it."""
+    step = max(1, len(ih) // 25)
+    ax.plot(ih, f["model"][:, i], "-", color=c, lw=1.8, label=f"mode {i + 1} (model)")
+    ax.plot(ih[::step], f["exact"][::step, i], "o", mfc="none", mec="k", ms=4.5, mew=0.8)
+    if paper_form:
+        ax.plot(ih, f["paper"][:, i], "-.", color=c, lw=1.2)
+    # the limits, each drawn over the half of the sweep it is the asymptote of
+    mid = math.sqrt(ih[0] * ih[-1])
+    ax.hlines(res["clamped_free_hz"][i], mid / 10.0, ih[-1] * 1.6, color=c, ls="--", lw=1.0)
+    ax.hlines(res["pinned_free_hz"][i], ih[0] / 1.6, mid * 10.0, color=c, ls=(0, (1.5, 2.5)), lw=1.2)
+    err = np.abs(f["model"][:, i] / f["exact"][:, i] - 1.0) * 100.0
+    ex.plot(ih, np.maximum(err, 1e-12), "-", color=c, lw=1.5)
+    if paper_form:
+        perr = np.abs(f["paper"][:, i] / f["exact"][:, i] - 1.0) * 100.0
+        ex.plot(ih, np.maximum(perr, 1e-12), "-.", color=c, lw=1.1)
+
+
+def _frequency_axes(ax: Any, beam: _Beam, f: dict[str, np.ndarray], res: dict[str, Any], paper_form: bool) -> None:
+    """The frequency panel's scales (log-log, Hz against kg m^2), title, grid, legend of the line styles and the
+    I_h / I_b axis on top."""
+    ib = beam.inertia_about_root
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_ylim(bottom=0.4 * min(np.nanmin(f["model"][:, 0]), res["clamped_free_hz"][0]))   # room for the legend
@@ -247,6 +270,11 @@ def _plot(beam: _Beam, res: dict[str, Any], path: Path, paper_form: bool, progre
     ax.legend(fontsize=8, ncol=2, loc="lower left", framealpha=0.9)
     top = ax.secondary_xaxis("top", functions=(lambda x: x / ib, lambda r: r * ib))
     top.set_xlabel("I_h / I_b", fontsize=9)
+
+
+def _error_axes(ex: Any, f: dict[str, np.ndarray], k: int, paper_form: bool) -> None:
+    """The error panel's scales (log, % against kg m^2), labels, grid and its lower limit from the ``k`` modes
+    drawn; the legend of the two forms with the paper's."""
     ex.set_yscale("log")
     ex.set_xlabel("hub inertia I_h (kg m²)")
     ex.set_ylabel("|model / exact − 1| (%)")
@@ -257,15 +285,6 @@ def _plot(beam: _Beam, res: dict[str, Any], path: Path, paper_form: bool, progre
         ex.plot([], [], "-", color="0.3", label="model (exact inverse)")
         ex.plot([], [], "-.", color="0.3", label="paper eq. 13")
         ex.legend(fontsize=8, loc="upper right")
-    buf = io.BytesIO()
-    try:
-        fig.savefig(buf, dpi=120, bbox_inches="tight", format="png")
-    finally:
-        plt.close(fig)
-    try:
-        path.write_bytes(buf.getvalue())
-    except OSError as e:
-        raise UserError(f"--plot {path}: cannot write: {e.strerror or e}") from None
 
 
 def run(args: argparse.Namespace) -> int:

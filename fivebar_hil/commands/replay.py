@@ -5,7 +5,7 @@ then ``--config``/``--trajectory`` describe the run when there is no ``run.json`
 cycle's feedback with the drivers' PDO codecs of the run's own layout, feeds it to the controller
 (the run's own by default, or ``--controller NAME|module:Class``) without plant or bus, and compares
 the torques it computes, quantised as on the bus, with those of the recorded RPDOs
-(:mod:`fivebar_hil.replay`).  Exit status 0 when every cycle is within ``--tolerance`` (N*m), 1 when
+(:mod:`fivebar_hil.runners.replay`).  Exit status 0 when every cycle is within ``--tolerance`` (N*m), 1 when
 not.  ``--json``: ``{"cycles", "max_abs_diff_nm", "first_exceed_cycle", "joints": [...], ...}``;
 ``RUN_DIR/replay.png`` (or ``--plot FILE``) draws both and their difference.
 """
@@ -16,14 +16,13 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
 
-from ..errors import UserError
+from fivebar_hil.errors import UserError
 
 
-def add_parser(sub: Any) -> argparse.ArgumentParser:
-    p = sub.add_parser("replay", help="replay a controller on a run's recorded feedback (can.log)",
-                       description=__doc__.splitlines()[0].split(": ", 1)[1])
+def configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The options of ``fivebar-hil replay`` on its parser ``p``."""
+    p.description = __doc__.splitlines()[0].split(": ", 1)[1]
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (can.log, run.json) or a candump file")
     p.add_argument("--controller", default=None, metavar="NAME|module:Class",
                    help="the controller to replay (default: the run's own)")
@@ -58,7 +57,7 @@ def _params(items: list[str]) -> dict | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..replay import plot, replay
+    from fivebar_hil.runners.replay import plot, replay
 
     if not (math.isfinite(args.tolerance) and args.tolerance >= 0):
         raise UserError(f"--tolerance {args.tolerance!r}: must be a number of N*m >= 0")
@@ -72,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_plot:
         path = Path(args.plot) if args.plot else (d if d.is_dir() else d.parent) / "replay.png"
         try:
-            from ..runrecord import read_record
+            from fivebar_hil.records.runrecord import read_record
 
             rec = read_record(d) if d.is_dir() else None
             rate = float(rec["rate_hz"]) if rec else 500.0

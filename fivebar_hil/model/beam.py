@@ -30,13 +30,13 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.optimize import brentq
 
-from ..config import BeamParams
+from fivebar_hil.config import BeamParams
 
 __all__ = [
     "BeamModes",

@@ -62,8 +62,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import sympy as sp
 from sympy.printing.pycode import PythonCodePrinter
@@ -167,7 +167,7 @@ def _rigid_body_ke(pos: sp.Matrix, R: sp.Matrix, m: sp.Expr, inertia: tuple) -> 
     v = pos.applyfunc(ddt)
     om = _omega_body(R)
     return sp.Rational(1, 2) * m * (v.T * v)[0] + sp.Rational(1, 2) * sum(
-        i * w ** 2 for i, w in zip(inertia, om))
+        i * w ** 2 for i, w in zip(inertia, om, strict=False))
 
 
 def lagrangian() -> tuple[sp.Expr, sp.Expr]:
@@ -186,7 +186,7 @@ def lagrangian() -> tuple[sp.Expr, sp.Expr]:
     ke = sum(_rigid_body_ke(*b) for b in bodies)
     # strip cross-section inertia, carried rigidly by link 4 (translation is in the line mass)
     om4 = _omega_body(R3)
-    ke += sp.Rational(1, 2) * sum(i * w ** 2 for i, w in zip((p["Is11"], p["Is22"], p["Is33"]), om4))
+    ke += sp.Rational(1, 2) * sum(i * w ** 2 for i, w in zip((p["Is11"], p["Is22"], p["Is33"]), om4, strict=False))
 
     # strip line mass + tip mass: integrand |P_dot|^2 over dmu, mapped onto the moments
     P = A - ALEN * u3 + WL * et
@@ -223,7 +223,7 @@ def lagrangian() -> tuple[sp.Expr, sp.Expr]:
 
     g = p["g"]
     zs = [b[0][2] for b in bodies]
-    pot = g * sum(b[2] * z for b, z in zip(bodies, zs))
+    pot = g * sum(b[2] * z for b, z in zip(bodies, zs, strict=False))
     # strip + tip: int z dmu, z = l1 S2 - a S3 (w is horizontal)
     pot += g * ((rho * h4 + mp) * p["l1"] * S2 - (rho * h4 ** 2 / 2 + mp * h4) * S3)
     return sp.expand(ke), sp.expand(pot)
@@ -238,14 +238,35 @@ def derive(variant: str = "full") -> dict[str, object]:
     ``T`` (kinetic energy without the modal term).
     """
     ke, pot = lagrangian()
-    if variant == "simplified":
-        ke = ke.subs({W0: 0, W1: 0, WW: 0})
-    elif variant == "rigid":
-        ke = ke.subs({W0: 0, W1: 0, WW: 0, V0: 0, V1: 0, SD: 0})
-    elif variant != "full":
+    if not isinstance(variant, str) or variant not in _VARIANT_ZEROS:
         raise ValueError(f"unknown variant {variant!r}")
+    zeros = _VARIANT_ZEROS[variant]
+    if zeros:
+        ke = ke.subs(dict.fromkeys(zeros, 0))
     lag = ke - pot
     acc = {**{a: 0 for a in _QDD}, A0: 0, A1: 0, AS: 0, WWDD: 0}
+    M, alpha, h = _rigid_equations(lag, acc)
+    beta = _mode_equations(lag, acc, alpha)
+    beta_w = trig_reduce(-2 * lag.diff(WW))
+    for j in range(3):
+        for k in range(3):
+            if sp.expand(M[j, k] - M[k, j]) != 0:
+                raise AssertionError("rigid block is not symmetric")
+    return {"M": M, "alpha": alpha, "h": h, "beta": beta, "betaW": beta_w, "V": pot, "T": ke}
+
+
+#: the aggregates each variant leaves out of the kinetic energy (set to zero): ``simplified`` drops the
+#: strip's deflection from the rigid inertia (W0, W1, WW), ``rigid`` also the coupling of the modes (V0, V1, SD)
+_VARIANT_ZEROS: dict[str, tuple[sp.Symbol, ...]] = {
+    "full": (),
+    "simplified": (W0, W1, WW),
+    "rigid": (W0, W1, WW, V0, V1, SD),
+}
+
+
+def _rigid_equations(lag: sp.Expr, acc: dict) -> tuple[sp.Matrix, sp.Matrix, list]:
+    """The three rigid Euler-Lagrange equations of ``lag``: mass block ``M`` (3x3), ``alpha`` (3x3, equation j
+    x aggregate acceleration A0, A1, As) and ``h`` (3: the forces at zero acceleration, ``acc`` all zero)."""
     M = sp.zeros(3, 3)
     alpha = sp.zeros(3, 3)
     h = []
@@ -258,7 +279,12 @@ def derive(variant: str = "full") -> dict[str, object]:
         for k, ak in enumerate((A0, A1, AS)):
             alpha[j, k] = ej.diff(ak)
         h.append(ej.subs(acc))
-    # mode equations through the aggregates
+    return M, alpha, h
+
+
+def _mode_equations(lag: sp.Expr, acc: dict, alpha: sp.Matrix) -> list:
+    """The mode equations through the aggregates: ``beta`` (beta0, beta1, betas) at zero acceleration, checked
+    for identity mode-mode mass terms and for coupling terms symmetric with the rigid equations' ``alpha``."""
     if lag.diff(S) != 0 or lag.diff(WWD) != 0:
         raise AssertionError("the Lagrangian depends on S or WWd")
     beta = []
@@ -271,12 +297,7 @@ def derive(variant: str = "full") -> dict[str, object]:
             if sp.expand(dpv.diff(_QDD[j]) - alpha[j, k]) != 0:
                 raise AssertionError("mass matrix is not symmetric")
         beta.append(trig_reduce(dpv.subs(acc) - lag.diff(pos)))
-    beta_w = trig_reduce(-2 * lag.diff(WW))
-    for j in range(3):
-        for k in range(3):
-            if sp.expand(M[j, k] - M[k, j]) != 0:
-                raise AssertionError("rigid block is not symmetric")
-    return {"M": M, "alpha": alpha, "h": h, "beta": beta, "betaW": beta_w, "V": pot, "T": ke}
+    return beta
 
 
 # --------------------------------------------------------------------------- code generation
@@ -337,14 +358,14 @@ class _Block:
         poly = sp.Poly(expr, *gens)
         out = 0
         for mono, coeff in poly.terms():
-            out += self._const(coeff) * sp.Mul(*[g ** e for g, e in zip(gens, mono)])
+            out += self._const(coeff) * sp.Mul(*[g ** e for g, e in zip(gens, mono, strict=False)])
         return out
 
     def body(self, exprs: list[sp.Expr], names: list[str], indent: str) -> list[str]:
         hoisted = [self.hoist(e) for e in exprs]
         repl, reduced = sp.cse(hoisted, symbols=sp.numbered_symbols(f"{self.prefix}x"))
         lines = [f"{indent}{s} = {_PR.doprint(e)}" for s, e in repl]
-        lines += [f"{indent}{n} = {_PR.doprint(e)}" for n, e in zip(names, reduced)]
+        lines += [f"{indent}{n} = {_PR.doprint(e)}" for n, e in zip(names, reduced, strict=False)]
         return lines
 
 
@@ -361,7 +382,7 @@ def _gen_rigid(d: dict) -> str:
     mass = [d["M"][0, 0], d["M"][0, 1], d["M"][0, 2], d["M"][1, 1], d["M"][1, 2], d["M"][2, 2]]
     pot = d["V"]
     grav = [d_dq(pot, j) for j in (1, 2, 3)]
-    cor = [sp.expand(hj - gj) for hj, gj in zip(d["h"], grav)]
+    cor = [sp.expand(hj - gj) for hj, gj in zip(d["h"], grav, strict=False)]
     trig = "C2 = cos(q2); S2 = sin(q2); C3 = cos(q3); S3 = sin(q3)"
 
     def fn(name: str, args: str, exprs: list, names: list, ret: str) -> list[str]:

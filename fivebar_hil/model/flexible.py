@@ -30,11 +30,11 @@ import math
 
 import numpy as np
 
-from ..config import RobotConfig
-from . import _generated_fivebar as _gen
-from .beam import BeamModes, modes_for
-from .kernels import build_kernels
-from .rigid import COULOMB_EPS, linkage_parameters
+from fivebar_hil.config import RobotConfig
+from fivebar_hil.model import _generated_fivebar as _gen
+from fivebar_hil.model.beam import BeamModes, modes_for
+from fivebar_hil.model.kernels import build_kernels
+from fivebar_hil.model.rigid import COULOMB_EPS, linkage_parameters
 
 __all__ = ["FlexibleFiveBar"]
 
@@ -97,7 +97,7 @@ class FlexibleFiveBar:
         #: whether :meth:`step_list` is the compiled stepper
         self.compiled = False
         if compiled:
-            from .jit import jit_stepper
+            from fivebar_hil.model.jit import jit_stepper
 
             fast = jit_stepper(variant, self.params, gram, modal, fr + (COULOMB_EPS,))
             if fast is not None:

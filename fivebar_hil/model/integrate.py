@@ -14,7 +14,8 @@ for these small systems.
 """
 from __future__ import annotations
 
-from typing import Callable, Protocol, Sequence
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 import numpy as np
 
@@ -34,10 +35,10 @@ def rk4_list(f: Callable[..., list], x: list, tau: Sequence[float], h: float, st
     h6 = h / 6.0
     for _ in range(steps):
         k1 = f(x, t1, t2, t3)
-        k2 = f([a + h2 * b for a, b in zip(x, k1)], t1, t2, t3)
-        k3 = f([a + h2 * b for a, b in zip(x, k2)], t1, t2, t3)
-        k4 = f([a + h * b for a, b in zip(x, k3)], t1, t2, t3)
-        x = [a + h6 * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4)]
+        k2 = f([a + h2 * b for a, b in zip(x, k1, strict=False)], t1, t2, t3)
+        k3 = f([a + h2 * b for a, b in zip(x, k2, strict=False)], t1, t2, t3)
+        k4 = f([a + h * b for a, b in zip(x, k3, strict=False)], t1, t2, t3)
+        x = [a + h6 * (b + 2.0 * (c + d) + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=False)]
     return x
 
 

@@ -31,15 +31,15 @@ import importlib.util
 import os
 import re
 import sys
-import tempfile
 import time
 import warnings
-from functools import lru_cache
+from collections.abc import Callable, Sequence
+from functools import cache
 from math import cos, sin, tanh
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
-from .kernels import kernel_source, make_arguments
+from fivebar_hil.model.kernels import kernel_source, make_arguments
 
 __all__ = ["ENV", "enabled", "jit_stepper", "jit_source"]
 
@@ -70,7 +70,7 @@ def _sections(src: str) -> tuple[list[str], list[str], list[str]]:
     return lines[:ia], lines[ia:ir], lines[ist:iend]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _constants_maker(variant: str, n: int) -> tuple[Callable[..., dict], tuple[str, ...]]:
     """(make_constants(p, P, modal, fric) -> {name: float}, the names ``accel`` reads, in ``K``'s order)."""
     head, accel, _ = _sections(kernel_source(variant, n))
@@ -84,7 +84,7 @@ def _constants_maker(variant: str, n: int) -> tuple[Callable[..., dict], tuple[s
     return make, used
 
 
-@lru_cache(maxsize=None)
+@cache
 def jit_source(variant: str, n: int) -> str:
     """Source of the numba module for ``(variant, n)``: ``accel(..., K)`` and ``step(x, t1, t2, t3, h, n, K)``."""
     _, accel, step = _sections(kernel_source(variant, n))
@@ -113,18 +113,15 @@ def jit_source(variant: str, n: int) -> str:
 
 
 def _cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    for d in (Path(base) / "fivebar-hil" / "kernels", Path(tempfile.gettempdir()) / "fivebar-hil-kernels"):
-        try:
-            d.mkdir(parents=True, exist_ok=True)
-            if os.access(d, os.W_OK):
-                return d
-        except OSError:
-            continue
-    raise OSError("no writable directory for the compiled kernels")
+    from fivebar_hil.cache import cache_dir
+
+    d = cache_dir("kernels")
+    if d is None:
+        raise OSError("no writable directory for the compiled kernels")
+    return d
 
 
-@lru_cache(maxsize=None)
+@cache
 def _module(variant: str, n: int) -> Any:
     src = jit_source(variant, n)
     digest = hashlib.sha256(src.encode()).hexdigest()[:16]

@@ -20,7 +20,6 @@ from __future__ import annotations
 import bisect
 import copy
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.linalg import expm
@@ -117,7 +116,7 @@ class ScheduleGrid:
 
     @classmethod
     def over(cls, q2_range: tuple[float, float], q3_range: tuple[float, float], n2: int = 5,
-             n3: int = 5) -> "ScheduleGrid":
+             n3: int = 5) -> ScheduleGrid:
         return cls(np.linspace(*q2_range, n2), np.linspace(*q3_range, n3))
 
     def locate(self, q2: float, q3: float) -> tuple[int, int, float, float]:
@@ -152,11 +151,6 @@ class Scheduled:
         self.grid = grid
         self.table = np.ascontiguousarray(table)
 
-    @classmethod
-    def tabulate(cls, grid: ScheduleGrid, fn: Callable[[float, float], np.ndarray]) -> "Scheduled":
-        rows = [[np.asarray(fn(a, b), dtype=float) for b in grid.q3] for a in grid.q2]
-        return cls(grid, np.array(rows))
-
     def at(self, q2: float, q3: float) -> np.ndarray:
         t = self.table
         if t.shape[0] == 1 and t.shape[1] == 1:
@@ -184,7 +178,7 @@ class ScheduleBank:
         flat = [tables[k].table.reshape(n2, n3, -1) for k in self.names]
         self.layout = []
         o = 0
-        for name, f in zip(self.names, flat):
+        for name, f in zip(self.names, flat, strict=False):
             shape = tables[name].table.shape[2:]
             self.layout.append((name, slice(o, o + f.shape[2]), shape))
             o += f.shape[2]
@@ -193,12 +187,11 @@ class ScheduleBank:
         if self._single:
             self._fixed = self._split(self.flat[0, 0])
             return
+        if n2 < 2 or n3 < 2:
+            raise ValueError("a schedule grid needs one point, or at least two points on both axes")
         self._cells = [[np.ascontiguousarray(np.stack([self.flat[i, j], self.flat[i + 1, j],
                                                        self.flat[i, j + 1], self.flat[i + 1, j + 1]]))
-                        for j in range(max(n3 - 1, 1))] for i in range(max(n2 - 1, 1))] \
-            if n2 > 1 and n3 > 1 else None
-        if self._cells is None:
-            raise ValueError("a schedule grid needs one point, or at least two points on both axes")
+                        for j in range(n3 - 1)] for i in range(n2 - 1)]
         # one output buffer and fixed views into it: a blend allocates nothing but the weights
         self._out = np.empty(self.flat.shape[2])
         self._views = self._split(self._out)
@@ -206,7 +199,7 @@ class ScheduleBank:
     def _split(self, v: np.ndarray) -> dict[str, np.ndarray]:
         return {name: v[sl].reshape(shape) for name, sl, shape in self.layout}
 
-    def fork(self) -> "ScheduleBank":
+    def fork(self) -> ScheduleBank:
         """The same tables with an output buffer of its own: another user's blends do not overwrite its views."""
         f = copy.copy(self)
         if not self._single:

@@ -16,11 +16,12 @@ Accelerations: the mode block of M is the identity, so with ``B`` the coupling b
 from __future__ import annotations
 
 import re
-from functools import lru_cache
+from collections.abc import Callable, Sequence
+from functools import cache
 from math import cos, sin, tanh
-from typing import Any, Callable, Sequence
+from typing import Any
 
-from . import _generated_fivebar as _gen
+from fivebar_hil.model import _generated_fivebar as _gen
 
 __all__ = ["kernel_source", "build_kernels", "make_arguments"]
 
@@ -29,13 +30,43 @@ def _sum(terms: list[str]) -> str:
     return " + ".join(terms) if terms else "0.0"
 
 
-@lru_cache(maxsize=None)
+#: the joint-coordinate solve of the accelerations: friction, then the 3x3 system by cofactors
+_SOLVE = (
+    "t1 = tau1 - fv1 * q1d - fc1 * tanh(q1d * inv_eps) + r1",
+    "t2 = tau2 - fv2 * q2d - fc2 * tanh(q2d * inv_eps) + r2",
+    "t3 = tau3 - fv3 * q3d - fc3 * tanh(q3d * inv_eps) + r3",
+    "k11 = m22 * m33 - m23 * m23",
+    "k12 = m13 * m23 - m12 * m33",
+    "k13 = m12 * m23 - m13 * m22",
+    "k22 = m11 * m33 - m13 * m13",
+    "k23 = m12 * m13 - m11 * m23",
+    "k33 = m11 * m22 - m12 * m12",
+    "idet = 1.0 / (m11 * k11 + m12 * k12 + m13 * k13)",
+    "q1dd = (k11 * t1 + k12 * t2 + k13 * t3) * idet",
+    "q2dd = (k12 * t1 + k22 * t2 + k23 * t3) * idet",
+    "q3dd = (k13 * t1 + k23 * t2 + k33 * t3) * idet",
+)
+
+
+@cache
 def kernel_source(variant: str, n: int) -> str:
     """Source of ``make(p, P, modal, fric) -> (accel, rhs, step)`` for ``n`` modes."""
     data = {"full": _gen.KERNEL_FULL, "simplified": _gen.KERNEL_SIMPLIFIED}[variant]
-    body = list(data["body"])
-    text = "\n".join(body)
     modes = range(n)
+    L = _make_prologue(data, modes)
+    e = [f"_e{i}" for i in modes]
+    ed = [f"_ed{i}" for i in modes]
+    args = ", ".join(["q2", "q3", *e, "q1d", "q2d", "q3d", *ed, "tau1", "tau2", "tau3"])
+    L.append(f"    def accel({args}):")
+    L += ["        " + ln for ln in _accel_body(data, modes)]
+    L += _rhs_and_step(["q1", "q2", "q3", *e], ["q1d", "q2d", "q3d", *ed])
+    L.append("    return accel, rhs, step")
+    return "\n".join(L) + "\n"
+
+
+def _make_prologue(data: dict[str, Any], modes: range) -> list[str]:
+    """``make``'s first lines: the parameters, Gram entries, the derivation's constants, friction and each
+    mode's moments as locals."""
     L: list[str] = [
         "def make(p, P, modal, fric):",
         f"    ({', '.join(_gen.PARAMS)},) = p",
@@ -49,13 +80,30 @@ def kernel_source(variant: str, n: int) -> str:
     ]
     for i in modes:
         L.append(f"    _c{i} = c0v[{i}]; _d{i} = d1v[{i}]; _s{i} = sv[{i}]; _w{i} = w2v[{i}]; _z{i} = dampv[{i}]")
-    e = [f"_e{i}" for i in modes]
-    ed = [f"_ed{i}" for i in modes]
-    args = ", ".join(["q2", "q3", *e, "q1d", "q2d", "q3d", *ed, "tau1", "tau2", "tau3"])
-    L.append(f"    def accel({args}):")
+    return L
+
+
+def _accel_body(data: dict[str, Any], modes: range) -> list[str]:
+    """The lines of ``accel`` (not indented): the mode forces and the aggregates the derivation's block uses,
+    the block, the joint solve (_SOLVE) and the mode accelerations."""
+    body = list(data["body"])
+    text = "\n".join(body)
     A: list[str] = [f"_f{i} = _w{i} * _e{i} + _z{i} * _ed{i}" for i in modes]
     needed = {name: re.search(rf"\b{name}\b", text) is not None for name in _gen.KERNEL_INPUTS}
     needed["S"] = True       # tip slope, used by the mode accelerations
+    A += _aggregates(needed, modes)
+    A.append("C2 = cos(q2); S2 = sin(q2); C3 = cos(q3); S3 = sin(q3)")
+    A += body
+    A += _SOLVE
+    A += list(data["kappa"])
+    A.append("us = us - bw * Jp * S")
+    A += [f"_a{i} = -(_c{i} * u0 + _d{i} * u1 + _s{i} * us + bw * _e{i} + _f{i})" for i in modes]
+    A.append("return " + ", ".join(["q1dd", "q2dd", "q3dd", *[f"_a{i}" for i in modes]]) + ",")
+    return A
+
+
+def _aggregates(needed: dict[str, bool], modes: range) -> list[str]:
+    """The mode sums (moments of the modal coordinates) among the block's inputs that it ``needed``."""
     agg = {
         "W0": [f"_c{i} * _e{i}" for i in modes], "W1": [f"_d{i} * _e{i}" for i in modes],
         "S": [f"_s{i} * _e{i}" for i in modes], "V0": [f"_c{i} * _ed{i}" for i in modes],
@@ -63,45 +111,24 @@ def kernel_source(variant: str, n: int) -> str:
         "F0": [f"_c{i} * _f{i}" for i in modes], "F1": [f"_d{i} * _f{i}" for i in modes],
         "Fs": [f"_s{i} * _f{i}" for i in modes],
     }
-    for name, terms in agg.items():
-        if needed[name] or (name == "Sd" and needed["WWd"]):
-            A.append(f"{name} = {_sum(terms)}")
+    A = [f"{name} = {_sum(terms)}" for name, terms in agg.items()
+         if needed[name] or (name == "Sd" and needed["WWd"])]
     if needed["WW"]:
         A.append(f"WW = {_sum([f'_e{i} * _e{i}' for i in modes])} - Jp * S * S")
     if needed["WWd"]:
         A.append(f"WWd = 2.0 * ({_sum([f'_e{i} * _ed{i}' for i in modes])} - Jp * S * Sd)")
-    A.append("C2 = cos(q2); S2 = sin(q2); C3 = cos(q3); S3 = sin(q3)")
-    A += body
-    A += [
-        "t1 = tau1 - fv1 * q1d - fc1 * tanh(q1d * inv_eps) + r1",
-        "t2 = tau2 - fv2 * q2d - fc2 * tanh(q2d * inv_eps) + r2",
-        "t3 = tau3 - fv3 * q3d - fc3 * tanh(q3d * inv_eps) + r3",
-        "k11 = m22 * m33 - m23 * m23",
-        "k12 = m13 * m23 - m12 * m33",
-        "k13 = m12 * m23 - m13 * m22",
-        "k22 = m11 * m33 - m13 * m13",
-        "k23 = m12 * m13 - m11 * m23",
-        "k33 = m11 * m22 - m12 * m12",
-        "idet = 1.0 / (m11 * k11 + m12 * k12 + m13 * k13)",
-        "q1dd = (k11 * t1 + k12 * t2 + k13 * t3) * idet",
-        "q2dd = (k12 * t1 + k22 * t2 + k23 * t3) * idet",
-        "q3dd = (k13 * t1 + k23 * t2 + k33 * t3) * idet",
-    ]
-    A += list(data["kappa"])
-    A.append("us = us - bw * Jp * S")
-    A += [f"_a{i} = -(_c{i} * u0 + _d{i} * u1 + _s{i} * us + bw * _e{i} + _f{i})" for i in modes]
-    A.append("return " + ", ".join(["q1dd", "q2dd", "q3dd", *[f"_a{i}" for i in modes]]) + ",")
-    L += ["        " + ln for ln in A]
+    return A
 
-    pos = ["q1", "q2", "q3", *e]
-    vel = ["q1d", "q2d", "q3d", *ed]
+
+def _rhs_and_step(pos: list[str], vel: list[str]) -> list[str]:
+    """The lines of ``rhs`` (dx/dt) and ``step`` (fused RK4, every stage unrolled) over the coordinates ``pos``
+    and velocities ``vel``."""
     m = len(pos)
 
     def call(p: list[str], v: list[str], out: list[str], indent: str) -> str:
         return f"{indent}{', '.join(out)}, = accel({', '.join(p[1:] + v)}, tau1, tau2, tau3)"
 
-    L.append("    def rhs(x, tau1, tau2, tau3):")
-    L.append(f"        {', '.join(pos + vel)}, = x")
+    L = ["    def rhs(x, tau1, tau2, tau3):", f"        {', '.join(pos + vel)}, = x"]
     acc = [f"_k{j}" for j in range(m)]
     L.append(call(pos, vel, acc, "        "))
     L.append(f"        return [{', '.join(vel + acc)}]")
@@ -124,11 +151,10 @@ def kernel_source(variant: str, n: int) -> str:
         L.append(f"{ind}{pos[j]} += h6 * ({vel[j]} + 2.0 * ({vs[1][j]} + {vs[2][j]}) + {vs[3][j]})")
         L.append(f"{ind}{vel[j]} += h6 * ({ks[0][j]} + 2.0 * ({ks[1][j]} + {ks[2][j]}) + {ks[3][j]})")
     L.append(f"        return [{', '.join(pos + vel)}]")
-    L.append("    return accel, rhs, step")
-    return "\n".join(L) + "\n"
+    return L
 
 
-@lru_cache(maxsize=None)
+@cache
 def _compiled(variant: str, n: int):
     src = kernel_source(variant, n)
     code = compile(src, f"<fivebar kernel {variant} n_modes={n}>", "exec")

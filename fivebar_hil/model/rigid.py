@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ConfigError, RobotConfig
-from . import _generated_fivebar as _gen
-from .kernels import build_kernels
+from fivebar_hil.config import ConfigError, RobotConfig, RobotKind
+from fivebar_hil.model import _generated_fivebar as _gen
+from fivebar_hil.model.kernels import build_kernels
 
 __all__ = ["RigidFiveBar", "linkage_parameters", "link4_composite", "Link4Composite",
            "strip_section_inertia", "COULOMB_EPS"]
@@ -31,7 +31,7 @@ COULOMB_EPS = 1e-3
 
 
 def _require_fivebar(cfg: RobotConfig) -> None:
-    if cfg.kind != "fivebar":
+    if cfg.kind is not RobotKind.FIVEBAR:
         raise ConfigError(f"{cfg.source}: kind = {cfg.kind!r}: the 5-bar model needs kind = \"fivebar\"")
 
 
@@ -88,7 +88,7 @@ def link4_composite(cfg: RobotConfig) -> Link4Composite:
     parts = [  # (mass, position along -u(q3) from A, (I11, I22, I33) about own CoG)
         (lk.mass, lk.com, tuple(lk.inertia)),
         (ms, h4 / 2.0, tuple(a + c for a, c in zip(strip_section_inertia(cfg),
-                                                    (ms * h4 ** 2 / 12.0, ms * h4 ** 2 / 12.0, 0.0)))),
+                                                    (ms * h4 ** 2 / 12.0, ms * h4 ** 2 / 12.0, 0.0), strict=False))),
         (mp, h4, (0.0, b.payload_inertia, 0.0)),
     ]
     m = sum(p[0] for p in parts)

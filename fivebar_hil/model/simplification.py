@@ -20,15 +20,15 @@ full and simplified responses.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
-from ..config import RobotConfig, load_config
-from .flexible import FlexibleFiveBar
-from .integrate import simulate
-from .rigid import RigidFiveBar
+from fivebar_hil.config import RobotConfig, load_config
+from fivebar_hil.model.flexible import FlexibleFiveBar
+from fivebar_hil.model.integrate import simulate
+from fivebar_hil.model.rigid import RigidFiveBar
 
 __all__ = ["Move", "PICK_AND_PLACE", "quintic", "PDTracker", "run_move", "term_breakdown", "HybridModel",
            "ResponseComparison", "compare_responses", "NEAR_VERTICAL", "near_vertical_study", "main"]
@@ -137,6 +137,8 @@ def term_breakdown(full: FlexibleFiveBar, simp: FlexibleFiveBar, X: np.ndarray, 
     cfg = full.cfg
     l1 = cfg.links[0].length
     c0 = full.mode_vectors[0]
+    if full.modes is None:
+        raise ValueError("the dropped terms exist with the flexible modes only (n_modes >= 1)")
     gamma = full.modes.gamma
     jp = cfg.beam.payload_inertia
     rows: dict[str, list[float]] = {}
@@ -144,7 +146,7 @@ def term_breakdown(full: FlexibleFiveBar, simp: FlexibleFiveBar, X: np.ndarray, 
     def add(key: str, value: float) -> None:
         rows.setdefault(key, []).append(value)
 
-    for x, u in zip(X[:-1], tau):
+    for x, u in zip(X[:-1], tau, strict=False):
         q, qd = x[:n], x[n:]
         qdd = full.accel(q, qd, u)
         Mf, Ms = full.mass_matrix(q), simp.mass_matrix(q)
@@ -300,7 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"| RMS difference, same PD closed loop | {_fmt(cmp.diff_rms_closed_loop * 1e3)} mm |")
     print(f"| max joint drift, same torques | {_fmt(cmp.joint_drift_same_torques * 1e3)} mrad |")
     print(f"| RMS difference, same torques, simplified joints + full mode equations "
-          f"| {_fmt(cmp.diff_rms_hybrid * 1e3)} mm |")
+          f"| {_fmt((cmp.diff_rms_hybrid or math.nan) * 1e3)} mm |")
     print("\n### Near the vertical: coupling vs dropped terms, small move\n")
     print("| configuration | q2 (rad) | q3 (rad) | abs(b) | abs(dM12/deta) + abs(dM13/deta) | ratio "
           "| RMS tip (mm) | RMS diff, same torques (mm) | relative |")

@@ -30,9 +30,19 @@ import numpy as np
 import scipy.linalg
 from scipy.optimize import brentq
 
-from ..config import RobotConfig
-from .beam import (BeamModes, _basis, _check_count, _dunkerley_lower, _tip_rows, clamped_free_modes,
-                   clamped_free_roots, find_roots, modes_for, pinned_free_roots)
+from fivebar_hil.config import RobotConfig
+from fivebar_hil.model.beam import (
+    BeamModes,
+    _basis,
+    _check_count,
+    _dunkerley_lower,
+    _tip_rows,
+    clamped_free_modes,
+    clamped_free_roots,
+    find_roots,
+    modes_for,
+    pinned_free_roots,
+)
 
 if TYPE_CHECKING:  # python-control is imported where a state-space model is built (it loads slowly)
     import control

@@ -47,14 +47,21 @@ import canopen
 from canopen.sdo import SdoAbortedError
 from canopen.sdo.constants import ABORT_INVALID_VALUE
 
-from drivers.cia402_states import (SW_FOLLOWING_COMMAND, SW_INTERNAL_LIMIT, SW_REMOTE, Command, State,
-                                   command_of, next_state, statusword_for)
+from drivers.cia402_states import (
+    SW_FOLLOWING_COMMAND,
+    SW_INTERNAL_LIMIT,
+    SW_REMOTE,
+    Command,
+    State,
+    command_of,
+    next_state,
+    statusword_for,
+)
 from drivers.objects import MODE_CST, Obj
-
-from ..config import DriveParams
-from .node import EMCY_ERROR_RESET, EMCY_HEARTBEAT, ERR_COMMUNICATION, ERR_GENERIC, Key, SimulatedNode
-from .sensors import Encoder, TorqueStage
-from ..devices import joint_scaling
+from fivebar_hil.config import DriveParams
+from fivebar_hil.devices import joint_scaling
+from fivebar_hil.plant.node import EMCY_ERROR_RESET, EMCY_HEARTBEAT, ERR_COMMUNICATION, ERR_GENERIC, Key, SimulatedNode
+from fivebar_hil.plant.sensors import Encoder, TorqueStage
 
 __all__ = ["SimulatedDrive", "QUICK_STOP_SLOPE", "EMCY_RPDO_TIMEOUT"]
 

@@ -66,21 +66,21 @@ import random
 import re
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
-from typing import TYPE_CHECKING, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING
 
 import can
 
 from drivers.objects import Obj, emcy_meaning
-
-from ..errors import UserError
+from fivebar_hil.errors import UserError
 
 if TYPE_CHECKING:  # pragma: no cover - the spec language stays light to import (the CLI parses first)
-    from ..config import RobotConfig
-    from .drive import SimulatedDrive
-    from .gauge import SimulatedGauge
-    from .node import SimulatedNode
+    from fivebar_hil.config import RobotConfig
+    from fivebar_hil.plant.drive import SimulatedDrive
+    from fivebar_hil.plant.gauge import SimulatedGauge
+    from fivebar_hil.plant.node import SimulatedNode
 
 log = logging.getLogger(__name__)
 
@@ -170,9 +170,9 @@ class KindDef:
     params: dict[str, Param] = field(default_factory=dict)
     defaults: dict[str, int] = field(default_factory=dict)
     seeded: bool = False
-    route: Callable[["FaultInjector", "_Live", list], tuple[list, float | None]] | None = None
-    after_sample: Callable[["FaultInjector", "_Live"], None] | None = None
-    thread: Callable[["FaultInjector", "_Live"], None] | None = None
+    route: Callable[[FaultInjector, _Live, list], tuple[list, float | None]] | None = None
+    after_sample: Callable[[FaultInjector, _Live], None] | None = None
+    thread: Callable[[FaultInjector, _Live], None] | None = None
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -225,41 +225,48 @@ class FaultSpec:
     def __str__(self) -> str:
         return self.text or self.kind.value
 
+    @property
+    def target(self) -> int:
+        """The node the fault acts on (set for every kind that has one: :func:`check_targets`)."""
+        if self.node is None:
+            raise ValueError(f"fault {self}: no node")
+        return self.node
+
 
 # --------------------------------------------------------------------------- what each kind does
-def _node(inj: "FaultInjector", lv: "_Live") -> "SimulatedNode":
-    return inj._nodes[lv.spec.node]
+def _node(inj: FaultInjector, lv: _Live) -> SimulatedNode:
+    return inj._nodes[lv.spec.target]
 
 
-def _heartbeat_stop(inj: "FaultInjector", lv: "_Live") -> str:
+def _heartbeat_stop(inj: FaultInjector, lv: _Live) -> str:
     _node(inj, lv).mute_heartbeat(True)
     return "heartbeat producer stopped"
 
 
-def _heartbeat_resume(inj: "FaultInjector", lv: "_Live") -> str:
+def _heartbeat_resume(inj: FaultInjector, lv: _Live) -> str:
     _node(inj, lv).mute_heartbeat(False)
     return "heartbeat producer resumed"
 
 
-def _crash(inj: "FaultInjector", lv: "_Live") -> str:
+def _crash(inj: FaultInjector, lv: _Live) -> str:
     _node(inj, lv).crash()
     return "node silent: no heartbeat, TPDO, EMCY or SDO answer; every frame ignored"
 
 
-def _reboot(inj: "FaultInjector", lv: "_Live") -> str:
+def _reboot(inj: FaultInjector, lv: _Live) -> str:
     _node(inj, lv).restart()
     return "node rebooted (boot-up, PRE-OPERATIONAL)"
 
 
-def _drop_begin(inj: "FaultInjector", lv: "_Live") -> str:
+def _drop_begin(inj: FaultInjector, lv: _Live) -> str:
     return f"each TPDO dropped with probability {lv.spec.rate:g}"
 
 
-def _drop_end(inj: "FaultInjector", lv: "_Live") -> str:
+def _drop_end(inj: FaultInjector, lv: _Live) -> str:
     return f"ended: {lv.hit} of {lv.seen} TPDOs dropped"
 
 
-def _drop_route(inj: "FaultInjector", lv: "_Live", frames: list) -> tuple[list, float | None]:
+def _drop_route(inj: FaultInjector, lv: _Live, frames: list) -> tuple[list, float | None]:
     assert lv.rng is not None and lv.spec.rate is not None
     kept = []
     for fr in frames:
@@ -271,19 +278,19 @@ def _drop_route(inj: "FaultInjector", lv: "_Live", frames: list) -> tuple[list, 
     return kept, None
 
 
-def _delay_begin(inj: "FaultInjector", lv: "_Live") -> str:
+def _delay_begin(inj: FaultInjector, lv: _Live) -> str:
     return f"TPDOs held {lv.spec.us:g} us after SYNC"
 
 
-def _delay_route(inj: "FaultInjector", lv: "_Live", frames: list) -> tuple[list, float | None]:
+def _delay_route(inj: FaultInjector, lv: _Live, frames: list) -> tuple[list, float | None]:
     return frames, lv.spec.us
 
 
-def _ended(inj: "FaultInjector", lv: "_Live") -> str:
+def _ended(inj: FaultInjector, lv: _Live) -> str:
     return "ended"
 
 
-def _error(inj: "FaultInjector", lv: "_Live") -> str:
+def _error(inj: FaultInjector, lv: _Live) -> str:
     """``emcy`` and ``fault-state``: a drive faults (or records a further error); the gauge sends the EMCY."""
     spec, node = lv.spec, _node(inj, lv)
     assert spec.code is not None
@@ -307,30 +314,30 @@ def _error(inj: "FaultInjector", lv: "_Live") -> str:
     return f"EMCY 0x{spec.code:04X} ({emcy_meaning(spec.code)}) {tx}; {what}"
 
 
-def _glitch_begin(inj: "FaultInjector", lv: "_Live") -> str:
+def _glitch_begin(inj: FaultInjector, lv: _Live) -> str:
     return f"position actual off by {lv.spec.counts:+d} increments for one cycle"
 
 
-def _glitch_sample(inj: "FaultInjector", lv: "_Live") -> None:
+def _glitch_sample(inj: FaultInjector, lv: _Live) -> None:
     if lv.fired_at != inj.syncs:           # a one-shot: only the SYNC it started on
         return
     drive = inj._drive(lv.spec)
     pos = drive.value(Obj.POSITION_ACTUAL)
-    glitched = (pos + lv.spec.counts + (1 << 31)) % _INT32 - (1 << 31)   # int32 counter wraps
+    glitched = (pos + int(lv.spec.counts or 0) + (1 << 31)) % _INT32 - (1 << 31)   # int32 counter wraps
     drive.set_value(Obj.POSITION_ACTUAL, 0, glitched)
 
 
-def _saturate_begin(inj: "FaultInjector", lv: "_Live") -> str:
+def _saturate_begin(inj: FaultInjector, lv: _Live) -> str:
     return f"ADC at full scale ({inj._gauge.sensor.scaling.count_max} counts)"
 
 
-def _saturate_sample(inj: "FaultInjector", lv: "_Live") -> None:
+def _saturate_sample(inj: FaultInjector, lv: _Live) -> None:
     if lv.state == "active":
         g = inj._gauge
         g.set_value(*inj._counts_key, g.sensor.scaling.count_max)
 
 
-def _bus_error(inj: "FaultInjector", lv: "_Live") -> str:
+def _bus_error(inj: FaultInjector, lv: _Live) -> str:
     spec = lv.spec
     sent = 0
     for _ in range(spec.frames or 0):
@@ -341,19 +348,19 @@ def _bus_error(inj: "FaultInjector", lv: "_Live") -> str:
     return f"{sent} of {spec.frames} error frames sent"
 
 
-def _babble_begin(inj: "FaultInjector", lv: "_Live") -> str:
+def _babble_begin(inj: FaultInjector, lv: _Live) -> str:
     assert lv.on is not None
     lv.on.set()
     return f"random frames at {lv.spec.rate:g} Hz"
 
 
-def _babble_end(inj: "FaultInjector", lv: "_Live") -> str:
+def _babble_end(inj: FaultInjector, lv: _Live) -> str:
     assert lv.on is not None
     lv.on.clear()
     return f"ended: {lv.seen} frames sent"
 
 
-def _babbler(inj: "FaultInjector", lv: "_Live") -> None:
+def _babbler(inj: FaultInjector, lv: _Live) -> None:
     """A babbling node: random frames at ``rate`` per second while the fault is active."""
     assert lv.rng is not None and lv.on is not None and lv.spec.rate is not None
     rng, rate = lv.rng, lv.spec.rate
@@ -461,7 +468,7 @@ def _real(spec: str, key: str, text: str) -> float:
     return v
 
 
-def parse_fault(spec: str, cfg: "RobotConfig | None" = None) -> FaultSpec:
+def parse_fault(spec: str, cfg: RobotConfig | None = None) -> FaultSpec:
     """One ``--fault`` spec -> :class:`FaultSpec`; raises :class:`~fivebar_hil.errors.UserError` (one line).
 
     With ``cfg`` the node is also checked against the robot (:func:`check_targets`);
@@ -472,17 +479,38 @@ def parse_fault(spec: str, cfg: "RobotConfig | None" = None) -> FaultSpec:
     text = spec.strip()
     parts = [p.strip() for p in text.split(":")]
     kind_name = parts[0]
+    kind = _fault_kind(spec, kind_name)
+    raw = _fault_keys(spec, kind, kind_name, parts[1:])
+    f: dict[str, object] = {"kind": kind.kind, "text": text, **_fault_values(spec, kind, raw)}
+    for key, v in kind.defaults.items():
+        f.setdefault(key, v)
+    fault = FaultSpec(**f)  # type: ignore[arg-type]
+    if cfg is not None:
+        fault = check_targets(fault, cfg)
+    if kind.time_bound and "at" not in raw:
+        raise _fail(spec, f"missing at=: {kind_name} happens at a time of the run (s, run clock), e.g. "
+                          f"{text}:at=1.5")
+    return fault
+
+
+def _fault_kind(spec: str, kind_name: str) -> KindDef:
+    """The definition of fault kind ``kind_name`` (the spec's first part); UserError for none or an unknown one."""
     kinds = ", ".join(KINDS)
     if not kind_name:
         raise _fail(spec, f"no fault kind; kinds: {kinds}")
     try:
-        kind = KINDS[PlantFaultKind(kind_name)]
+        return KINDS[PlantFaultKind(kind_name)]
     except ValueError:
         raise _fail(spec, f"unknown kind {kind_name!r}; kinds: {kinds}") from None
+
+
+def _fault_keys(spec: str, kind: KindDef, kind_name: str, items: list[str]) -> dict[str, str]:
+    """The spec's ``key=value`` parts (text) for a fault of ``kind``: each a key the kind takes, once; every
+    required key present.  UserError (one line) otherwise."""
     allowed = kind.keys
     takes = f"{kind_name} takes {', '.join(allowed)}" if allowed else f"{kind_name} takes no keys"
     raw: dict[str, str] = {}
-    for item in parts[1:]:
+    for item in items:
         key, eq, value = item.partition("=")
         key, value = key.strip(), value.strip()
         if not eq or not key or not value:
@@ -498,8 +526,13 @@ def parse_fault(spec: str, cfg: "RobotConfig | None" = None) -> FaultSpec:
     missing = [k for k in kind.required if k not in raw]
     if missing:
         raise _fail(spec, f"missing {', '.join(k + '=' for k in missing)}; {takes}")
+    return raw
 
-    f: dict[str, object] = {"kind": kind.kind, "text": text}
+
+def _fault_values(spec: str, kind: KindDef, raw: dict[str, str]) -> dict[str, object]:
+    """The values of the given keys, checked: ``node`` a node ID 1-127, ``at``/``until`` times >= 0 (s, run
+    clock) with until after at, the kind's own parameters by their rules.  UserError (one line) otherwise."""
+    f: dict[str, object] = {}
     if "node" in raw:
         node = _integer(spec, "node", raw["node"])
         if not 1 <= node <= 127:
@@ -520,15 +553,7 @@ def parse_fault(spec: str, cfg: "RobotConfig | None" = None) -> FaultSpec:
         if not param.valid(v):
             raise _fail(spec, f"{key}={raw[key]}: {param.rule}")
         f[key] = v
-    for key, v in kind.defaults.items():
-        f.setdefault(key, v)
-    fault = FaultSpec(**f)  # type: ignore[arg-type]
-    if cfg is not None:
-        fault = check_targets(fault, cfg)
-    if kind.time_bound and "at" not in raw:
-        raise _fail(spec, f"missing at=: {kind_name} happens at a time of the run (s, run clock), e.g. "
-                          f"{text}:at=1.5")
-    return fault
+    return f
 
 
 def check_in_run(fault: FaultSpec, duration: float) -> None:
@@ -538,16 +563,16 @@ def check_in_run(fault: FaultSpec, duration: float) -> None:
                                               "the fault would never start")
 
 
-def parse_faults(specs: Iterable[str] | None, cfg: "RobotConfig | None" = None) -> tuple[FaultSpec, ...]:
+def parse_faults(specs: Iterable[str] | None, cfg: RobotConfig | None = None) -> tuple[FaultSpec, ...]:
     """Every spec of a repeated ``--fault`` (``None``: none), in order; see :func:`parse_fault`."""
     return tuple(parse_fault(s, cfg) for s in (specs or ()))
 
 
-def _robot_nodes(cfg: "RobotConfig") -> tuple[list[int], int]:
+def _robot_nodes(cfg: RobotConfig) -> tuple[list[int], int]:
     return [d.node_id for d in cfg.drives[:cfg.n_joints]], cfg.gauge.node_id
 
 
-def check_targets(fault: FaultSpec, cfg: "RobotConfig") -> FaultSpec:
+def check_targets(fault: FaultSpec, cfg: RobotConfig) -> FaultSpec:
     """The fault checked against the robot's nodes (``strain-saturate`` bound to the gauge); UserError if wrong."""
     drives, gauge = _robot_nodes(cfg)
     names = ", ".join(map(str, drives))
@@ -605,11 +630,11 @@ class FaultInjector:
     frame to the plant's own receiver; ``seed``: seeds the random draws.
     """
 
-    def __init__(self, faults: Sequence[FaultSpec], nodes: dict[int, "SimulatedNode"], gauge: "SimulatedGauge",
+    def __init__(self, faults: Sequence[FaultSpec], nodes: dict[int, SimulatedNode], gauge: SimulatedGauge,
                  send: Callable[[can.Message], bool], receive: Callable[[can.Message], None], seed: int = 0) -> None:
-        from .drive import SimulatedDrive
-        from .gauge import COUNTS
-        from .node import ERR_GENERIC
+        from fivebar_hil.plant.drive import SimulatedDrive
+        from fivebar_hil.plant.gauge import COUNTS
+        from fivebar_hil.plant.node import ERR_GENERIC
 
         self._drive_type = SimulatedDrive
         self._err_generic = ERR_GENERIC
@@ -697,7 +722,7 @@ class FaultInjector:
                 delay = d
         return frames, delay
 
-    def _drive(self, spec: FaultSpec) -> "SimulatedDrive":
-        node = self._nodes[spec.node]
+    def _drive(self, spec: FaultSpec) -> SimulatedDrive:
+        node = self._nodes[spec.target]
         assert isinstance(node, self._drive_type)
         return node

@@ -12,11 +12,10 @@ import canopen
 import numpy as np
 
 from drivers.objects import Obj
-
-from ..config import ConfigError, GaugeParams
-from .node import SimulatedNode
-from .sensors import StrainGauge
-from ..devices import gauge_scaling
+from fivebar_hil.config import ConfigError, GaugeParams
+from fivebar_hil.devices import gauge_scaling
+from fivebar_hil.plant.node import SimulatedNode
+from fivebar_hil.plant.sensors import StrainGauge
 
 __all__ = ["SimulatedGauge", "COUNTS"]
 

@@ -57,12 +57,12 @@ override :meth:`reset_application`, :meth:`check_value`, :meth:`on_value`,
 from __future__ import annotations
 
 import collections
-
 import logging
 import threading
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from importlib import resources
-from typing import Callable, ClassVar, Iterable, Mapping
+from typing import ClassVar
 
 import canopen
 from canopen import objectdictionary as odict
@@ -70,8 +70,12 @@ from canopen.nmt import NmtSlave
 from canopen.node import LocalNode
 from canopen.objectdictionary import datatypes
 from canopen.sdo import SdoAbortedError
-from canopen.sdo.constants import (ABORT_INVALID_VALUE, ABORT_PDO_CANNOT_MAP, ABORT_PDO_LENGTH_EXCEEDED,
-                                   ABORT_UNSUPPORTED_ACCESS)
+from canopen.sdo.constants import (
+    ABORT_INVALID_VALUE,
+    ABORT_PDO_CANNOT_MAP,
+    ABORT_PDO_LENGTH_EXCEEDED,
+    ABORT_UNSUPPORTED_ACCESS,
+)
 
 from drivers.clock import CLOCK_EPS as _CLOCK_EPS
 from drivers.objects import HEARTBEAT_BASE, MapEntry, Nmt, NmtState, Obj, PdoSpec
@@ -229,6 +233,25 @@ class DeviceNode(LocalNode):
     def set_data(self, index: int, subindex: int, data: bytes, check_writable: bool = False) -> None:
         super().set_data(index, subindex, data, check_writable)
         self._after_write(index, subindex, bytes(data))
+
+
+def _check_comm_write(sub: int, value: int, cur_cob: int) -> None:
+    """Refuse (SDO abort) a PDO communication object write, ``cur_cob`` the COB-ID entry it holds: a COB-ID
+    (sub 1) must be 11-bit, not a restricted one when valid, and not change while the PDO stays valid; a
+    transmission type (sub 2) 0-240, 254 or 255."""
+    valid = not cur_cob & COB_INVALID
+    if sub == 1:
+        new_valid = not value & COB_INVALID
+        cob = value & 0x1FFFFFFF
+        if value & COB_EXTENDED or cob > 0x7FF:
+            raise _abort(ABORT_INVALID_VALUE)
+        if new_valid and any(lo <= cob <= hi for lo, hi in _RESTRICTED):
+            raise _abort(ABORT_INVALID_VALUE)
+        if valid and new_valid and cob != cur_cob & 0x7FF:
+            raise _abort(ABORT_INVALID_VALUE)
+    elif sub == 2:
+        if not (value <= 240 or value in (254, 255)):
+            raise _abort(ABORT_INVALID_VALUE)
 
 
 class SimulatedNode:
@@ -613,23 +636,18 @@ class SimulatedNode:
             return 0
 
     def _check_pdo_write(self, tx: bool, is_map: bool, number: int, sub: int, value: int) -> None:
+        """Refuse (SDO abort) a write of ``value`` to PDO ``number``'s communication (``is_map`` False) or mapping
+        object, sub-index ``sub``, as a CiA 301 device does."""
         comm = (Obj.TPDO_COMM if tx else Obj.RPDO_COMM) + number - 1
         cur_cob = self._od_read(comm, 1)
-        valid = not cur_cob & COB_INVALID
-        if not is_map:
-            if sub == 1:
-                new_valid = not value & COB_INVALID
-                cob = value & 0x1FFFFFFF
-                if value & COB_EXTENDED or cob > 0x7FF:
-                    raise _abort(ABORT_INVALID_VALUE)
-                if new_valid and any(lo <= cob <= hi for lo, hi in _RESTRICTED):
-                    raise _abort(ABORT_INVALID_VALUE)
-                if valid and new_valid and cob != cur_cob & 0x7FF:
-                    raise _abort(ABORT_INVALID_VALUE)
-            elif sub == 2:
-                if not (value <= 240 or value in (254, 255)):
-                    raise _abort(ABORT_INVALID_VALUE)
-            return
+        if is_map:
+            self._check_map_write(tx, number, sub, value, valid=not cur_cob & COB_INVALID)
+        else:
+            _check_comm_write(sub, value, cur_cob)
+
+    def _check_map_write(self, tx: bool, number: int, sub: int, value: int, valid: bool) -> None:
+        """A mapping object write: the count (sub 0) only while the PDO is invalid (``valid`` False), at most
+        MAX_MAPPED and giving a mapping the codec takes; an entry only while the count is 0, and mappable."""
         mapping = (Obj.TPDO_MAP if tx else Obj.RPDO_MAP) + number - 1
         if sub == 0:
             if valid:
@@ -668,7 +686,7 @@ class SimulatedNode:
                 self._apply(((index, subindex),), (int(var.decode_raw(data)),))
 
     def _apply(self, keys: Iterable[Key], vals: Iterable[int]) -> None:
-        for key, v in zip(keys, vals):
+        for key, v in zip(keys, vals, strict=False):
             self.values[key] = v
             self.on_value(key, v)
 

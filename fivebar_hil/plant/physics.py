@@ -39,15 +39,16 @@ Joint limits are not modelled as end stops: the joints move freely beyond
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Protocol, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
-from ..config import RobotConfig
-from ..model.beam import modes_for
-from ..model.integrate import rk4_list
-from ..model.rigid import COULOMB_EPS
-from ..model.single_link import single_link_matrices
+from fivebar_hil.config import RobotConfig, RobotKind
+from fivebar_hil.model.beam import modes_for
+from fivebar_hil.model.integrate import rk4_list
+from fivebar_hil.model.rigid import COULOMB_EPS
+from fivebar_hil.model.single_link import single_link_matrices
 
 __all__ = ["Mechanics", "FiveBarMechanics", "SingleLinkMechanics", "make_mechanics", "substeps_for",
            "jacobian_rates", "OSC_H_MAX", "REAL_H_MAX"]
@@ -70,6 +71,13 @@ class Mechanics(Protocol):
 
     def step(self, tau_joint: np.ndarray, dt: float) -> None:
         """Advance ``dt`` (s) with the joint torques ``tau_joint`` (N*m) held."""
+
+    def advance(self, t1: float, t2: float, t3: float, dt: float, held: Sequence[int] = ()) -> bool:
+        """Advance ``dt`` (s) with joint torques (N*m) held, the joints in ``held`` braked; False if it diverged."""
+
+    @property
+    def state_list(self) -> list[float]:
+        """The full state as the list the kernels step (read only)."""
 
     @property
     def t(self) -> float:
@@ -187,6 +195,29 @@ class _Rk4Mechanics:
         self._x = self._kernel(self._x, tau[0], tau[1], tau[2], dt / n, n)
         self._t += dt
 
+    def advance(self, t1: float, t2: float, t3: float, dt: float, held: Sequence[int] = ()) -> bool:
+        """One cycle of ``dt`` (s) with the joint torques ``t1, t2, t3`` (N*m; 0 for joints the robot lacks):
+        the joints in ``held`` stay where they were with zero rate (their holding brakes).  False when the new
+        state is not finite: the state then stays the last finite one and the time does not advance."""
+        n = self._substeps.get(dt)
+        if n is None:
+            n = self.substeps(dt)
+        x = self._x
+        xn = self._kernel(x, t1, t2, t3, dt / n, n)
+        for i in held:
+            xn[i] = x[i]
+            xn[self.n + i] = 0.0
+        if not math.isfinite(sum(xn)):
+            return False
+        self._x = xn
+        self._t += dt
+        return True
+
+    @property
+    def state_list(self) -> list[float]:
+        """The full state ``[q, qd]`` as the list the kernels step (do not change it: :meth:`set_state`)."""
+        return self._x
+
     @property
     def t(self) -> float:
         return self._t
@@ -224,10 +255,11 @@ class FiveBarMechanics(_Rk4Mechanics):
     """The 5-bar linkage with the flexible link 4 (:class:`~fivebar_hil.model.flexible.FlexibleFiveBar`)."""
 
     def __init__(self, cfg: RobotConfig, q0: Sequence[float] | None = None, **model_options: Any) -> None:
-        from ..model.flexible import FlexibleFiveBar
+        from fivebar_hil.model.flexible import FlexibleFiveBar
 
         self.cfg = cfg
         model_options.setdefault("compiled", True)       # the compiled stepper when numba is there (.model.jit)
+        self._options = dict(model_options)
         self.model = FlexibleFiveBar(cfg, **model_options)
         if q0 is None:
             q0 = [j.initial_position for j in cfg.joints]
@@ -258,6 +290,22 @@ class FiveBarMechanics(_Rk4Mechanics):
     def tip_of(self, x: Sequence[float]) -> float:
         """Elastic tip deflection (m) of a state list ``x``, as :attr:`tip_deflection`."""
         return float(self._tip_row @ np.asarray(x[3:self.n], float))
+
+    def with_tip(self, mass: float, inertia: float) -> FiveBarMechanics:
+        """The mechanics of this robot with another tip body (``mass`` kg, ``inertia`` kg*m^2 about the bending
+        axis: a part gripped or released), carrying on from this state and time
+        (:func:`~fivebar_hil.model.payload.map_payload_change`)."""
+        import dataclasses
+
+        from fivebar_hil.model.payload import map_payload_change
+
+        new = dataclasses.replace(self.cfg, beam=dataclasses.replace(self.cfg.beam, payload_mass=float(mass),
+                                                                     payload_inertia=float(inertia)))
+        x = map_payload_change(self.cfg, new, self._x)
+        m = FiveBarMechanics(new, x[:3], **self._options)
+        m.set_state(np.asarray(x))
+        m._t = self._t
+        return m
 
 
 class SingleLinkMechanics(_Rk4Mechanics):
@@ -306,6 +354,6 @@ class SingleLinkMechanics(_Rk4Mechanics):
 
 def make_mechanics(cfg: RobotConfig) -> FiveBarMechanics | SingleLinkMechanics:
     """The mechanics of a robot description (``cfg.kind``), at its initial joint positions."""
-    if cfg.kind == "single_link":
+    if cfg.kind is RobotKind.SINGLE_LINK:
         return SingleLinkMechanics(cfg)
     return FiveBarMechanics(cfg)

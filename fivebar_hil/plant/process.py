@@ -3,7 +3,7 @@
 In a real-time run the plant must not share the loop's interpreter: its SYNC
 answers and its physics would compete with the loop for the GIL and for the
 loop's CPU.  :class:`PlantProcess` starts ``fivebar-hil plant`` as a child
-process on a :mod:`~fivebar_hil.localbus` channel (a private directory; no frame
+process on a :mod:`~fivebar_hil.machine.localbus` channel (a private directory; no frame
 leaves the machine), pinned to the CPUs the loop does not take, and waits for
 its ``ready`` line.  When it is stopped, the child writes what the session
 reports (injected faults, RPDO arrival times, counters, the final true state)
@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
-from ..errors import UserError
+from fivebar_hil.errors import UserError
 
 #: how long the plant process may take to power on (s): imports, EDS parsing, boot-up
 READY_TIMEOUT_S = 120.0
@@ -38,8 +38,8 @@ INTERFACE = "local"
 
 def plant_cpus() -> list[int]:
     """The CPUs for the plant process: all this process may use but the loop's
-    (:func:`fivebar_hil.realtime.loop_cpu`); all of them on a single-CPU machine."""
-    from ..realtime import other_cpus
+    (:func:`fivebar_hil.machine.realtime.loop_cpu`); all of them on a single-CPU machine."""
+    from fivebar_hil.machine.realtime import other_cpus
 
     if not hasattr(os, "sched_getaffinity"):
         return []
@@ -56,12 +56,14 @@ class PlantProcess:
     """
 
     def __init__(self, cfg, *, seed: int = 0, tpdo_delay_us: float = 0.0, faults: tuple = (),
-                 late_rpdo_limit: int | None = None, log_path: str | Path | None = None,
+                 tip_changes: tuple = (), late_rpdo_limit: int | None = None, log_path: str | Path | None = None,
                  realtime: bool = True, interface: str = INTERFACE, channel: str | None = None):
         self.cfg = cfg
         self.seed = int(seed)
         self.tpdo_delay_us = float(tpdo_delay_us)
         self.faults = tuple(faults)
+        #: the tip body's changes (:class:`~fivebar_hil.plant.events.TipChange`), passed as ``--event``
+        self.tip_changes = tuple(tip_changes)
         self.late_rpdo_limit = late_rpdo_limit
         self.realtime = realtime
         self._tmp = Path(tempfile.mkdtemp(prefix="fivebar-plant-"))
@@ -73,10 +75,14 @@ class PlantProcess:
         self._results: dict[str, Any] = {}
         self._proc: subprocess.Popen | None = None
         self._log: IO[str] | None = None
+        self._lifeline: Any = None
+        self._spawned = 0.0
+        #: where the child's log is copied when it stops (the run directory, once it is known)
+        self.log_copy: Path | None = None
 
     # ------------------------------------------------------------ life
     def argv(self) -> list[str]:
-        from ..runrecord import config_to_dict
+        from fivebar_hil.records.runrecord import config_to_dict
 
         cfg_path = self._tmp / "plant-config.json"
         cfg_path.write_text(json.dumps(config_to_dict(self.cfg)))
@@ -87,6 +93,8 @@ class PlantProcess:
             argv += ["--late-rpdo-limit", str(int(self.late_rpdo_limit))]
         for f in self.faults:
             argv += ["--fault", str(f)]
+        for c in self.tip_changes:
+            argv += ["--event", c.spec()]
         if self.realtime:
             argv.append("--realtime")
         cpus = plant_cpus()
@@ -95,7 +103,20 @@ class PlantProcess:
         return argv
 
     def start(self) -> None:
-        """Start the child and wait for its ``ready`` line; a child that ends or does not get ready raises."""
+        """Start the child and wait for its ``ready`` line (:meth:`spawn`, then :meth:`wait_ready`)."""
+        self.spawn()
+        self.wait_ready()
+
+    def spawn(self) -> None:
+        """Start the child, without waiting for it (its imports and start-up take about a second: the parent can
+        do its own meanwhile).
+
+        The child never outlives this process (:mod:`fivebar_hil.machine.lifeline`: it stops and removes the
+        temporary folder when this process is gone, whatever ended it).  A plant an older run left behind is
+        named on stderr first."""
+        from fivebar_hil.machine.lifeline import Lifeline
+
+        _name_stale_plants()
         env = dict(os.environ)
         # the child imports this very tree (a source checkout as well as an installed package)
         root = str(Path(__file__).resolve().parents[2])
@@ -103,9 +124,19 @@ class PlantProcess:
         for k in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
             env.pop(k, None)                       # its bus is named on its command line, nothing else
         self._log = open(self.log_path, "w", encoding="utf-8")
-        self._proc = subprocess.Popen(self.argv(), stdin=subprocess.DEVNULL, stdout=self._log,
-                                      stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        end = time.monotonic() + READY_TIMEOUT_S
+        self._lifeline = lifeline = Lifeline()
+        argv = self.argv() + lifeline.child_args() + ["--owner-folder", str(self._tmp)]
+        self._proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=self._log,
+                                      stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                      pass_fds=(lifeline.fd,))
+        lifeline.started()
+        self._spawned = time.monotonic()
+
+    def wait_ready(self) -> None:
+        """Wait for the child's ``ready`` line; a child that ends or does not get ready raises (one line)."""
+        if self._proc is None:
+            raise RuntimeError("wait_ready() before spawn()")
+        end = self._spawned + READY_TIMEOUT_S
         while True:
             text = self._read_log()
             if ": ready:" in text:
@@ -126,6 +157,9 @@ class PlantProcess:
                 proc.wait(STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 self._kill()
+        if self._lifeline is not None:
+            self._lifeline.close()
+            self._lifeline = None
         if self._log is not None:
             self._log.close()
             self._log = None
@@ -133,6 +167,11 @@ class PlantProcess:
             self._results = json.loads(self._results_path.read_text())
         except (OSError, ValueError):
             self._results = {}
+        if self.log_copy is not None and self.log_path.is_file() and self.log_path != self.log_copy:
+            try:
+                shutil.copyfile(self.log_path, self.log_copy)
+            except OSError as e:
+                print(f"warning: cannot write {self.log_copy}: {e.strerror}", file=sys.stderr)
         shutil.rmtree(self._tmp, ignore_errors=True)
 
     def _kill(self) -> None:
@@ -155,6 +194,10 @@ class PlantProcess:
         """The faults the plant injected (after :meth:`stop`), as :meth:`PlantSimulator.injected`."""
         return list(self._results.get("injected", []))
 
+    def tip_changes_applied(self) -> list[dict]:
+        """The tip body's changes the plant made (after :meth:`stop`), as ``PlantSimulator.tips.applied``."""
+        return list(self._results.get("tip_changes", []))
+
     def rpdo_arrivals_us(self) -> list[float]:
         """Every synchronous RPDO's arrival after its SYNC (us), as the drives saw them (after :meth:`stop`)."""
         return [float(v) for v in self._results.get("rpdo_arrivals_us", [])]
@@ -162,6 +205,15 @@ class PlantProcess:
     def counters(self) -> dict[str, int]:
         """The plant's counters (after :meth:`stop`; see :class:`~fivebar_hil.plant.simulator.PlantCounters`)."""
         return dict(self._results.get("counters", {}))
+
+
+def _name_stale_plants() -> None:
+    """One line on stderr for each plant process an earlier run left running (its run is gone)."""
+    from fivebar_hil.machine.sharing import stale_plants
+
+    for e in stale_plants():
+        print(f"warning: a plant process of an earlier run is still running: pid {e.pid} (started {e.started}, "
+              f"its run, pid {e.parent}, is gone; bus {e.channel}): stop it with `kill {e.pid}`", file=sys.stderr)
 
 
 def _last_line(text: str) -> str:

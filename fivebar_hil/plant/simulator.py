@@ -51,6 +51,8 @@ Faults (:mod:`.faults`, ``faults=``) are applied by a :class:`~.faults.FaultInje
 on the run clock ``t`` of each SYNC (the SYNCs processed before it times the period:
 the mechanics time); :meth:`PlantSimulator.injected` lists them as they happened.
 Drives fault after ``late_rpdo_limit`` late RPDOs in a row (:mod:`.drive`).
+Changes of the tip body (:mod:`.events`, ``tip_changes=``: a part gripped or released) are made at the
+first step that starts at or after their time on the same clock; :attr:`PlantSimulator.tips` lists them.
 """
 from __future__ import annotations
 
@@ -59,8 +61,9 @@ import math
 import queue
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Iterable
+from typing import Any
 
 import can
 import canopen
@@ -68,14 +71,14 @@ import numpy as np
 
 from drivers.cia402_states import State
 from drivers.objects import SYNC_COB_ID
-
-from ..config import RobotConfig
-from .drive import SimulatedDrive
-from .faults import FaultInjector, FaultSpec, check_targets
-from .gauge import COUNTS, SimulatedGauge
-from .guard import GuardedListener, WatchedReceive
-from .node import SimulatedNode, counters_sum
-from .physics import make_mechanics
+from fivebar_hil.config import RobotConfig
+from fivebar_hil.plant.drive import SimulatedDrive
+from fivebar_hil.plant.events import TipChange, TipSchedule, check_changes
+from fivebar_hil.plant.faults import FaultInjector, FaultSpec, check_targets
+from fivebar_hil.plant.gauge import COUNTS, SimulatedGauge
+from fivebar_hil.plant.guard import GuardedListener, WatchedReceive
+from fivebar_hil.plant.node import SimulatedNode, counters_sum
+from fivebar_hil.plant.physics import make_mechanics
 
 log = logging.getLogger(__name__)
 
@@ -163,6 +166,23 @@ def _messages(frames: Iterable[tuple[int, bytes]]) -> list[can.Message]:
     return [can.Message(arbitration_id=cob, is_extended_id=False, data=data, check=False) for cob, data in frames]
 
 
+def _checked_options(cfg: RobotConfig, seed: int, tpdo_delay_us: float, faults: Iterable[FaultSpec],
+                     late_rpdo_limit: int) -> tuple[FaultSpec, ...]:
+    """The plant's options checked (ValueError / TypeError, one line): ``tpdo_delay_us`` finite >= 0 (us), ``seed``
+    and ``late_rpdo_limit`` integers >= 0, ``faults`` FaultSpec objects; returns the faults checked against the
+    robot (:func:`~.faults.check_targets`)."""
+    if not (isinstance(tpdo_delay_us, (int, float)) and math.isfinite(tpdo_delay_us) and tpdo_delay_us >= 0):
+        raise ValueError(f"tpdo_delay_us must be a finite number >= 0 (us), got {tpdo_delay_us!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if isinstance(late_rpdo_limit, bool) or not isinstance(late_rpdo_limit, int) or late_rpdo_limit < 0:
+        raise ValueError(f"late_rpdo_limit must be an integer >= 0 (0 = never), got {late_rpdo_limit!r}")
+    for f in faults:
+        if not isinstance(f, FaultSpec):
+            raise TypeError(f"faults must be FaultSpec objects (parse_faults), got {f!r}")
+    return tuple(check_targets(f, cfg) for f in faults)
+
+
 class PlantSimulator:
     """The simulated robot on ``bus`` (a python-can bus the caller owns and shuts down).
 
@@ -174,19 +194,19 @@ class PlantSimulator:
     SYNC count and the run clock (see the module docstring).
     """
 
+    #: called with the true state at the first SYNC of every ``watch_period`` s of the run clock, once the SYNC's
+    #: TPDOs are out (the plant's live view: it must only take the state, never wait)
+    watch: Callable[[PlantTruth], None] | None = None
+    watch_period = 0.0
+    _watch_next = 0.0
+
     def __init__(self, bus: can.BusABC, cfg: RobotConfig, seed: int = 0, tpdo_delay_us: float = 0.0, *,
                  faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
-                 late_rpdo_limit: int = LATE_RPDO_LIMIT, lockstep: bool = False) -> None:
-        if not (isinstance(tpdo_delay_us, (int, float)) and math.isfinite(tpdo_delay_us) and tpdo_delay_us >= 0):
-            raise ValueError(f"tpdo_delay_us must be a finite number >= 0 (us), got {tpdo_delay_us!r}")
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-        if isinstance(late_rpdo_limit, bool) or not isinstance(late_rpdo_limit, int) or late_rpdo_limit < 0:
-            raise ValueError(f"late_rpdo_limit must be an integer >= 0 (0 = never), got {late_rpdo_limit!r}")
-        for f in faults:
-            if not isinstance(f, FaultSpec):
-                raise TypeError(f"faults must be FaultSpec objects (parse_faults), got {f!r}")
-        faults = tuple(check_targets(f, cfg) for f in faults)
+                 late_rpdo_limit: int = LATE_RPDO_LIMIT, lockstep: bool = False,
+                 tip_changes: Sequence[TipChange] = ()) -> None:
+        faults = _checked_options(cfg, seed, tpdo_delay_us, faults, late_rpdo_limit)
+        #: the tip body's changes (:mod:`.events`: a part gripped or released), on the run clock
+        self.tips = TipSchedule(check_changes(cfg, tip_changes))
         self.cfg = cfg
         self.bus = bus
         self.seed = seed
@@ -200,18 +220,9 @@ class PlantSimulator:
         self.network.listeners = listeners
         self.rng = np.random.default_rng(seed)
         self.mechanics = make_mechanics(cfg)
-        bus_cfg = cfg.bus
-        cycle_us = int(round(1e6 / bus_cfg.rate_hz))
-        self.drives: list[SimulatedDrive] = [
-            SimulatedDrive(p, self.network, self.lock, cycle_us=cycle_us, sync_window_us=bus_cfg.sync_window_us,
-                           heartbeat_ms=bus_cfg.heartbeat_ms, serial=p.node_id)
-            for p in cfg.drives[:cfg.n_joints]]
-        self.gauge = SimulatedGauge(cfg.gauge, self.network, self.lock, self.rng, heartbeat_ms=bus_cfg.heartbeat_ms,
-                                    serial=cfg.gauge.node_id)
-        self.nodes: list[SimulatedNode] = [*self.drives, self.gauge]
-        for d in self.drives:
-            d.late_rpdo_limit = late_rpdo_limit
-        self.late_rpdo_limit = late_rpdo_limit
+        self._make_nodes(cfg, late_rpdo_limit)
+        #: (joint 0-based, its drive) of the joints with a holding brake
+        self._braked = tuple((i, d) for i, (d, j) in enumerate(zip(self.drives, cfg.joints, strict=False)) if j.brake)
         self.faults = faults
         self.lockstep = bool(lockstep)
         #: encode the next SYNC's sampled TPDOs once its state is known (see the module docstring)
@@ -239,6 +250,21 @@ class PlantSimulator:
         #: TPDO senders by delay (s): one thread each, so every queue's deadlines come in order
         self._tx: dict[float, queue.SimpleQueue] = {}
         self._state = "created"
+
+    def _make_nodes(self, cfg: RobotConfig, late_rpdo_limit: int) -> None:
+        """The drives and the gauge on the network, with their cycle, heartbeat and late-RPDO settings."""
+        bus_cfg = cfg.bus
+        cycle_us = int(round(1e6 / bus_cfg.rate_hz))
+        self.drives: list[SimulatedDrive] = [
+            SimulatedDrive(p, self.network, self.lock, cycle_us=cycle_us, sync_window_us=bus_cfg.sync_window_us,
+                           heartbeat_ms=bus_cfg.heartbeat_ms, serial=p.node_id)
+            for p in cfg.drives[:cfg.n_joints]]
+        self.gauge = SimulatedGauge(cfg.gauge, self.network, self.lock, self.rng, heartbeat_ms=bus_cfg.heartbeat_ms,
+                                    serial=cfg.gauge.node_id)
+        self.nodes: list[SimulatedNode] = [*self.drives, self.gauge]
+        for d in self.drives:
+            d.late_rpdo_limit = late_rpdo_limit
+        self.late_rpdo_limit = late_rpdo_limit
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -282,7 +308,7 @@ class PlantSimulator:
         if self.network.notifier is not None:
             self.network.notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
 
-    def __enter__(self) -> "PlantSimulator":
+    def __enter__(self) -> PlantSimulator:
         self.start()
         return self
 
@@ -302,6 +328,10 @@ class PlantSimulator:
         ``node`` None for the bus faults).  A continuous fault has one entry when it starts and one when it ends
         (``until``)."""
         return self.injector.injected()
+
+    def tip_changes_applied(self) -> list[dict]:
+        """The tip body's changes made so far (:attr:`tips`' ``applied``)."""
+        return list(self.tips.applied)
 
     def peak_torque(self) -> np.ndarray:
         """Largest |torque| (N*m) each drive has applied over any cycle since start (joint order)."""
@@ -341,45 +371,87 @@ class PlantSimulator:
 
     # ------------------------------------------------------------------ the cycle
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """SYNC k (``timestamp``: its arrival, s): the TPDOs encoded ahead first, then every live node's SYNC
+        handling, the sensors sampled at ``t_k``, the TPDOs due sent or queued, the step from ``t_k`` pending
+        (steps 1-3 of the module docstring)."""
         t_rx = time.perf_counter()
         if len(data) > 1:
-            for n in self.nodes:
-                if not n.crashed:
-                    n.bad_sync()
+            self._bad_sync()
             return
         self._step_pending()
         ahead, self._ahead = self._ahead, None
-        ready: dict[int, list] = {}
-        if ahead is not None:                         # the sampled TPDOs before anything else
-            early: list[can.Message] = []
-            for n in self.nodes:
-                pp = ahead.frames.get(n.id)
-                if pp and n.holds(pp):
-                    ready[n.id] = pp
-                    early += ahead.messages[n.id]
-            self._send_messages(early)
+        ready = self._send_ahead(ahead) if ahead is not None else {}
         self.injector.at_sync(self._clock)
         self._syncs += 1
         live = [n for n in self.nodes if not n.crashed]
         if self.lockstep:
-            period = self.drives[0].period
-            for n in live:
-                n.sync_heartbeat(period)
-                n.poll(self._clock)
+            self._lockstep_sync(live)
         for n in live:
             n.on_sync(timestamp)
-        m = self.mechanics
         tau = np.array([d.applied_torque for d in self.drives])
-        if ahead is not None:                         # sampled ahead: the same state, the gauge with this SYNC's noise
+        self._sample(ahead)
+        self.injector.after_sample()
+        self._send_tpdos(live, ready, t_rx)
+        self._applied = tau
+        np.maximum(self._peak, np.abs(tau), out=self._peak)
+        if self.watch is not None and self._clock + 1e-9 >= self._watch_next:
+            self._watched(tau)
+        self._clock += self.drives[0].period
+        if not self._diverged:
+            self._pending = (tau, self._held_joints())
+
+    def _watched(self, tau: np.ndarray) -> None:
+        """The true state at this SYNC (its step is still pending) to :attr:`watch`; the next one due."""
+        p = self.watch_period
+        self._watch_next = (math.floor(self._clock / p + 1e-9) + 1) * p if p > 0 else self._clock
+        m = self.mechanics
+        if self.watch is not None:
+            self.watch(PlantTruth(m.t, m.q, m.qd, m.tip_deflection, m.root_strain, tau, self._syncs))
+
+    def _bad_sync(self) -> None:
+        """A SYNC longer than one byte: every live node reacts (EMCY), nothing else happens."""
+        for n in self.nodes:
+            if not n.crashed:
+                n.bad_sync()
+
+    def _send_ahead(self, ahead: _Prepared) -> dict[int, list]:
+        """Send the TPDOs encoded ahead of this SYNC, of the nodes that still hold them (NMT state and mapping
+        unchanged), drives first; returns those nodes' frames by node id (not encoded again)."""
+        ready: dict[int, list] = {}
+        early: list[can.Message] = []
+        for n in self.nodes:
+            pp = ahead.frames.get(n.id)
+            if pp and n.holds(pp):
+                ready[n.id] = pp
+                early += ahead.messages[n.id]
+        self._send_messages(early)
+        return ready
+
+    def _lockstep_sync(self, live: list[SimulatedNode]) -> None:
+        """Lockstep: the live nodes' heartbeats on the SYNC count (period s) and their supervision on the run
+        clock."""
+        period = self.drives[0].period
+        for n in live:
+            n.sync_heartbeat(period)
+            n.poll(self._clock)
+
+    def _sample(self, ahead: _Prepared | None) -> None:
+        """The sensors at this SYNC's state: the samples taken ahead (the same state; the gauge's conversion with
+        this SYNC's noise) or, without them, the encoders (rad, rad/s) and the gauge (strain) sampled now."""
+        if ahead is not None:
             for d in self.drives:
                 d.set_samples(ahead.samples[d.id])
             self.gauge.set_counts(ahead.counts)
-        else:
-            q, qd = m.joint_sample()
-            for i, d in enumerate(self.drives):
-                d.sample(q[i], qd[i])
-            self.gauge.sample(m.root_strain)
-        self.injector.after_sample()
+            return
+        m = self.mechanics
+        q, qd = m.joint_sample()
+        for i, d in enumerate(self.drives):
+            d.sample(q[i], qd[i])
+        self.gauge.sample(m.root_strain)
+
+    def _send_tpdos(self, live: list[SimulatedNode], ready: dict[int, list], t_rx: float) -> None:
+        """The TPDOs due at this SYNC from each live node (less those sent ahead, ``ready``), as the faults route
+        them: sent node by node at once, or queued to their sender ``delay`` s after ``t_rx`` (perf_counter s)."""
         delayed: dict[float, list[tuple[int, bytes]]] = {}
         for n in live:
             sent = ready.get(n.id, ())
@@ -396,14 +468,10 @@ class PlantSimulator:
                 self._send(frames)
         for delay, frames in delayed.items():
             self._tx[delay].put((t_rx + delay, frames))
-        self._applied = tau
-        np.maximum(self._peak, np.abs(tau), out=self._peak)
-        self._clock += self.drives[0].period
-        if not self._diverged:
-            # holding brakes: a joint whose drive does not hold it under control stays where it was
-            held = [i for i, (d, j) in enumerate(zip(self.drives, self.cfg.joints))
-                    if j.brake and d.state not in _BRAKE_RELEASED]
-            self._pending = (tau, held)
+
+    def _held_joints(self) -> list[int]:
+        """Holding brakes: the joints (0-based) whose drive does not hold them under control stay where they were."""
+        return [i for i, d in self._braked if d.state not in _BRAKE_RELEASED]
 
     def _run_clock(self) -> float:
         """The run time (s) of the next SYNC to come (during a SYNC's handling: of that SYNC)."""
@@ -430,18 +498,12 @@ class PlantSimulator:
                                 samples, counts)
 
     def _step(self, tau: np.ndarray, held: list[int]) -> None:
+        if self.tips:
+            self.mechanics = self.tips.apply(self.mechanics)
         m = self.mechanics
-        before = m.state
-        m.step(tau, self.drives[0].period)
-        if held:
-            x = m.state
-            for i in held:
-                x[i] = before[i]
-                x[m.n + i] = 0.0
-            m.set_state(x)
-        if not np.all(np.isfinite(m.state)):
-            self._diverged = True
-            m.set_state(before)             # keep the last finite state, frozen
+        t3 = tau.tolist() + [0.0] * (3 - len(tau))
+        if not m.advance(t3[0], t3[1], t3[2], self.drives[0].period, held):
+            self._diverged = True           # the last finite state stays, frozen
             log.error("the mechanics diverged at t = %.4f s; the plant is frozen and the drives faulted", m.t)
             for d in self.drives:
                 d.fault(EMCY_SIMULATION_DIVERGED)

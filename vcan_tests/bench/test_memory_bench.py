@@ -1,4 +1,7 @@
-"""The memory benchmark's sampling (``python -m fivebar_hil.bench --memory SECONDS``)."""
+"""The memory benchmark's sampling (``python -m fivebar_hil.bench --memory SECONDS``).
+
+Smoke mode (``--benchmark-smoke``): a shorter run sampled more often; the figures' shape only.
+"""
 from __future__ import annotations
 
 import os
@@ -8,6 +11,7 @@ import sys
 import pytest
 
 from fivebar_hil.bench import _children, memory_growth, rss_mib
+from vcan_tests import smoke
 
 
 def test_rss_and_children_of_a_process():
@@ -27,8 +31,12 @@ def test_rss_and_children_of_a_process():
 
 
 @pytest.mark.benchmark
-def test_memory_of_a_short_realtime_run():
-    r = memory_growth(6.0)
+def test_memory_of_a_short_realtime_run(benchmark_smoke):
+    r = memory_growth(3.0, sample_s=0.5) if benchmark_smoke else memory_growth(6.0)
     print(f"\n{r['loop_rss_mib']} {r['plant_rss_mib']}")
-    assert r["exit_status"] == 0 and r["stopped_by"] == "completed", r
+    assert r["exit_status"] == 0 and r["stopped_by"] == "completed", (r["exit_status"], r["stopped_by"], r["cycles"], r)
     assert r["samples"] >= 3 and r["loop_rss_mib"]["settled"] is not None and r["plant_rss_mib"]["settled"] is not None
+    if benchmark_smoke:
+        for side in ("loop_rss_mib", "plant_rss_mib"):
+            smoke.figures(f"{side} settled, end, peak", [r[side][k] for k in ("settled", "end", "peak")], (3,))
+        smoke.figure("cycles", r["cycles"])

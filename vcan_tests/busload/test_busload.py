@@ -15,8 +15,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fivebar_hil import cli
-from fivebar_hil.busload import (check_rate, frame_bits_nominal, frame_bits_worst,
-                                 over_budget_message, require_fits)
+from fivebar_hil.analysis.busload import (
+    check_rate,
+    frame_bits_nominal,
+    frame_bits_worst,
+    over_budget_message,
+    require_fits,
+)
 from fivebar_hil.config import load_config
 from fivebar_hil.errors import UserError
 

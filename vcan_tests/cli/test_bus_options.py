@@ -10,7 +10,7 @@ from pathlib import Path
 import can.util
 import pytest
 
-from fivebar_hil.busload import check_rate
+from fivebar_hil.analysis.busload import check_rate
 from fivebar_hil.cli import COMMANDS, build_parser, main
 from fivebar_hil.commands.bus import command_bus
 from fivebar_hil.config import load_config
@@ -32,7 +32,7 @@ def _has_bus_options(command: str) -> bool:
     return (a.interface, a.channel, a.bitrate) == ("virtual", "ch", 500000)
 
 
-@pytest.mark.parametrize("command", [n for n, m in COMMANDS.items() if opens_a_bus(m)])
+@pytest.mark.parametrize("command", [n for n, (m, _) in COMMANDS.items() if opens_a_bus(m)])
 def test_every_command_that_opens_a_bus_takes_i_c_b(command):
     assert _has_bus_options(command)
 
@@ -48,7 +48,7 @@ def user_can(monkeypatch, tmp_path):
 
 
 def bus_args(command, *argv):
-    return build_parser().parse_args([command, *argv])
+    return build_parser(command).parse_args([command, *argv])
 
 
 def test_the_suite_runs_without_the_developers_python_can_setup():
@@ -134,7 +134,7 @@ def test_unknown_interface_from_the_environment_is_one_line(user_can, monkeypatc
 
 
 def test_add_bus_arguments_documents_where_unset_options_come_from():
-    from drivers.network import add_bus_arguments
+    from drivers.bus_options import add_bus_arguments
 
     p = argparse.ArgumentParser()
     add_bus_arguments(p)

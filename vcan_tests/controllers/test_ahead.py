@@ -12,8 +12,9 @@ from controllers.interface import Cycle, ModalEstimate, Reference, StaleCycle
 from controllers.standard import DampedRigidController
 from controllers.trajectory import named_trajectory
 from fivebar_hil.config import load_config
-from fivebar_hil.control import UnsafeCommand, build_host, controller_setup
-from fivebar_hil.design import design_loop
+from fivebar_hil.control.design import design_loop
+from fivebar_hil.control.host import UnsafeCommand, build_host
+from fivebar_hil.control.setup import controller_setup
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +73,7 @@ def test_host_finish_predicts_and_hands_the_next_reference_ahead(robot):
     """update: correction and torques only; finish: the filter's predict with the joint-1 torque just commanded
     and the controller's ahead with the reference its next step receives."""
     cfg, design = robot
-    host = build_host(cfg, design, named_trajectory("pick-and-place", cfg))
+    host = build_host(cfg, design, named_trajectory("pick-and-place", cfg), "lqi")
     seen: list[float] = []
     steps: list[float] = []
     ctl = host.controller
@@ -136,3 +137,21 @@ def test_an_ahead_that_raises_is_an_unsafe_command(robot):
         host.finish()
     assert e.value.reason == "controller 'default' raised in ahead: KeyError: 'table'"
     assert "KeyError" in e.value.traceback
+
+
+def test_host_finish_predicts_on_the_adaptive_tables(robot):
+    """With the adaptive default controller the filter predicts with the tables at the controller's point."""
+    cfg, design = robot
+    host = build_host(cfg, design, named_trajectory("pick-and-place", cfg))
+    assert host.adaptive
+    host.prepare(30)
+    q = np.array([j.initial_position for j in cfg.joints])
+    tables = host.setup.joint1
+    for k in range(10):
+        out = host.update(k, q, np.zeros(3), 2e-6)
+        posterior = host.estimator.x.copy()
+        sched = {n: v.copy() for n, v in tables.filter_at(q[1], q[2]).items()}   # at the point the step set
+        host.finish()
+        want = sched["ad"] @ posterior + sched["bd"][:, 0] * float(out.tau[0])
+        assert np.allclose(host.estimator.x, want, rtol=1e-9, atol=1e-15)
+        assert out.tip_estimate == pytest.approx(float(sched["tip"] @ want))

@@ -9,7 +9,7 @@ import pytest
 from controllers.trajectory import chirp, clamped_free_hz, trajectory_from_spec
 from fivebar_hil.config import load_config
 from fivebar_hil.model.beam import modes_for
-from fivebar_hil.session import rigid_torque_check
+from fivebar_hil.runners.session import rigid_torque_check
 
 CFG = load_config()
 

@@ -12,10 +12,10 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
+from controllers.errors import InputError as UserError
 from controllers.rigid import FrictionFeedforward, PDGravityController, RigidJointController, rigid_joints
 from controllers.trajectory import named_trajectory, pick_and_place
 from fivebar_hil.config import load_config
-from controllers.errors import InputError as UserError
 
 CFG = load_config()
 M = np.array([0.20, 0.062, 0.031])          # kg*m^2 (joint 1 entry unused by the plant)
@@ -50,7 +50,7 @@ def simulate_sampled(ctrl, traj, q0, rate=500.0, substeps=4, viscous=0.0, coulom
         err[k] = q_ref - q
         tau = ctrl.torques(q, qd, q_ref, qd_ref, qdd_ref, gravity(q), model_inertia)
 
-        def f(qq, vv):
+        def f(qq, vv, tau=tau):
             return vv, plant_qdd(qq, vv, tau, viscous, coulomb, inertia)
         for _ in range(substeps):
             k1 = f(q, qd)
@@ -159,7 +159,7 @@ def test_gravity_is_rejected_with_zero_steady_state_error() -> None:
     sol = solve_ivp(closed_loop_rhs(bare, q_ref), (0, 3.0), x0, rtol=1e-10, atol=1e-13)
     # without compensation the error settles where Kp e = G cos(q_ref - e)
     for i, j in enumerate(J):
-        e_ss = brentq(lambda e: pd.kp[i] * e - G[j] * np.cos(q_ref[j] - e), -1, 1)
+        e_ss = brentq(lambda e, i=i, j=j: pd.kp[i] * e - G[j] * np.cos(q_ref[j] - e), -1, 1)
         assert q_ref[j] - sol.y[i, -1] == pytest.approx(e_ss, rel=1e-5)
         assert abs(e_ss) > 1e-3
 

@@ -10,13 +10,26 @@ import pytest
 import sympy as sp
 from scipy.interpolate import CubicSpline
 
-from controllers.limits import check_limits
-from controllers.trajectory import (KINDS, CsvTrajectory, MoveSequence, PPolyTrajectory, Trajectory,
-                                    example_path, list_examples, list_trajectories, load_csv, minimum_jerk,
-                                    named_trajectory, pick_and_place, point_to_point, through_waypoints,
-                                    trajectory_from_spec)
-from fivebar_hil.config import config_from_dict, load_config
 from controllers.errors import InputError as UserError
+from controllers.limits import check_limits
+from controllers.trajectory import (
+    KINDS,
+    CsvTrajectory,
+    MoveSequence,
+    PPolyTrajectory,
+    Trajectory,
+    example_path,
+    list_examples,
+    list_trajectories,
+    load_csv,
+    minimum_jerk,
+    named_trajectory,
+    pick_and_place,
+    point_to_point,
+    through_waypoints,
+    trajectory_from_spec,
+)
+from fivebar_hil.config import config_from_dict, load_config
 
 CFG = load_config()
 CFG1 = load_config("single_link")

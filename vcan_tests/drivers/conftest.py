@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import pytest
+from fake_canopen_devices import FakeDrive, FakeGauge, Sniffer
 
 from drivers.network import open_bus, open_network
-from fake_canopen_devices import FakeDrive, FakeGauge, Sniffer
 
 
 class Rig:
@@ -31,16 +31,23 @@ class Rig:
     def on_close(self, fn) -> None:
         self._closers.append(fn)
 
-    def close(self) -> None:
+    def close(self) -> list[str]:
+        """Close everything (last opened first); returns what failed to close, each as one line."""
+        errors = []
         for fn in reversed(self._closers):
             try:
                 fn()
-            except Exception:
-                pass
+            except Exception as e:
+                errors.append(f"{getattr(fn, '__qualname__', fn)}: {type(e).__name__}: {e}")
+        return errors
 
 
 @pytest.fixture
 def rig(can_interface: str, can_channel: str):
     r = Rig(can_interface, can_channel)
     yield r
-    r.close()
+    # everything is closed before the test fails: a close that raises (a master or device that cannot shut down
+    # cleanly, a notifier thread that does not stop) fails the test instead of passing unseen
+    errors = r.close()
+    if errors:
+        pytest.fail("closing the rig: " + "; ".join(errors))

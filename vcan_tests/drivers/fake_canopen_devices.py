@@ -5,26 +5,44 @@ Each device has its own bus on the test's channel, as a separate box on the wire
 Knobs make a device misbehave: no boot-up, fixed "hardware" values (device type, supported
 modes, rated torque), values that read back different, SDO aborts on writes, a slow or
 absent modes-of-operation display.
+
+Nothing of the product's CANopen side is used here: the drives step the CiA 402 state machine of
+``cia402_reference.py`` (written from the standard in the tests), and a PDO is packed and unpacked from
+the device's own mapping objects as the raw bytes canopen's object dictionary encodes for each mapped
+object, in mapping order (CiA 301), so a bug the master and a device would share cannot hide in a codec
+or a transition table both use.
 """
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import can
 import canopen
-from canopen.objectdictionary import datatypes
+import cia402_reference as ref
 from canopen.sdo import SdoAbortedError
 
-from drivers.cia402_states import SW_REMOTE, State, command_of, next_state, statusword_for
 from drivers.device import DRIVE_EDS, GAUGE_EDS
-from drivers.objects import MapEntry, Obj, PdoSpec
-from drivers.pdo_codec import PdoCodec, entry_from_word, is_dummy
+from drivers.objects import Obj
+from vcan_tests.emulation import device_threads
 
 NOTIFIER_CYCLE = 0.05
 #: 29-bit identifier of the sniffer's marker frames (CANopen uses 11-bit identifiers only)
 MARKER_ID = 0x1FFFFFF0
+#: CiA 301: mapping entries with an index below 0x0020 (the data type definitions) are dummies: they take
+#: their bytes in the frame and map no object
+DUMMY_BELOW = 0x0020
+
+
+class Pdo:
+    """One PDO as the device's mapping objects describe it: COB-ID, transmission type and the mapped entries
+    as ``(index, subindex, bytes)``; dummy entries keep their place and length."""
+
+    def __init__(self, cob_id: int, transmission_type: int, entries: list[tuple[int, int, int]]):
+        self.cob_id, self.transmission_type, self.entries = cob_id, transmission_type, tuple(entries)
+        self.size = sum(n for _, _, n in self.entries)
+        self.keys = tuple((i, s) for i, s, _ in self.entries if i >= DUMMY_BELOW)
 
 
 def make_bus(interface: str, channel: str) -> can.BusABC:
@@ -108,7 +126,8 @@ class FakeDevice:
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE
         self.node = canopen.LocalNode(node_id, self.od)
         self.network.add_node(self.node)
-        self.network.connect()
+        with device_threads():              # in the VM a drive's threads are not starved by a real-time run
+            self.network.connect()
         self.hardware = dict(hardware or {})
         self.read_overrides: dict[tuple[int, int], Callable[[int], int]] = dict(read_overrides or {})
         self.write_aborts = dict(write_aborts or {})
@@ -116,9 +135,9 @@ class FakeDevice:
         self.nmt_commands: list[int] = []
         self.operational = False
         self.bad_rpdos = 0
-        self.tpdos: list[tuple[PdoSpec, PdoCodec]] = []
-        self.rpdos: list[tuple[PdoSpec, PdoCodec]] = []
-        self._pending: dict[int, tuple] = {}
+        self.tpdos: list[Pdo] = []
+        self.rpdos: list[Pdo] = []
+        self._pending: dict[int, bytes] = {}
         self._lock = threading.RLock()
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
@@ -197,36 +216,44 @@ class FakeDevice:
         """Reset node: application state back to power-on."""
 
     # ------------------------------------------------------------ PDOs
-    def _spec(self, comm: int, mapping: int, name: str) -> tuple[PdoSpec, bool]:
+    def raw(self, index: int, sub: int) -> bytes:
+        """The object's value as the bytes canopen's object dictionary encodes it (little-endian, its own size)."""
+        return self.var(index, sub).encode_raw(self.get(index, sub))
+
+    def _pdo(self, comm: int, mapping: int) -> Pdo | None:
+        """The PDO of a communication and a mapping object (None: not valid, bit 31 of its COB-ID set)."""
         word = self.get(comm, 1)
-        trans = self.get(comm, 2)
+        if word & (1 << 31):
+            return None
         entries = []
         for s in range(1, self.get(mapping, 0) + 1):
             w = self.get(mapping, s)
-            e = entry_from_word(w, signed=False)
-            if not is_dummy(e):
-                v = self.od.get_variable(e.index, e.subindex)
-                e = MapEntry(e.index, e.subindex, e.bits, v.data_type in datatypes.SIGNED_TYPES)
-            entries.append(e)
-        return PdoSpec(name, word & 0x7FF, trans, tuple(entries)), not word & (1 << 31)
+            index, sub, bits = w >> 16, (w >> 8) & 0xFF, w & 0xFF
+            assert bits % 8 == 0, f"0x{index:04X}:{sub:02X}: {bits} bits are not whole bytes"
+            entries.append((index, sub, bits // 8))
+        return Pdo(word & 0x7FF, self.get(comm, 2), entries)
+
+    def payload(self, pdo: Pdo) -> bytes:
+        """The frame of a TPDO: each mapped object's raw bytes in mapping order, dummies as zeros."""
+        return b"".join(bytes(n) if i < DUMMY_BELOW else self.raw(i, s)[:n] for i, s, n in pdo.entries)
 
     def _compile_pdos(self) -> None:
         self._unsubscribe_rpdos()
         self.tpdos, self.rpdos = [], []
         for n in range(512):
             if 0x1800 + n in self.od and 0x1A00 + n in self.od:
-                spec, ok = self._spec(0x1800 + n, 0x1A00 + n, f"tpdo{n + 1}")
-                if ok:
-                    self.tpdos.append((spec, PdoCodec.compile(spec)))
+                pdo = self._pdo(0x1800 + n, 0x1A00 + n)
+                if pdo is not None:
+                    self.tpdos.append(pdo)
             if 0x1400 + n in self.od and 0x1600 + n in self.od:
-                spec, ok = self._spec(0x1400 + n, 0x1600 + n, f"rpdo{n + 1}")
-                if ok:
-                    self.rpdos.append((spec, PdoCodec.compile(spec)))
-        for cob in {s.cob_id for s, _ in self.rpdos}:
+                pdo = self._pdo(0x1400 + n, 0x1600 + n)
+                if pdo is not None:
+                    self.rpdos.append(pdo)
+        for cob in {p.cob_id for p in self.rpdos}:
             self.network.subscribe(cob, self._on_rpdo)
 
     def _unsubscribe_rpdos(self) -> None:
-        for cob in {s.cob_id for s, _ in self.rpdos}:
+        for cob in {p.cob_id for p in self.rpdos}:
             try:
                 self.network.unsubscribe(cob, self._on_rpdo)
             except (KeyError, ValueError):
@@ -237,22 +264,25 @@ class FakeDevice:
         with self._lock:
             if not self.operational:
                 return
-            for k, (spec, codec) in enumerate(self.rpdos):
-                if spec.cob_id != can_id:
+            for k, pdo in enumerate(self.rpdos):
+                if pdo.cob_id != can_id:
                     continue
-                if len(data) != codec.size:
+                if len(data) != pdo.size:
                     self.bad_rpdos += 1
                     continue
-                values = codec.decode(bytes(data))
-                if spec.transmission_type <= 240:
-                    self._pending[k] = values  # applied at the next SYNC
+                if pdo.transmission_type <= 240:
+                    self._pending[k] = bytes(data)  # applied at the next SYNC
                 else:
-                    self._store(codec, values)
+                    self._store(pdo, bytes(data))
                     self.on_event_rpdo()
 
-    def _store(self, codec: PdoCodec, values: tuple) -> None:
-        for (i, s), v in zip(codec.keys, values):
-            self.put(i, s, v)
+    def _store(self, pdo: Pdo, data: bytes) -> None:
+        """An RPDO's bytes into the mapped objects, each its own slice of the frame."""
+        at = 0
+        for i, s, n in pdo.entries:
+            if i >= DUMMY_BELOW:
+                self.node.data_store.setdefault(i, {})[s] = data[at:at + n]
+            at += n
 
     def on_event_rpdo(self) -> None:
         """An event-driven RPDO was applied."""
@@ -261,20 +291,19 @@ class FakeDevice:
         with self._lock:
             if not self.operational:
                 return
-            for k, values in self._pending.items():
-                self._store(self.rpdos[k][1], values)
+            for k, data in self._pending.items():
+                self._store(self.rpdos[k], data)
             self._pending.clear()
             self.on_sync()
-            out = [(spec.cob_id, codec.encode(*[self.get(i, s) for i, s in codec.keys]))
-                   for spec, codec in self.tpdos if spec.transmission_type == 1]
+            out = [(p.cob_id, self.payload(p)) for p in self.tpdos if p.transmission_type == 1]
             # event-driven TPDOs (254/255): at SYNC, when their data changed (no inhibit time here)
             last = self.__dict__.setdefault("_event_last", {})
-            for spec, codec in self.tpdos:
-                if spec.transmission_type in (254, 255):
-                    payload = codec.encode(*[self.get(i, s) for i, s in codec.keys])
-                    if last.get(spec.cob_id) != payload:
-                        last[spec.cob_id] = payload
-                        out.insert(0, (spec.cob_id, payload))
+            for p in self.tpdos:
+                if p.transmission_type in (254, 255):
+                    payload = self.payload(p)
+                    if last.get(p.cob_id) != payload:
+                        last[p.cob_id] = payload
+                        out.insert(0, (p.cob_id, payload))
         for cob, payload in out:
             self.network.send_message(cob, payload)
 
@@ -286,17 +315,25 @@ class FakeDevice:
         self.node.emcy.send(code, register, data)
 
     def close(self) -> None:
+        """Stop the device; a receive thread that died on an exception fails the test that used it (the device
+        went deaf from then on), naming the exception."""
         self.node.nmt.stop_heartbeat()
+        notifier = self.network.notifier
+        died = getattr(notifier, "exception", None) if notifier is not None else None
         self.network.disconnect()
+        if died is not None:
+            raise RuntimeError(f"node {self.node_id}: the device's receive thread stopped on "
+                               f"{type(died).__name__}: {died}")
 
 
 class FakeDrive(FakeDevice):
-    """A CiA 402 drive: power state machine stepped at SYNC from the controlword received;
-    torque actual = target torque while OPERATION ENABLED; position/velocity set by the test."""
+    """A CiA 402 drive: power state machine (``cia402_reference``: states are the standard's names) stepped at
+    SYNC from the controlword received; torque actual = target torque while OPERATION ENABLED;
+    position/velocity set by the test."""
 
     def __init__(self, interface: str, channel: str, node_id: int, eds: str | Path = DRIVE_EDS,
                  mode_display_lag: int | None = 0, **kw):
-        self.state = State.SWITCH_ON_DISABLED
+        self.state = ref.SWITCH_ON_DISABLED
         self.prev_cw = 0
         self.position = 0
         self.velocity = 0
@@ -310,7 +347,7 @@ class FakeDrive(FakeDevice):
         self._publish()
 
     def on_reset_application(self) -> None:
-        self.state = State.SWITCH_ON_DISABLED
+        self.state = ref.SWITCH_ON_DISABLED
         self.prev_cw = 0
         self._publish()
 
@@ -330,17 +367,17 @@ class FakeDrive(FakeDevice):
         return super()._on_read(index, subindex, od)
 
     def _publish(self) -> None:
-        self.put(Obj.STATUSWORD, 0, statusword_for(self.state, SW_REMOTE))
+        self.put(Obj.STATUSWORD, 0, ref.statusword(self.state, ref.SW_REMOTE))
         self.put(Obj.POSITION_ACTUAL, 0, self.position)
         self.put(Obj.VELOCITY_ACTUAL, 0, self.velocity)
-        tq = self.get(Obj.TARGET_TORQUE) if self.state is State.OPERATION_ENABLED else 0
+        tq = self.get(Obj.TARGET_TORQUE) if self.state == ref.OPERATION_ENABLED else 0
         self.put(Obj.TORQUE_ACTUAL, 0, tq)
 
     def _step(self) -> None:
         cw = self.get(Obj.CONTROLWORD)
         self.controlwords.append(cw)
-        if not (self.stuck_in_fault and self.state is State.FAULT):
-            self.state = next_state(self.state, command_of(cw, self.prev_cw))
+        if not (self.stuck_in_fault and self.state == ref.FAULT):
+            self.state = ref.next_state(self.state, cw, self.prev_cw)
         self.prev_cw = cw
 
     def on_event_rpdo(self) -> None:
@@ -353,7 +390,7 @@ class FakeDrive(FakeDevice):
     def fault(self, code: int = 0x2310) -> None:
         """Go to FAULT and send the EMCY."""
         with self._lock:
-            self.state = State.FAULT
+            self.state = ref.FAULT
             self._publish()
         self.emcy(code, 0x03)
 

@@ -7,8 +7,9 @@ import time
 import can
 import pytest
 
-from drivers.network import add_bus_arguments, bus_kwargs, open_bus, open_bus_from_args, open_network
+from drivers.bus_options import add_bus_arguments
 from drivers.errors import BusError
+from drivers.network import bus_kwargs, open_bus, open_bus_from_args, open_network
 
 
 @pytest.fixture

@@ -14,7 +14,8 @@ import pytest
 
 import drivers.network as network
 from drivers.network import BusReceiver
-from fivebar_hil.hardware import CanopenHardware
+from fivebar_hil.cycle.canopen_port import CanopenHardware
+from fivebar_hil.cycle.port import RunMode
 
 
 class _Clock:
@@ -106,6 +107,12 @@ class _Master:
         self.drives = [types.SimpleNamespace(node_id=i) for i in (1, 2, 3)]
         self.receiver = None
 
+    def send_sync(self):
+        return self.io.send_sync()
+
+    def wait_feedback(self, deadline, timers=True, busy_until=None):
+        return self.io.wait_feedback(deadline, timers, busy_until)
+
     def begin_cycles(self):
         pass
 
@@ -116,8 +123,8 @@ class _Master:
 @pytest.mark.parametrize("realtime, expect", [(True, 5.0003), (False, None)])
 def test_the_hardware_opens_the_window_at_each_sync_of_a_realtime_run_only(realtime, expect):
     m = _Master()
-    hw = CanopenHardware(m, busy_wait_s=300e-6)                  # type: ignore[arg-type]
-    hw.begin_cycles(realtime=realtime)
+    hw = CanopenHardware(m, RunMode(realtime=realtime), busy_wait_s=300e-6)  # type: ignore[arg-type]
+    hw.begin_cycles()
     for t in (5.0, 6.0):
         m.io.t_sync = t
         hw.read(hw.sync() + 0.001)
@@ -133,7 +140,7 @@ def test_the_hardware_opens_the_window_at_each_sync_of_a_realtime_run_only(realt
 
 def test_no_window_when_zero():
     m = _Master()
-    hw = CanopenHardware(m, busy_wait_s=0.0)                      # type: ignore[arg-type]
-    hw.begin_cycles(realtime=True)
+    hw = CanopenHardware(m, RunMode(realtime=True), busy_wait_s=0.0)  # type: ignore[arg-type]
+    hw.begin_cycles()
     hw.read(hw.sync() + 0.001)
     assert m.io.waits[-1][2] is None

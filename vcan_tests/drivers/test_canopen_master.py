@@ -7,16 +7,16 @@ import struct
 import time
 
 import can
-
+import cia402_reference as ref
 import numpy as np
 import pytest
+from fake_canopen_devices import make_bus
 
-from drivers.cia402_states import SW_REMOTE, State, statusword_for
+from drivers.cia402_states import State
 from drivers.device import StartupOptions
 from drivers.errors import StateTimeout
 from drivers.master import Master
 from drivers.objects import SHARED_RPDO_COB_ID
-from fake_canopen_devices import make_bus
 from fivebar_hil.config import load_config
 from fivebar_hil.devices import joint_scaling, master_setup
 from vcan_tests.emulation import answer_timeout_s
@@ -54,8 +54,9 @@ def test_enable_sequence_one_step_per_cycle(rig):
     m, fakes, _ = started(rig)
     rig.sniffer.clear()
     fb = m.run_power_sequence(feedback_budget=BUDGET)
-    assert all(f.state is State.OPERATION_ENABLED for f in fakes)
-    assert fb.statusword.tolist() == [statusword_for(State.OPERATION_ENABLED, SW_REMOTE)] * 3
+    # the fakes' states and statuswords are the standard's (cia402_reference), not the product's tables
+    assert all(f.state == ref.OPERATION_ENABLED for f in fakes)
+    assert fb.statusword.tolist() == [ref.statusword(ref.OPERATION_ENABLED, ref.SW_REMOTE)] * 3
     rig.sniffer.barrier()                   # every frame of the sequence recorded before counting
     n_sync = len(rig.sniffer.frames(0x080))
     for node in (1, 2, 3):
@@ -95,7 +96,7 @@ def test_fault_needs_a_request_and_resets_on_a_rising_edge(rig):
     m.run_power_sequence(feedback_budget=BUDGET)
     cws = controlwords(rig, 0x202, 4)
     assert steps(cws) == [0x0080, 0x0006, 0x0007, 0x000F]    # rising edge of bit 7 after 0x0000
-    assert fakes[1].state is State.OPERATION_ENABLED
+    assert fakes[1].state == ref.OPERATION_ENABLED
     assert set(controlwords(rig, 0x201, len(cws))) == {0x000F}    # the other drives stayed enabled
 
 
@@ -105,8 +106,9 @@ def test_stuck_fault_times_out_with_repeated_edges(rig):
     fakes[0].stuck_in_fault = True
     fakes[0].fault(0x7121)
     rig.sniffer.clear()
-    with pytest.raises(StateTimeout, match=r"node 1: CiA 402: no transition from FAULT towards OPERATION ENABLED "
-                                           r"within 0.1 s"):
+    # refused in one line naming the drive's error (its EMCY: this drive's 0x603F reads 0)
+    with pytest.raises(StateTimeout, match=r"node 1: CiA 402: in FAULT and the fault reset \(controlword bit 7\) does "
+                                           r"not clear it: last EMCY = 0x7121 \(motor blocked\)"):
         m.run_power_sequence(timeout=5.0, feedback_budget=BUDGET)
     cws = steps(controlwords(rig, 0x201, 2))
     # fault reset edges for as many cycles as fitted in the timeout: 0x80, 0x00, 0x80, ...
@@ -120,9 +122,9 @@ def test_quick_stop_and_disable(rig):
     rig.sniffer.clear()
     m.run_power_sequence(State.QUICK_STOP_ACTIVE, feedback_budget=BUDGET)
     assert controlwords(rig, 0x201)[0] == 0x0002
-    assert all(f.state in (State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED) for f in fakes)
+    assert all(f.state in (ref.QUICK_STOP_ACTIVE, ref.SWITCH_ON_DISABLED) for f in fakes)
     m.run_power_sequence(State.SWITCH_ON_DISABLED, feedback_budget=BUDGET)
-    assert all(f.state is State.SWITCH_ON_DISABLED for f in fakes)
+    assert all(f.state == ref.SWITCH_ON_DISABLED for f in fakes)
 
 
 def test_shared_rpdo_layout_end_to_end(rig):
@@ -147,7 +149,7 @@ def test_shared_rpdo_layout_end_to_end(rig):
 def test_single_link_robot(rig):
     cfg = load_config("single_link")
     m, fakes, gauge = started(rig, cfg)
-    assert len(m.drives) == 1 and m.io.frames == ("node1.tpdo1", "node1.tpdo2", "node4.tpdo1")
+    assert len(m.drives) == 1 and tuple(map(str, m.io.frames)) == ("node1.tpdo1", "node1.tpdo2", "node4.tpdo1")
     fakes[0].position = 16384 * 10 // 8            # 1/8 joint turn
     m.run_power_sequence(feedback_budget=BUDGET)
     fb = m.cycle(np.array([0.0]), BUDGET)

@@ -3,18 +3,25 @@ another make (vcan_tests/drivers/vendor_drive.eds), driven by a TOML file alone;
 from __future__ import annotations
 
 import json
+import os
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import can
 import canopen
 import pytest
 
-from fivebar_hil.busload import check_rate
+from fivebar_hil.analysis.busload import check_rate
 from fivebar_hil.cli import main
 from fivebar_hil.config import ConfigError, load_config
 from fivebar_hil.devices import master_setup
 from fivebar_hil.plant.simulator import PlantSimulator
+from vcan_tests.emulation import consumer_ms, timeout_s
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 VENDOR_EDS = Path(__file__).with_name("vendor_drive.eds")
 PLANT_EDS = Path(__file__).resolve().parents[2] / "drivers" / "eds"
@@ -106,7 +113,13 @@ def test_table_and_bitrate_over_budget(rig, plant, capsys):
 
 
 def vendor_toml(tmp_path, **drive) -> Path:
-    lines = ['base = "single_link"', "[[drives]]", f'eds = "{VENDOR_EDS.name}"']
+    # the start-up's wait for each power transition as the emulated VM needs it (the test's devices answer late),
+    # and there the drives' heartbeat consumer time outlasts a stall of the emulator (a run may start the master's
+    # heartbeat in another process than the drives')
+    consumer = consumer_ms()
+    lines = ['base = "single_link"', "[bus]", f"transition_timeout_ms = {round(timeout_s(0.5) * 1000)}",
+             *([f"heartbeat_consumer_ms = {consumer}"] if consumer else []),
+             "[[drives]]", f'eds = "{VENDOR_EDS.name}"']
     lines += [f"{k} = {json.dumps(v) if isinstance(v, str) else v}" for k, v in drive.items()]
     (tmp_path / VENDOR_EDS.name).write_bytes(VENDOR_EDS.read_bytes())   # found next to the TOML file
     p = tmp_path / "vendor.toml"
@@ -140,18 +153,15 @@ def test_vendor_drive_of_another_identity_and_mapping(rig, tmp_path, capsys):
     assert rc == 1 and res["ok"] is False
     d, g = res["nodes"]
     assert g["ok"] is True
+    # the drive's own mapping is what the start-up accepts (statusword, position, velocity every SYNC; controlword,
+    # target torque and modes of operation in RPDO1): OK, as `run` has it; only the identity differs
     assert d["problems"] == [
         "node 1 (drive 1): vendor ID 0x1018:01: expected 0x00000FB5, found 0x0000ACED",
         "node 1 (drive 1): product code 0x1018:02: expected 0x00010402, found 0x00A20200",
-        "node 1 (drive 1): tpdo1 (0x1800/0x1A00): expected COB-ID 0x181, type 1, [6041:00/16 6064:00/32 6077:00/16], "
-        "found COB-ID 0x181, type 1, [6041:00/16 6061:00/8 6077:00/16]",
-        "node 1 (drive 1): tpdo2 (0x1801/0x1A01): expected COB-ID 0x281, type 1, [606C:00/32], "
-        "found COB-ID 0x281, type 1, [6064:00/32 606C:00/32]",
-        "node 1 (drive 1): rpdo1 (0x1400/0x1600): expected COB-ID 0x201, type 1, [6040:00/16 6071:00/16], "
-        "found COB-ID 0x201, type 1, [6040:00/16 6071:00/16 6060:00/8]",
     ]
+    assert d["mapping"]["used"]["rpdo"] == ["rpdo1: COB-ID 0x201, type 1, [6040:00/16 6071:00/16 6060:00/8]"]
     rc, out, _ = check(capsys, "-i", rig.interface, "-c", rig.channel, "--config", str(toml))
-    assert rc == 1 and out.count("problem: node 1 (drive 1): ") == 5
+    assert rc == 1 and out.count("problem: node 1 (drive 1): ") == 2
     rig.sniffer.barrier()
     sdo_requests_are_uploads_only(rig.sniffer.frames(), {1, 4})
     assert not rig.sniffer.frames(0x000)
@@ -224,18 +234,29 @@ def test_pdo_numbers_and_cob_ids_from_the_toml(tmp_path):
 
 
 def test_vendor_drive_runs_from_the_toml_alone(rig, tmp_path, capsys):
-    """`run` against the vendor drive on the bus, configured by the TOML file only (EDS, identity, verify)."""
+    """`run` against the vendor drive on the bus, configured by the TOML file only (EDS, identity, verify).
+
+    On a bus that reaches other processes (SocketCAN in the VM stage) the run is a process of its own, as a user's
+    is: the fake devices keep this process's interpreter (under emulation, the real-time run beside them in one
+    interpreter left the drive in READY TO SWITCH ON with controlword 0x0007 sent for 10 s)."""
     fake = rig.drive(1, eds=VENDOR_EDS)
     rig.gauge(4)
     toml = vendor_toml(tmp_path, vendor_id=0xACED, product_code=0x00A20200, mapping="verify")
     rig.sniffer.clear()
-    rc = main(["run", "-i", rig.interface, "-c", rig.channel, "--config", str(toml), "--trajectory", "hold",
-               # 50 Hz: a loaded machine keeps its 20 ms slots; feedback late in every cycle would still not stop it
-               "--duration", "0.4", "--rate", "50", "--max-missing-cycles", "50", "--json", "--no-plots",
-               "--log-dir", str(tmp_path / "run")])
-    out = capsys.readouterr()
-    assert rc == 0, out.err
-    s = json.loads(out.out)
+    args = ["run", "-i", rig.interface, "-c", rig.channel, "--config", str(toml), "--trajectory", "hold",
+            # 50 Hz: a loaded machine keeps its 20 ms slots; feedback late in every cycle would still not stop it
+            "--duration", "0.4", "--rate", "50", "--max-missing-cycles", "50", "--json", "--no-plots",
+            "--no-extra-files", "--log-dir", str(tmp_path / "run")]
+    if rig.interface == "virtual":          # python-can's in-process bus: the run in this process
+        rc = main(args)
+        out = capsys.readouterr()
+        stdout, stderr = out.out, out.err
+    else:
+        r = subprocess.run([sys.executable, "-m", "fivebar_hil.cli", *args], capture_output=True, text=True,
+                           timeout=timeout_s(120), cwd=ROOT, env=ENV)
+        rc, stdout, stderr = r.returncode, r.stdout, r.stderr
+    assert rc == 0, stderr[-3000:]
+    s = json.loads(stdout.strip().splitlines()[-1])
     assert s["stopped_by"] == "completed" and s["cycles"] == 20
     rig.sniffer.barrier()
     # the vendor's own RPDO1 (controlword, target torque, modes of operation = 10) carried the commands

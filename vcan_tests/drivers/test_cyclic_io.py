@@ -12,12 +12,12 @@ from types import SimpleNamespace
 import can
 import numpy as np
 import pytest
+from fake_canopen_devices import make_bus
 
 from drivers.cyclic_io import CyclicIO
 from drivers.errors import MappingError
 from drivers.objects import SHARED_RPDO_COB_ID, drive_rpdos, drive_tpdos, gauge_tpdos
 from drivers.units import JointScaling
-from fake_canopen_devices import make_bus
 from fivebar_hil.config import GaugeParams
 from fivebar_hil.devices import gauge_scaling
 
@@ -70,8 +70,8 @@ def send(bus, cob_id, data, **kw):
 
 def test_tpdos_decoded_to_si(rig, raw):
     io = make_io(rig, drives(), gauge())
-    assert io.frames == ("node1.tpdo1", "node1.tpdo2", "node2.tpdo1", "node2.tpdo2", "node3.tpdo1", "node3.tpdo2",
-                         "node4.tpdo1")
+    assert tuple(map(str, io.frames)) == ("node1.tpdo1", "node1.tpdo2", "node2.tpdo1", "node2.tpdo2", "node3.tpdo1",
+                                          "node3.tpdo2", "node4.tpdo1")
     assert math.isnan(io.sync_time)
     t_sync = io.send_sync()
     assert io.sync_time == t_sync
@@ -106,7 +106,7 @@ def test_missing_frame_holds_value_and_flags_it(rig, raw):
     send(raw, 0x181, tpdo1(0x0233, 200, 20))          # TPDO2 (velocity) and the gauge stay silent
     wait_until(lambda: io.arrived == 1, rx=io.receiver)
     fb = io.wait_feedback(time.monotonic())
-    assert not fb.complete and fb.missing == ("node1.tpdo2", "node4.tpdo1")
+    assert not fb.complete and tuple(map(str, fb.missing)) == ("node1.tpdo2", "node4.tpdo1")
     assert fb.stale.tolist() == [True] and fb.statusword_stale.tolist() == [False] and fb.strain_stale
     assert fb.q[0] == pytest.approx(200 * SCALING.rad_per_increment)       # fresh
     assert fb.qd[0] == pytest.approx(50 * SCALING.rad_per_increment)       # held
@@ -138,7 +138,7 @@ def test_malformed_frames_counted_not_decoded(rig, raw):
     wait_until(lambda: sum(io.bad_frames) == 4, rx=io.receiver)                         # frames are handled in order
     fb = io.wait_feedback(time.monotonic())
     assert fb.bad == 4 and not fb.complete
-    assert fb.missing == ("node1.tpdo1", "node2.tpdo1", "node3.tpdo1", "node4.tpdo1")
+    assert tuple(map(str, fb.missing)) == ("node1.tpdo1", "node2.tpdo1", "node3.tpdo1", "node4.tpdo1")
     assert io.bad_frames == [1, 0, 1, 0, 1, 0, 1]
     assert np.isnan(fb.q).all() and fb.statusword_stale.all()
     assert fb.qd.tolist() == pytest.approx([9 * SCALING.rad_per_increment] * 3)
@@ -226,7 +226,7 @@ def test_late_and_duplicate_frames_counted(rig, raw):
     send(raw, 0x181, tpdo1(0x0237, 2, 0))
     wait_until(lambda: io.duplicate_frames == 1, rx=io.receiver)
     fb = io.wait_feedback(time.monotonic())
-    assert fb.missing == ("node1.tpdo2",)
+    assert tuple(map(str, fb.missing)) == ("node1.tpdo2",)
     send(raw, 0x281, struct.pack("<i", 0))           # after the feedback was taken
     wait_until(lambda: io.late_frames > 0, rx=io.receiver)   # the loop reads it between cycles
     assert io.late_frames == 1 and io.duplicate_frames == 1

@@ -8,8 +8,15 @@ import pytest
 
 from drivers.cia402 import Cia402Drive
 from drivers.device import StartupOptions
-from drivers.errors import (BootupTimeout, ConfigurationError, DeviceError, IdentityError, ReadbackError, SdoError,
-                            StateTimeout)
+from drivers.errors import (
+    BootupTimeout,
+    ConfigurationError,
+    DeviceError,
+    IdentityError,
+    ReadbackError,
+    SdoError,
+    StateTimeout,
+)
 from drivers.gauge import StrainGauge
 from drivers.objects import DUMMY_INT16, SHARED_RPDO_COB_ID, Obj, drive_tpdos, gauge_tpdos
 from fivebar_hil.config import load_config
@@ -63,7 +70,7 @@ def test_drive_startup_frames_and_resulting_od(rig):
     # every configuration write is read back afterwards
     reqs = sdo_requests(frames, 2)
     writes = [(k, i, s, v) for k, (kind, i, s, v) in enumerate(reqs) if kind == "w"]
-    for k, i, s, v in writes:
+    for k, i, s, _v in writes:
         assert any(r[0] == "r" and r[1:3] == (i, s) for r in reqs[k + 1:]), f"0x{i:04X}:{s} not read back"
     written = {(i, s): v for _, i, s, v in writes}
     assert written[(0x6060, 0)] == 10 and written[(0x6072, 0)] == CFG.drives[1].max_torque_permille

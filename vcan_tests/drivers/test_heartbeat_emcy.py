@@ -8,11 +8,11 @@ import time
 
 import can
 import pytest
+from fake_canopen_devices import make_bus
 
 from drivers.emcy import EmcyMonitor
 from drivers.heartbeat import HeartbeatConsumer, HeartbeatProducer
 from drivers.sync import SyncProducer
-from fake_canopen_devices import make_bus
 
 
 @pytest.fixture

@@ -4,8 +4,8 @@ import pytest
 from scipy.stats import chi2
 
 from fivebar_hil.config import load_config
-from fivebar_hil.design import design_loop
-from fivebar_hil.estimator import ModalEstimator
+from fivebar_hil.control.design import design_loop
+from fivebar_hil.control.estimator import make_estimator
 
 
 def _simulate(design, steps, seed, mode, burn_in=200):
@@ -19,11 +19,11 @@ def _simulate(design, steps, seed, mode, burn_in=200):
     w, v = np.linalg.eigh(q)
     fac = v * np.sqrt(np.clip(w, 0, None))
     x = np.zeros(dim)
-    kf = ModalEstimator(est, mode=mode)
+    kf = make_estimator(mode, est)
     if mode == "filterpy":
-        kf._kf.P = np.zeros((dim, dim)) + np.diag(np.full(dim, 1e-12))
+        kf.kf.P = np.zeros((dim, dim)) + np.diag(np.full(dim, 1e-12))
     nees, nis = [], []
-    from fivebar_hil.estimator import steady_state_gain_for
+    from fivebar_hil.control.estimator import steady_state_gain_for
     _, p_prior = steady_state_gain_for(est, 0.0, 0.0)
     gain = est.gain.at(0, 0)
     p_post = (np.eye(dim) - gain @ c) @ p_prior
@@ -38,7 +38,7 @@ def _simulate(design, steps, seed, mode, burn_in=200):
             s = s_cov if mode == "fast" else kf.last_innovation_cov
             nis.append(kf.last_innovation @ np.linalg.solve(s, kf.last_innovation))
         u = 0.5 * np.sin(0.01 * k)
-        kf.predict(u, 0.0, 0.0)
+        kf.predict(u)
         x = ad @ x + bd[:, 0] * u + fac @ rng.standard_normal(dim)
     return np.array(nees), np.array(nis), np.linalg.matrix_rank(p_post, tol=1e-14)
 
@@ -71,14 +71,14 @@ def test_nees_nis_within_chi_square_bounds(mode):
 
 def test_fast_path_matches_filterpy_in_steady_state():
     design = design_loop(load_config("single_link"))
-    a = ModalEstimator(design.estimator, mode="fast")
-    b = ModalEstimator(design.estimator, mode="filterpy")
+    a = make_estimator("fast", design.estimator)
+    b = make_estimator("filterpy", design.estimator)
     rng = np.random.default_rng(1)
     for k in range(1500):
         y = np.array([0.01 * np.sin(0.02 * k), 1e-5 * rng.standard_normal()])
         xa, xb = a.correct(y, 0, 0), b.correct(y, 0, 0)
-        a.predict(0.1, 0, 0)
-        b.predict(0.1, 0, 0)
+        a.predict(0.1)
+        b.predict(0.1)
     assert np.allclose(xa, xb, rtol=1e-6, atol=1e-9)
 
 
@@ -86,7 +86,7 @@ def test_estimated_tip_tracks_true_tip_of_linear_plant():
     design = design_loop(load_config("single_link"))
     est = design.estimator
     ad, bd, c = est.ad.at(0, 0), est.bd.at(0, 0), est.c
-    kf = ModalEstimator(est)
+    kf = make_estimator("fast", est)
     x = np.zeros(ad.shape[0])
     rng = np.random.default_rng(2)
     errs, tips = [], []
@@ -97,6 +97,6 @@ def test_estimated_tip_tracks_true_tip_of_linear_plant():
         if k > 150:
             errs.append(kf.tip_deflection() - est.tip_row @ x)
             tips.append(est.tip_row @ x)
-        kf.predict(u, 0, 0)
+        kf.predict(u)
         x = ad @ x + bd[:, 0] * u
     assert np.sqrt(np.mean(np.square(errs))) < 0.05 * np.max(np.abs(tips))

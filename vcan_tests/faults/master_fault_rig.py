@@ -1,6 +1,6 @@
 """Helpers of the master-side fault tests: `fivebar-hil run` in this process with a second handle on its bus.
 
-The embedded plant's virtual channel is named by ``$FIVEBAR_HIL_EMBEDDED_CHANNEL``; a
+The embedded plant's virtual channel is named by ``run --embedded-channel`` (:data:`EMBEDDED_CHANNEL`); a
 :class:`BusAgent` opens its own handle on that channel first, sees every frame of the run
 and can put frames on it (an EMCY, error frames) after a given number of SYNCs -- the run
 clock of the fault specs: SYNC n (1-based, start-up SYNCs included) at ``(n - 1) * P``.
@@ -21,9 +21,9 @@ import math
 import struct
 import threading
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import can
 
@@ -38,7 +38,9 @@ SDO_TX = 0x580
 CW_QUICK_STOP = 0x0002
 CW_DISABLE_VOLTAGE = 0x0000
 DRIVES = (1, 2, 3)
-CHANNEL_ENV = "FIVEBAR_HIL_EMBEDDED_CHANNEL"
+#: the embedded plant's channel of the runs of ``run_cli`` (None: a fresh one; a test's fixture names it to put
+#: a BusAgent on it: ``run --embedded-channel``)
+EMBEDDED_CHANNEL: str | None = None
 
 # CiA 402 statusword patterns (mask, value)
 _STATES = {"SWITCH ON DISABLED": (0x4F, 0x40), "READY TO SWITCH ON": (0x6F, 0x21), "SWITCHED ON": (0x6F, 0x23),
@@ -85,7 +87,7 @@ class BusAgent:
                     or msg.is_remote_frame or len(msg.data) > 1:
                 continue
             self.syncs += 1
-            for n, action in [a for a in self._actions if a[0] == self.syncs]:
+            for _, action in [a for a in self._actions if a[0] == self.syncs]:
                 t = threading.Thread(target=self._run, args=(action,), daemon=True)
                 self._threads.append(t)
                 t.start()
@@ -109,6 +111,8 @@ def run_cli(log_dir: Path, *args: str) -> tuple[int, dict, str]:
     out, err = io.StringIO(), io.StringIO()
     if "--config" not in args:
         args = ("--config", "fivebar_classic", *args)
+    if EMBEDDED_CHANNEL is not None:
+        args = ("--embedded-channel", EMBEDDED_CHANNEL, *args)
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         rc = main(["run", "--log-dir", str(log_dir), "--json", "--no-plots", *args])
     lines = out.getvalue().strip().splitlines()
@@ -120,7 +124,7 @@ def hook_session(monkeypatch, setup: Callable | None = None, at_cycle: int | Non
                  action: Callable | None = None) -> None:
     """Make `fivebar-hil run` build a session on which ``setup(session)`` runs after its construction and
     ``action(session)`` once the loop reached cycle ``at_cycle`` (a multiple of 50: the status callback)."""
-    import fivebar_hil.commands.run as run_cmd
+    import fivebar_hil.runners.session as run_cmd  # `run` takes its Session from there when it runs
 
     base = run_cmd.Session
 

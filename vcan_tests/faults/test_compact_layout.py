@@ -7,9 +7,8 @@ Decoded from the run's can.log, independently of ``drivers/``: drive TPDO1 (0x18
 import math
 import struct
 
-import pytest
-
 import master_fault_rig as rig
+import pytest
 from master_fault_rig import read_trace, run_cli
 
 from fivebar_hil.config import load_config

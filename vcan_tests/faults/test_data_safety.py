@@ -9,6 +9,8 @@ SYNC's wall-clock time).
 * SIGINT / SIGTERM: exit status 130 / 143, the reason in the summary, every recorded row in
   cycles.csv (summary.json's cycles == rows), every SYNC of the run in can.log (start-up +
   one per cycle + the safe stop's), the safe stop in the trace;
+* the same signals to ``run --realtime`` (the plant its own process): the same status, a safe stop, the run
+  directory's files complete, the plant process gone and the machine's real-time lock free;
 * SIGKILL: status -9, both files hold whole lines only (python-can's ``LogReader`` reads
   every line of can.log), the rows are consecutive cycles, and what is missing is at most
   the last 100 ms plus the run's longest cycle: the last row's ``t_epoch`` against the
@@ -31,14 +33,13 @@ import time
 from pathlib import Path
 
 import can
+import master_fault_rig as rig
 import pytest
+from master_fault_rig import hook_session, read_trace, run_cli
 
 from drivers.device import StartupOptions
 from fivebar_hil.config import load_config
 from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
-
-import master_fault_rig as rig
-from master_fault_rig import hook_session, read_trace, run_cli
 
 P = load_config("fivebar").bus.period
 STEP = math.ceil(QUICK_STOP_SLOPE * P)          # per-mille per SYNC of the plant's quick-stop ramp
@@ -151,6 +152,45 @@ def test_signal_stops_safely_and_nothing_is_lost(tmp_path, sig, status):
     st = rig.stop_trace(msgs, STEP)
     assert st.torques_after == {0} and all(v == "SWITCH ON DISABLED" for v in st.last_states.values())
     assert s["safe_stop"]["complete"] is True
+
+
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_stops_a_realtime_run_safely(tmp_path, sig, status):
+    """``run --realtime``: the plant is its own process on a local bus; the signal stops the loop, the drives are
+    brought down, the run directory is complete, the plant process ends and the real-time lock is free."""
+    import psutil
+
+    from fivebar_hil.machine.sharing import active_realtime_run
+
+    child, d = _start(tmp_path, f"rt-{sig.name}", "--duration", "60", realtime=True)
+    child.wait_line("loop started")
+    plants = [c for c in psutil.Process(child.p.pid).children(recursive=True)
+              if "--owner-folder" in c.cmdline()]            # the plant, not the SYNC producer beside it
+    assert plants, "no plant process beside the real-time run"
+    _wait_rows(child, d, 300)
+    child.p.send_signal(sig)
+    rc = child.finish()
+    assert rc == status, child.stderr()[-2000:]
+    assert "Traceback" not in child.stderr()
+    s = json.loads(child.out.strip().splitlines()[-1])
+    assert s["stopped_by"] == sig.name and s["faults"][0]["kind"] == "signal"
+    assert s["safe_stop"]["complete"] is True
+    for name in ("summary.json", "run.json", "cycles.csv", "can.log", "plant.log"):
+        assert (d / name).is_file(), name
+    on_disk = json.loads((d / "summary.json").read_text())
+    assert on_disk["stopped_by"] == sig.name
+    rows = _rows(d)
+    assert s["cycles"] == len(rows) == on_disk["cycles"] > 300
+    assert [int(float(r["cycle"])) for r in rows] == list(range(len(rows)))
+    _whole_lines(d / "cycles.csv")
+    lines = _whole_lines(d / "can.log")
+    msgs = list(can.LogReader(str(d / "can.log")))
+    assert len(msgs) == len(lines)
+    st = rig.stop_trace(msgs, STEP)
+    assert st.torques_after == {0} and all(v == "SWITCH ON DISABLED" for v in st.last_states.values())
+    gone, alive = psutil.wait_procs(plants, timeout=10)
+    assert not alive, [p.pid for p in alive]
+    assert active_realtime_run() is None
 
 
 @pytest.mark.timing                 # a wall-clock bound: not in the emulated VM

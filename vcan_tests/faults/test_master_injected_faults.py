@@ -13,20 +13,23 @@ time and ``(stop_time_s - at) / P`` the detection bound in cycles.  The reaction
 """
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
+import json
 import math
 import re
 
+import master_fault_rig as rig
 import numpy as np
 import pytest
+from master_fault_rig import hook_session, read_trace, run_cli, stop_trace
 
 from drivers.objects import emcy_meaning
+from fivebar_hil.cli import main
 from fivebar_hil.config import load_config
-from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
-
-import master_fault_rig as rig
-from master_fault_rig import hook_session, read_trace, run_cli, stop_trace
 from fivebar_hil.devices import joint_scaling
+from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
 
 CFG = load_config("fivebar_classic")
 P = CFG.bus.period
@@ -132,6 +135,41 @@ def test_missing_tpdos_hold_the_last_command_then_stop(tmp_path, n_allowed):
     assert len(rows) - 1 == s["cycles"] == k_fault + n_allowed - 1
 
 
+def test_missing_tpdos_at_the_first_cycle_hold_the_start_ups_torque(tmp_path):
+    """Feedback missing from the loop's very first cycle on: the held cycles repeat the torques the start-up left
+    the drives acting on (the holding torque against gravity), never zero, and the arm stays where it is.  Zero
+    was held before: at 20 Hz the arm dropped 32 mrad in that period and left joint 2's range while the feedback
+    stayed missing (first seen as a run against the plant process under emulation)."""
+    rate, held = 20, 3
+    common = ("--config", "fivebar", "--rate", str(rate), "--trajectory", "hold", "--max-missing-cycles", "10")
+    rc, s, _ = run_cli(tmp_path / "probe", *common, "--duration", "0.2")
+    assert rc == 0, s
+    t0, period = s["loop_start_s"], 1.0 / rate
+    rc, s, err = run_cli(tmp_path / "r", *common, "--duration", "2", "--fault",
+                         f"tpdo-drop:node=2:rate=1:at={t0}:until={t0 + (held - 0.5) * period}")
+    assert rc == 0 and s["stopped_by"] == "completed", (s.get("stopped_by"), err[-500:])
+    rows = list(csv.DictReader(open(tmp_path / "r" / "cycles.csv")))
+    assert [int(r["held"]) for r in rows[:held + 1]] == [1] * held + [0]
+    cfg = load_config("fivebar")
+    quantum = np.array([joint_scaling(d).nm_per_permille for d in cfg.drives])
+    acting = np.array([float(rows[0][f"tau{j}_plant"]) for j in (1, 2, 3)])   # the start-up's last torques
+    assert abs(acting[1]) > 1.0, acting                                        # joint 2 holds the arm up
+    for r in rows[:held + 1]:
+        sent = np.array([float(r[f"tau{j}"]) for j in (1, 2, 3)])
+        applied = np.array([float(r[f"tau{j}_plant"]) for j in (1, 2, 3)])
+        assert np.all(np.abs(applied - acting) <= quantum), (r["cycle"], applied, acting)
+        if int(r["held"]):
+            assert np.all(np.abs(sent - acting) <= quantum), (r["cycle"], sent, acting)
+    drift = max(abs(float(r[f"q{j}_true"]) - float(r[f"q{j}_ref"])) for r in rows for j in (1, 2, 3))
+    assert drift < 1e-3, drift
+    # the replay of the run holds the same torques in the same cycles: every RPDO as recorded
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+        assert main(["replay", str(tmp_path / "r"), "--json", "--no-plot"]) == 0
+    rep = json.loads(out.getvalue().strip().splitlines()[-1])
+    assert rep["cycles"] == s["cycles"] and rep["max_abs_diff_nm"] <= 1e-9, rep
+
+
 def test_one_cycle_encoder_glitch_is_held_over_not_acted_on(tmp_path):
     counts = 20000                                      # 0.77 rad at the joint: within the joint's limits
     rc, s, _ = run_cli(tmp_path / "r", "--duration", "1", "--fault", f"encoder-glitch:node=1:at={AT}:counts={counts}")
@@ -208,16 +246,12 @@ def test_torque_at_the_limit_for_02_s_stops(tmp_path, monkeypatch):
     limit from cycle 201 on: the saturation is stopped after 0.2 s."""
     def block(session):
         m = session.plant.mechanics
-        step = m.step
+        advance = m.advance
 
-        def blocked(tau, dt):
-            x0 = m.state
-            step(tau, dt)
-            x = m.state
-            x[1], x[m.n + 1] = x0[1], 0.0
-            m.set_state(x)
+        def blocked(t1, t2, t3, dt, held=()):
+            return advance(t1, t2, t3, dt, (*held, 1))       # joint 2 stays where it is, at rest
 
-        m.step = blocked
+        m.advance = blocked
         update = session.manager.update
 
         def pushing(k, q, qd, strain):
@@ -243,15 +277,15 @@ def test_torque_at_the_limit_for_02_s_stops(tmp_path, monkeypatch):
 def test_diverging_estimate_stops(tmp_path, monkeypatch):
     def setup(session):
         est = session.manager.estimator
-        correct = est.correct_with
+        correct = est.correct
         calls = []
 
-        def diverging(y, gain):
+        def diverging(y, q2, q3):
             calls.append(1)
-            x = correct(y, gain)
+            x = correct(y, q2, q3)
             return x * np.nan if len(calls) > 300 else x
 
-        est.correct_with = diverging
+        est.correct = diverging
 
     hook_session(monkeypatch, setup=setup)
     rc, s, _ = run_cli(tmp_path / "r", "--duration", "1")

@@ -22,14 +22,13 @@ import time
 
 import can
 import canopen
+import master_fault_rig as rig
 import pytest
+from master_fault_rig import BusAgent, hook_session, read_trace, run_cli, stop_trace, syncs_between
 
 from drivers.objects import emcy_meaning
 from fivebar_hil.config import load_config
 from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
-
-import master_fault_rig as rig
-from master_fault_rig import BusAgent, hook_session, read_trace, run_cli, stop_trace, syncs_between
 
 CFG = load_config("fivebar_classic")
 P = CFG.bus.period
@@ -39,7 +38,7 @@ STEP = math.ceil(QUICK_STOP_SLOPE * P)          # per-mille per SYNC of the plan
 @pytest.fixture
 def agent(monkeypatch):
     ch = rig.fresh_channel()
-    monkeypatch.setenv(rig.CHANNEL_ENV, ch)
+    monkeypatch.setattr(rig, "EMBEDDED_CHANNEL", ch)
     a = BusAgent(ch)
     yield a
     a.close()

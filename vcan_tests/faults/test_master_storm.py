@@ -23,15 +23,14 @@ import threading
 import time
 
 import canopen
+import master_fault_rig as rig
 import numpy as np
 import pytest
+from master_fault_rig import hook_session, read_trace, run_cli
 
 from fivebar_hil.config import load_config
-from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
-
-import master_fault_rig as rig
-from master_fault_rig import hook_session, read_trace, run_cli
 from fivebar_hil.devices import joint_scaling
+from fivebar_hil.plant.drive import QUICK_STOP_SLOPE
 
 CFG = load_config("fivebar_classic")
 SECONDS = 10.0
@@ -45,7 +44,7 @@ DEVICE_TYPES = {1: 0x00020192, 2: 0x00020192, 3: 0x00020192, 4: 0x00040191}   # 
 @pytest.mark.timing                 # its premise is a frame rate the emulated VM cannot produce
 def test_storm_at_the_master(tmp_path, monkeypatch):
     ch = rig.fresh_channel()
-    monkeypatch.setenv(rig.CHANNEL_ENV, ch)
+    monkeypatch.setattr(rig, "EMBEDDED_CHANNEL", ch)
     agent = rig.BusAgent(ch)
     sessions = []
     hook_session(monkeypatch, setup=sessions.append)
@@ -72,7 +71,7 @@ def test_storm_at_the_master(tmp_path, monkeypatch):
         net = canopen.Network()
         net.connect(interface="virtual", channel=ch)
         try:
-            for n, want in DEVICE_TYPES.items():
+            for n in DEVICE_TYPES:
                 node = net.add_node(n, canopen.ObjectDictionary())
                 report[n] = int.from_bytes(node.sdo.upload(0x1000, 0), "little")
         finally:

@@ -18,8 +18,8 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
 
 import can
 import canopen
@@ -27,18 +27,18 @@ import numpy as np
 import pytest
 
 from drivers.cia402_states import CW_ENABLE_OPERATION, CW_SHUTDOWN, CW_SWITCH_ON, State, decode_statusword
+from drivers.device import StartupOptions
 from drivers.master import Master
 from drivers.network import open_network
 from drivers.objects import drive_rpdos, drive_tpdos, gauge_tpdos
 from fivebar_hil.cli import main
 from fivebar_hil.config import load_config
+from fivebar_hil.devices import gauge_scaling, joint_scaling, master_setup
 from fivebar_hil.errors import UserError
 from fivebar_hil.plant.faults import FaultSpec, parse_fault, parse_faults
 from fivebar_hil.plant.physics import make_mechanics
 from fivebar_hil.plant.simulator import PlantSimulator
-from fivebar_hil.devices import gauge_scaling, joint_scaling, master_setup
-from drivers.device import StartupOptions
-from vcan_tests.emulation import answer_timeout_s
+from vcan_tests.emulation import SLOWDOWN, STALL_S, answer_timeout_s, timeout_s
 
 # identifiers written out (CiA 301 predefined connection set)
 SYNC, EMCY, TPDO1, TPDO2, RPDO1, SDO_TX, SDO_RX, HEARTBEAT = 0x080, 0x080, 0x180, 0x280, 0x200, 0x580, 0x600, 0x700
@@ -577,6 +577,47 @@ def test_babble_rate(rig):
     assert lengths == set(range(9)) and len({m.arbitration_id for m in babbled}) > 500
 
 
+def test_babble_frames_at_most_at_the_asked_rate(rig):
+    """What test_babble_rate asks, on any bus: the babbler's frames (random 11-bit IDs, every length), at the
+    rate asked (the lower bound scaled by the emulator's slowdown, less a stall; a burst after a stall at most
+    the babbler's 100 ms catch-up), and none once the fault has ended.  A count of frames, not a time, is waited
+    for; the wait allows for the emulator (vcan_tests/emulation.py)."""
+    rate, want = 2000, 600
+    # lockstep: the run clock is the SYNC count, so the babble ends at the third SYNC however long the wait
+    r = rig(f"babble:rate={rate}:at=0:until={2 * P:g}", enable=False, lockstep=True)
+    # not the babbler's: heartbeats, the master's commands (a cycle's RPDOs may reach the log after it), markers
+    others = {HEARTBEAT + n for n in range(1, 128)} | set(r.master.io.tx_cob_ids) | {MARKER_ID}
+
+    def babbled(frames: list[can.Message]) -> list[can.Message]:
+        return [m for m in frames if m.arbitration_id not in others]
+    r.cycle(cw=CW_SHUTDOWN)                             # t = 0: the babbler starts
+    start = len(r.log.snapshot())                       # the first SYNC's own frames before this
+    r.log.wait(lambda fs: len(babbled(fs)) >= want, start, timeout=timeout_s(2.0) + STALL_S)
+    frames = babbled(r.log.snapshot()[start:])
+    r.cycle(cw=CW_SHUTDOWN)
+    r.cycle(cw=CW_SHUTDOWN)                             # t = 2 P: the babble ends
+    ended = [e for e in r.sim.injected() if e["kind"] == "babble" and e["detail"].startswith("ended")]
+    assert len(ended) == 1, r.sim.injected()
+    n_sent = int(ended[0]["detail"].split()[1])
+    # the send times (the sender's stamp on the virtual bus, the kernel's on SocketCAN), not their arrival
+    span = frames[-1].timestamp - frames[0].timestamp
+    measured = (len(frames) - 1) / span
+    print(f"babble: {len(frames)} frames in {span:.3f} s, {measured:.0f} frames/s for {rate} asked; "
+          f"{n_sent} sent in all")
+    assert len(frames) - 1 <= 1.2 * rate * span + max(1, int(rate * 0.1)), (len(frames), span)
+    assert len(frames) - 1 >= 0.8 * rate / SLOWDOWN * (span - STALL_S), (len(frames), span)
+    assert all(not m.is_extended_id and not m.is_error_frame and not m.is_remote_frame for m in frames)
+    assert {len(m.data) for m in frames} == set(range(9)) and len({m.arbitration_id for m in frames}) > 400
+    assert len(frames) <= n_sent                                   # the babbler counted what it sent
+    # ended: the babbler is quiet (one frame may have been on its way as the fault ended); without SYNCs a
+    # lockstep bus carries nothing else (heartbeats go by the SYNC count)
+    quiet = len(r.log.snapshot())
+    time.sleep(0.2)
+    after = babbled(r.log.snapshot()[quiet:])
+    assert len(after) <= 1, after
+    assert r.sim.counters().callback_errors == 0
+
+
 # --------------------------------------------------------------------------- the drives' own reactions
 def test_master_heartbeat_loss_quick_stops_per_0x6007(rig):
     r = rig()
@@ -779,18 +820,29 @@ def test_storm_of_random_frames(rig, can_interface, can_channel):
     # the storm slows the master: late commands are not what this is about; nor are heartbeats timed on the wall
     # clock, which a process that holds the master, the plant and the storm cannot promise on a busy machine: lockstep
     r = rig(late_rpdo_limit=0, lockstep=True)
-    cfg = r.cfg
     storm_bus = can.Bus(interface=can_interface, channel=can_channel)
     r.extra.append(storm_bus)
     n_frames = int(STORM_RATE * STORM_SECONDS)
+    sent, cycles = _storm_while_cycling(r, storm_bus, n_frames, STORM_RATE, 0.02)
+    assert sent["n"] + sent["refused"] == n_frames and sent["n"] >= 0.95 * n_frames
+    # the premise, against the master's own pace in the same run (a loaded machine sends fewer frames a
+    # second and cycles less often): a storm of many random frames in every cycle of the master
+    assert cycles > 0 and sent["n"] / cycles >= 20, (sent, cycles)
+    _survived_the_storm(r, sent)
+
+
+def _storm_while_cycling(r: Rig, storm_bus: can.BusABC, n_frames: int, rate: float, pace: float
+                         ) -> tuple[dict, int]:
+    """``n_frames`` storm frames at ``rate`` a second from ``storm_bus`` while the master cycles (zero torque,
+    ``pace`` s between cycles); what was sent (``n``, ``refused``, ``t``) and the master's cycles."""
     sent = {"n": 0, "refused": 0, "t": 0.0}
     done = threading.Event()
 
     def storm() -> None:
         rng = random.Random(20240611)
         t0 = time.perf_counter()
-        for i, msg in enumerate(_storm_frames(rng, cfg, n_frames)):
-            ahead = t0 + i / STORM_RATE - time.perf_counter()
+        for i, msg in enumerate(_storm_frames(rng, r.cfg, n_frames)):
+            ahead = t0 + i / rate - time.perf_counter()
             if ahead > 0.001:
                 time.sleep(ahead)
             try:
@@ -807,14 +859,17 @@ def test_storm_of_random_frames(rig, can_interface, can_channel):
     while not done.is_set():                            # the master cycles at a low rate, zero torque
         r.cycle(torque_permille=0, budget=0.02)
         cycles += 1
-        time.sleep(0.02)
+        time.sleep(pace)
     th.join()
     print(f"storm: {sent['n']} frames in {sent['t']:.1f} s ({sent['n'] / sent['t']:.0f} frames/s), "
           f"{sent['refused']} refused; master cycles {cycles}; plant {r.sim.counters().summary()}")
-    assert sent["n"] + sent["refused"] == n_frames and sent["n"] >= 0.95 * n_frames
-    # the premise, against the master's own pace in the same run (a loaded machine sends fewer frames a
-    # second and cycles less often): a storm of many random frames in every cycle of the master
-    assert cycles > 0 and sent["n"] / cycles >= 20, (sent, cycles)
+    return sent, cycles
+
+
+def _survived_the_storm(r: Rig, sent: dict) -> None:
+    """After a storm: every node still there (device type, identity), no torque beyond the master's zero,
+    the plant's handlers without error and the bad frames seen as such, the drives still enabled."""
+    cfg = r.cfg
     for n in (1, 2, 3, 4):
         assert r.sdo_int(n, 0x1000) == (0x00040191 if n == 4 else 0x00020192)
         assert r.sdo_int(n, 0x1018, 1) != 0
@@ -826,3 +881,20 @@ def test_storm_of_random_frames(rig, can_interface, can_channel):
     for _ in range(3):
         fb = r.cycle()
     assert fb.complete and all(state(int(sw)) is State.OPERATION_ENABLED for sw in fb.statusword)
+
+
+def test_storm_of_random_frames_at_the_machines_pace(rig, can_interface, can_channel):
+    """test_storm_of_random_frames on any bus: the storm's rate and the master's pace both scaled by the
+    emulator's slowdown (vcan_tests/emulation.py), so that its premise -- many random frames in every cycle of
+    the master -- holds where Python runs slower; the nodes' behaviour is asserted as there."""
+    r = rig(late_rpdo_limit=0, lockstep=True)
+    for n in (1, 2, 3, 4):      # what is asked after the storm is an answer, not its speed
+        r.network[n].sdo.RESPONSE_TIMEOUT = answer_timeout_s(0.5)
+    storm_bus = can.Bus(interface=can_interface, channel=can_channel)
+    r.extra.append(storm_bus)
+    rate = STORM_RATE / SLOWDOWN
+    n_frames = int(rate * 2.0)                          # 2 s of storm at the scaled rate
+    sent, cycles = _storm_while_cycling(r, storm_bus, n_frames, rate, 0.02 * SLOWDOWN)
+    assert sent["n"] + sent["refused"] == n_frames and sent["n"] >= 0.95 * n_frames
+    assert cycles > 0 and sent["n"] / cycles >= 20, (sent, cycles)
+    _survived_the_storm(r, sent)

@@ -18,7 +18,7 @@ import pytest
 from fivebar_hil.cli import main
 from fivebar_hil.commands.modes import _Beam, _result
 from fivebar_hil.config import load_config
-from fivebar_hil.sim import simulate, write_run_dir
+from fivebar_hil.runners.sim import simulate, write_run_dir
 
 BASE = load_config()
 
@@ -101,16 +101,24 @@ def test_identify_on_the_bus_less_path(tmp_path, capsys, chirp_runs, scale) -> N
     assert load_config(written).beam.ei == pytest.approx(res["ei"], rel=1e-12)
 
 
+def _residual_or_inf(summary: dict) -> float:
+    return summary["residual_vibration_rms_m"] if summary["move_finished"] else math.inf
+
+
 @pytest.mark.parametrize("scale", [0.7, 1.3])
 def test_the_written_config_damps_as_well_as_the_true_one(tmp_path, capsys, chirp_runs, scale) -> None:
     plant = _plant(scale)
     _, written = _identify_cli(chirp_runs(scale), tmp_path, capsys)
     seeds = (7, 8, 9, 10)
-    mine = np.array([simulate(written, plant_config=plant, seed=s).summary["residual_vibration_rms_m"]
+    # the fixed design (--controller lqi) is the one that needs the identified description: the default estimates
+    # the stiffness on line
+    kw = {"controller": "lqi"}
+    mine = np.array([simulate(written, plant_config=plant, seed=s, **kw).summary["residual_vibration_rms_m"]
                      for s in seeds])
-    true = np.array([simulate(plant, seed=s).summary["residual_vibration_rms_m"] for s in seeds])
-    nominal = np.array([simulate(BASE, plant_config=plant, seed=s).summary["residual_vibration_rms_m"]
-                        for s in seeds])
+    true = np.array([simulate(plant, seed=s, **kw).summary["residual_vibration_rms_m"] for s in seeds])
+    # the nominal description may not finish the move on this plant (EI 0.7: it stops on the gauge at full scale):
+    # that is damping worse than any residual
+    nominal = np.array([_residual_or_inf(simulate(BASE, plant_config=plant, seed=s, **kw).summary) for s in seeds])
     spread = np.std(true, ddof=1) / math.sqrt(len(seeds))
     assert mine.mean() <= true.mean() + 2 * spread, (mine, true)
     # and identification matters: the nominal description on this plant damps worse

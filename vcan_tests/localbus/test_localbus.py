@@ -1,4 +1,4 @@
-"""The ``local`` bus (fivebar_hil/localbus.py): frames between handles and processes of this machine."""
+"""The ``local`` bus (fivebar_hil/machine/localbus.py): frames between handles and processes of this machine."""
 import os
 import signal
 import socket
@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fivebar_hil.cli import main
-from fivebar_hil.localbus import LocalBus, decode, encode
+from fivebar_hil.machine.localbus import LocalBus, decode, encode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -79,6 +79,29 @@ def test_every_member_gets_every_other_members_frames(channel):
             assert ids == [0x100 + j for j in range(3) if j != i]
     finally:
         for bus in buses:
+            bus.shutdown()
+
+
+def test_a_member_read_late_gets_every_senders_backlog_in_the_order_it_was_sent(channel):
+    """A reader that was busy while two members sent (one of them several frames, as a drive answers a SYNC with
+    several TPDOs, then the other: the next SYNC) gets them in the order they were sent, whichever connection
+    they queued on: the next SYNC after the answers to the one before."""
+    a, b, reader = _bus(channel), _bus(channel), _bus(channel)
+    try:
+        for bus in (a, b):                       # the reader accepts both members first
+            bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b""))
+        assert sorted(m.arbitration_id for m in _all(reader)) == [0x7FF, 0x7FF]
+        order = []
+        for k in range(3):
+            b.send(can.Message(arbitration_id=0x080, is_extended_id=False, data=b""))     # SYNC k
+            order.append(0x080)
+            for cob in (0x181, 0x281, 0x381, 0x481):                                    # its answers
+                a.send(can.Message(arbitration_id=cob, is_extended_id=False, data=bytes([k])))
+                order.append(cob)
+        got = [m.arbitration_id for m in _all(reader)]
+        assert got == order, got
+    finally:
+        for bus in (a, b, reader):
             bus.shutdown()
 
 

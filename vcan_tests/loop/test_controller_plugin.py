@@ -1,4 +1,5 @@
-"""Bring your own controller: the README's example, the registry, the [controller] table, the loop's checks."""
+"""Bring your own controller: the documented example (docs/controllers.md), the registry, the [controller] table,
+the loop's checks."""
 import ast
 import csv
 import json
@@ -21,8 +22,8 @@ P = 1.0 / 500.0
 
 
 def _readme_controller() -> str:
-    text = (ROOT / "README.md").read_text()
-    section = text.split("## Bring your own controller", 1)[1].split("\n## ", 1)[0]
+    text = (ROOT / "docs" / "controllers.md").read_text()
+    section = text.split("# Bring your own controller", 1)[1].split("\n## ", 1)[0]
     blocks = re.findall(r"```python\n(.*?)```", section, flags=re.S)
     assert len(blocks) == 1, "the section shows exactly one python block"
     return blocks[0]
@@ -46,7 +47,7 @@ def _rows(d):
 
 
 def test_readme_controller_runs_and_commands_its_law(tmp_path, monkeypatch):
-    """The README's block saved as a module runs with --controller module:Class; the torques are its PD law."""
+    """The documented block saved as a module runs with --controller module:Class; the torques are its PD law."""
     src = _readme_controller()
     (tmp_path / "my_pd.py").write_text(src)
     monkeypatch.chdir(tmp_path)                     # found in the current directory, as the README says
@@ -127,13 +128,13 @@ def test_misbehaving_controller_stops_safely_with_the_reason(tmp_path, monkeypat
 
 
 @pytest.mark.parametrize("spec, needle", [
-    ("no-such-controller", "not a registered controller (default, pd-gravity"),
+    ("no-such-controller", "not a registered controller (default, lqi, pd-gravity"),
     ("no_such_module:X", "no module named 'no_such_module'"),
     ("controllers.standard:Nope", "module 'controllers.standard' has no attribute 'Nope'"),
     ("controllers.standard:", "expected module:Class"),
 ])
 def test_bad_controller_spec_one_line_exit_2_before_the_bus(tmp_path, monkeypatch, capsys, spec, needle):
-    from fivebar_hil import session as session_mod
+    from fivebar_hil.runners import session as session_mod
 
     def no_bus(self):
         raise AssertionError("the bus must not be opened")
@@ -166,7 +167,7 @@ def test_bad_controller_parameters_from_the_toml_one_line(tmp_path, capsys):
 
 def test_controller_table_and_option(tmp_path):
     from controllers.standard import DampedRigidController, JointPDController
-    from fivebar_hil.session import Session, SessionOptions
+    from fivebar_hil.runners.session import Session, SessionOptions
 
     cfg = tmp_path / "robot.toml"
     cfg.write_text('base = "fivebar"\n[controller]\nname = "pd-gravity"\nbandwidth_hz = 1.5\n')
@@ -185,14 +186,30 @@ def test_builtin_controllers_registered_through_entry_points():
     """The registry is the installed distribution's entry points, as pyproject.toml declares them."""
     import tomllib
 
-    from fivebar_hil.control import ENTRY_POINT_GROUP, registered_controllers, resolve_controller
+    from fivebar_hil.control.registry import ENTRY_POINT_GROUP, registered_controllers, resolve_controller
 
     declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"][ENTRY_POINT_GROUP]
     eps = registered_controllers()
     assert {k: v.value for k, v in eps.items()} == declared
+    from controllers.adaptive import AdaptiveDampedController
+    from controllers.standard import DampedRigidController, JointPDController
+
+    assert resolve_controller("default") is AdaptiveDampedController
+    assert resolve_controller("lqi") is DampedRigidController
+    assert resolve_controller("pd-gravity") is JointPDController
+
+
+def test_builtin_names_resolve_from_the_package_itself(monkeypatch):
+    """The package's own names do not depend on the installed entry-point table (a stale one cannot shadow them)."""
+    import fivebar_hil.control.registry as control
+    from controllers.adaptive import AdaptiveDampedController
     from controllers.standard import DampedRigidController
 
-    assert resolve_controller("default") is DampedRigidController
+    monkeypatch.setattr(control, "_LOADED", {})
+    monkeypatch.setattr(control, "registered_controllers", lambda: {})       # no distribution registers anything
+    assert set(control.BUILTIN_CONTROLLERS) == {"default", "lqi", "pd-gravity"}
+    assert control.resolve_controller("default") is AdaptiveDampedController
+    assert control.resolve_controller("lqi") is DampedRigidController
 
 
 def test_controllers_import_nothing_from_the_harness():
@@ -244,7 +261,7 @@ def test_stale_cycles_go_to_the_controllers_stale(tmp_path, monkeypatch):
 
 
 def test_timing_takes_the_controller_option(tmp_path, monkeypatch, capsys):
-    from fivebar_hil import session as session_mod
+    from fivebar_hil.runners import session as session_mod
 
     def no_bus(self):
         raise AssertionError("the bus must not be opened")
@@ -278,7 +295,7 @@ class Bang(ControllerBase):
 def test_torque_at_the_limit_too_long_stops_on_the_same_cycle_with_and_without_the_bus(tmp_path, monkeypatch):
     """0.2 s (100 cycles at 500 Hz) at a drive's limit stops the run: in `run` over the CAN stack and in the
     bus-less simulation of sweeps, on cycle 100 + 99."""
-    from fivebar_hil.sim import simulate
+    from fivebar_hil.runners.sim import simulate
 
     (tmp_path / "bang.py").write_text(BANG)
     monkeypatch.chdir(tmp_path)
@@ -295,15 +312,19 @@ def test_torque_at_the_limit_too_long_stops_on_the_same_cycle_with_and_without_t
 
 def test_a_registered_controller_is_looked_up_once_per_process(monkeypatch):
     """The entry-point scan (~10 ms) runs for the first lookup of a name, not for every run of a sweep."""
-    import fivebar_hil.control as control
+    from importlib import metadata
+
+    import fivebar_hil.control.registry as control
     from controllers.standard import JointPDController
 
     monkeypatch.setattr(control, "_LOADED", {})
     calls = []
-    real = control.registered_controllers
-    monkeypatch.setattr(control, "registered_controllers", lambda: calls.append(1) or real())
-    assert control.resolve_controller("pd-gravity") is JointPDController
-    assert control.resolve_controller(" pd-gravity ") is JointPDController
+    ep = metadata.EntryPoint("other-pd", "controllers.standard:JointPDController", control.ENTRY_POINT_GROUP)
+    monkeypatch.setattr(control, "registered_controllers", lambda: calls.append(1) or {"other-pd": ep})
+    assert control.resolve_controller("other-pd") is JointPDController
+    assert control.resolve_controller(" other-pd ") is JointPDController
+    assert calls == [1]
+    assert control.resolve_controller("pd-gravity") is JointPDController    # a built-in name: no scan
     assert calls == [1]
     with pytest.raises(control.InputError, match="not a registered controller"):
         control.resolve_controller("no-such-controller")
@@ -337,7 +358,7 @@ class Ahead(JointPDController):
 def test_ahead_runs_after_the_cycles_rpdos_with_the_next_steps_reference(tmp_path, monkeypatch):
     """In a run the controller's ahead comes after the cycle's RPDOs are sent and before the next SYNC, with the
     reference the next step receives; one raising there stops the robot with the reason in one line."""
-    from fivebar_hil import hardware
+    from fivebar_hil.cycle import canopen_port as hardware
 
     (tmp_path / "aheadctl.py").write_text(AHEAD)
     monkeypatch.chdir(tmp_path)

@@ -39,6 +39,10 @@ READY_S, RUN_S = (timeout_s(60.0), timeout_s(75.0)) if EMULATED else (240.0, 600
 
 
 def _external_run(can_interface, can_channel, cross_process, *run_args):
+    """The command (``--command run|timing``, default run) against the plant as its own process; without the run
+    directory's extra files (MDF4, MCAP, DBC: their own tests), which under emulation cost a process of their own
+    beside the real-time run."""
+    run_args = (*run_args, "--no-extra-files")
     py = [sys.executable, SCRIPT, "--ready-timeout", str(READY_S), "--run-timeout", str(RUN_S)]
     if cross_process:
         cmd = py + ["--interface", can_interface, "--channel", can_channel, *run_args]
@@ -63,6 +67,9 @@ RATE, SECONDS, MISSING = (20, 4, 10) if EMULATED else (100, 2, 3)
 #: heartbeat consumer time of master and drives (ms): the default 300 ms supervises a real machine; in the VM
 #: as long as a virtual CPU of the emulator may stand still while the other runs on
 CONSUMER_MS = consumer_ms()
+#: the bound of the hold's tracking RMS (rad): about 25 and 10 times what a hold gives at RATE on the host and in
+#: the VM (test_run_against_plant_process)
+HOLD_RMS_RAD = 2e-3 if EMULATED else 5e-4
 
 
 def plant_args(rate_hz: float) -> list[str]:
@@ -107,6 +114,26 @@ def _heartbeat_gaps(run_dir):
             "syncs": len(syncs), "longest_sync_gaps": sync_gaps}
 
 
+def _counts(summary: dict) -> dict:
+    """The run's counts of cycles that did not go as planned."""
+    keys = ("cycles", "stop_time_s", "loop_start_s", "deadline_misses", "held_cycles", "skipped_syncs",
+            "malformed_frames", "wall_s")
+    return {k: summary.get(k) for k in keys}
+
+
+def _last_cycles(run_dir, n: int = 12) -> list[str]:
+    """The last ``n`` rows of the run's cycles.csv (cycle, timing, joint 2 and the statuswords), for a failure."""
+    import csv
+    path = next(run_dir.rglob("cycles.csv"), None)
+    if path is None:
+        return ["no cycles.csv"]
+    cols = ("cycle", "sync_lateness_us", "feedback_latency_us", "miss", "held", "q2", "qd2", "tau2", "q3", "tau3",
+            "strain", "statusword2")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [" ".join(f"{c}={r.get(c, '')}" for c in cols) for r in rows[-n:]]
+
+
 def test_run_against_plant_process(can_interface, can_channel, cross_process, tmp_path):
     out = _external_run(can_interface, can_channel, cross_process, "--rate", str(RATE), "--duration", str(SECONDS),
                         "--trajectory", "hold", "--log-dir", str(tmp_path / "run"),
@@ -115,11 +142,15 @@ def test_run_against_plant_process(can_interface, can_channel, cross_process, tm
     assert s is not None, out
     if out["run_rc"] != 0 or s["stopped_by"] != "completed":
         print(json.dumps({"plant_stderr": out["plant_stderr"], "run_stderr": out["run_stderr"][-600:],
-                          "can.log": _heartbeat_gaps(tmp_path / "run")}, indent=1))
+                          "can.log": _heartbeat_gaps(tmp_path / "run"), "counts": _counts(s),
+                          "last cycles": _last_cycles(tmp_path / "run")}, indent=1))
     assert out["run_rc"] == 0 and s["stopped_by"] == "completed", out
     assert s["cycles"] == RATE * SECONDS
-    # holding still against gravity, over the bus, from another process
-    assert s["tracking_rms_rad"][1] < 0.02 and s["tracking_rms_rad"][2] < 0.02, s
+    # holding still against gravity, over the bus, from another process: the hold's tracking error is about
+    # 0.02 mrad at 100 Hz on the host and 0.2 mrad at 20 Hz (measured 2026-12-25); the bound, 25 and 10 times
+    # that, catches a loop that holds badly (half the gravity compensation: 1 mrad), which the former 20 mrad
+    # let through
+    assert max(s["tracking_rms_rad"]) < HOLD_RMS_RAD, s
     # no plant truth across processes
     assert "residual_vibration_rms_m" not in s
     assert out["plant_rc"] == 0, out
@@ -135,7 +166,10 @@ def test_timing_against_plant_process(can_interface, can_channel, cross_process,
     assert rep is not None, out
     assert out["run_rc"] in (0, 1), out            # the verdict depends on the machine; the measurement runs
     assert rep["conditions"]["stopped_by"] == "completed", rep
-    assert rep["samples"] == RATE * SECONDS
+    # every cycle is in the report; a SYNC the loop came too late for (an emulator stall) is a cycle without a
+    # sample and a deadline miss
+    assert rep["cycles"] == RATE * SECONDS and rep["samples"] + rep["skipped_syncs"] == RATE * SECONDS, rep
+    assert rep["skipped_syncs"] <= rep["deadline_misses"], rep
     assert rep["conditions"]["interface"] != "virtual (embedded plant)"
     fb = rep["metrics"]["feedback_latency_us"]
     cmd = rep["metrics"]["command_latency_us"]

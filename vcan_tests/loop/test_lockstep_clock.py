@@ -76,14 +76,27 @@ def test_heartbeat_stop_stops_at_the_same_sync_within_consumer_time_plus_one_per
     assert injected[0]["kind"] == "heartbeat-stop" and injected[0]["t"] == pytest.approx(at, abs=1e-9)
 
 
-@pytest.mark.parametrize("fault", [
-    "node-crash:node=3:at=0.8",
-    "emcy:node=1:code=0x2310:at=0.5",
+#: period of the default robot's loop (s)
+PERIOD = 0.002
+
+
+@pytest.mark.parametrize("fault, reason, stop_s", [
+    # a silent node: its TPDOs miss from the cycle at 0.8 s on; the third missing cycle in a row (the default
+    # --max-missing-cycles) stops the run, two periods later
+    ("node-crash:node=3:at=0.8", "feedback unusable for 3 cycle(s) in a row: node3.", 0.8 + 2 * PERIOD),
+    # the master stops at the EMCY, in the cycle it is sent in
+    ("emcy:node=1:code=0x2310:at=0.5",
+     "node 1: EMCY 0x2310 continuous over-current (device output side), error register 0x01", 0.5),
 ])
-def test_other_faults_repeat_exactly(tmp_path, fault):
+def test_other_faults_repeat_exactly(tmp_path, fault, reason, stop_s):
     runs = _three(tmp_path, "--duration", "1.5", "--fault", fault)
     _same(runs)
-    assert runs[0][0] == 1 and runs[0][1]["stop_time_s"] is not None
+    rc, s, _ = runs[0]
+    # the stop's reason and its SYNC (stop time and cycle count on the SYNC clock), not only that it stopped:
+    # catches a fault acted on late or early, or taken for another
+    assert rc == 1 and s["stopped_by"].startswith(reason), s["stopped_by"]
+    assert s["stop_time_s"] == pytest.approx(stop_s, abs=1e-9), s
+    assert s["cycles"] == round((stop_s - s["loop_start_s"]) / PERIOD), s
 
 
 def test_fault_free_run_repeats_exactly_with_the_heartbeats_on_the_sync_count(tmp_path):

@@ -1,4 +1,6 @@
-"""The controller designed on the simplified model, closed around the FULL model, over the workspace.
+"""The LQI (``--controller lqi``) designed on the simplified model, closed around the FULL model, over the workspace.
+
+The adaptive default controller's analysis: ``test_stability_adaptive.py``.
 
 The workspace the default limits allow keeps link 4 at least delta = 15 degrees from
 vertical (q3 >= pi/2 + 15 deg), the paper's condition for dropping M12, M13.
@@ -8,10 +10,10 @@ import math
 import pytest
 
 from controllers.trajectory import named_trajectory
+from fivebar_hil.analysis.stability import closed_loop_radius, sweep
 from fivebar_hil.config import load_config
-from fivebar_hil.control import build_host
-from fivebar_hil.design import design_loop
-from fivebar_hil.stability import closed_loop_radius, sweep
+from fivebar_hil.control.design import design_loop
+from fivebar_hil.control.host import build_host
 
 DELTA = math.radians(15)
 
@@ -20,7 +22,7 @@ DELTA = math.radians(15)
 def setup():
     cfg = load_config()
     design = design_loop(cfg)
-    return cfg, design, build_host(cfg, design, named_trajectory("hold", cfg))
+    return cfg, design, build_host(cfg, design, named_trajectory("hold", cfg), "lqi")
 
 
 def test_default_workspace_keeps_delta_from_vertical(setup):
@@ -41,13 +43,15 @@ def test_radius_detects_instability(setup):
     cfg, design, mgr = setup
     q2, q3 = 0.75, 2.4
     good = closed_loop_radius(cfg, design, mgr, q2, q3).radius
-    table = design.damping.gains.table
-    saved = table.copy()
+    tables = mgr.controller.setup.joint1.blend.extra["k"].table     # the LQI's gains over the grid
+    saved = tables.copy()
     try:
-        table[..., 1:design.damping.n] *= -3.0
+        tables[..., 1:design.modes.n_modes + 1] *= -3.0
+        mgr.blend.add({})                                            # the blend taken anew from the tables
         bad = closed_loop_radius(cfg, design, mgr, q2, q3).radius
     finally:
-        table[...] = saved
+        tables[...] = saved
+        mgr.blend.add({})
     assert good < 1.0 < bad
 
 
@@ -61,7 +65,7 @@ def test_full_nonlinear_plant_damped_at_workspace_corners(tmp_path, capsys, q2, 
     f = tmp_path / "corner.toml"
     f.write_text(f'base = "fivebar"\n[[joints]]\ninitial_position = 0.0\n[[joints]]\ninitial_position = {q2}\n'
                  f'[[joints]]\ninitial_position = {q3}\n')
-    rc = main(["run", "--config", str(f), "--trajectory", "step-q1", "--json", "--no-plots",
+    rc = main(["run", "--config", str(f), "--trajectory", "step-q1", "--json", "--no-plots", "--controller", "lqi",
                "--log-dir", str(tmp_path / "run")])
     s = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and s["stopped_by"] == "completed"

@@ -6,7 +6,7 @@ tip-body and hub-inertia frequency equations.
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import pytest

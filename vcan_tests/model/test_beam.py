@@ -9,8 +9,7 @@ from scipy.integrate import quad_vec
 from scipy.optimize import brentq
 
 from fivebar_hil.config import BeamParams
-from fivebar_hil.model.beam import (BeamModes, clamped_free_modes, clamped_free_roots, modes_for,
-                                    pinned_free_roots)
+from fivebar_hil.model.beam import BeamModes, clamped_free_modes, clamped_free_roots, modes_for, pinned_free_roots
 
 # the default strip: 0.5 m x 50 mm x 2 mm aluminium
 STRIP = BeamParams()

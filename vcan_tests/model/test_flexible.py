@@ -20,6 +20,7 @@ from fivebar_hil.model.beam import modes_for
 from fivebar_hil.model.flexible import FlexibleFiveBar
 from fivebar_hil.model.integrate import simulate, step_rk4
 from fivebar_hil.model.rigid import RigidFiveBar
+from vcan_tests import smoke
 
 
 @pytest.fixture(scope="module")
@@ -360,9 +361,9 @@ def test_generated_module_is_up_to_date():
 
 @pytest.mark.benchmark
 @pytest.mark.parametrize("simplified", [False, True])
-def test_benchmark_ten_seconds_three_modes(cfg, simplified):
+def test_benchmark_ten_seconds_three_modes(cfg, simplified, benchmark_smoke):
     """CPU time of 10 s of simulated time, 3 modes, 2 ms cycle, RK4 with 1, 2 and 4 substeps,
-    torques from a joint PD recomputed every cycle (printed, not asserted)."""
+    torques from a joint PD recomputed every cycle (printed, not asserted; smoke mode: 0.2 s simulated)."""
     import time
 
     model = FlexibleFiveBar(cfg, 3, simplified=simplified)
@@ -375,10 +376,16 @@ def test_benchmark_ten_seconds_three_modes(cfg, simplified):
     x0 = np.zeros(2 * n)
     x0[:3] = (0.0, 0.785398, 2.356194)
     name = "simplified" if simplified else "full"
+    seconds, dt = (0.2 if benchmark_smoke else 10.0), 0.002
+    steps = int(round(seconds / dt))
     for substeps in (1, 2, 4):
         t0 = time.process_time()
-        _, X = simulate(model, x0, pd, 10.0, 0.002, substeps)
+        _, X = simulate(model, x0, pd, seconds, dt, substeps)
         cpu = time.process_time() - t0
         assert np.all(np.isfinite(X))
-        print(f"\n{name} model, 3 modes, 10 s at 2 ms x {substeps} RK4 substeps: {cpu:.3f} s CPU, "
-              f"{10.0 / cpu:.1f}x real time, {cpu / (5000 * substeps) * 1e6:.1f} us per RK4 step")
+        if benchmark_smoke:
+            assert X.shape == (steps + 1, 2 * n), X.shape
+            smoke.figures(f"{name} x {substeps}: CPU s, real-time factor, us per step",
+                          [cpu, seconds / cpu, cpu / (steps * substeps) * 1e6], (3,))
+        print(f"\n{name} model, 3 modes, {seconds:g} s at 2 ms x {substeps} RK4 substeps: {cpu:.3f} s CPU, "
+              f"{seconds / cpu:.1f}x real time, {cpu / (steps * substeps) * 1e6:.1f} us per RK4 step")

@@ -47,7 +47,7 @@ def test_compiled_steps_equal_the_python_kernel_bit_for_bit(options):
 
 
 def test_the_plant_mechanics_use_it_and_a_simulation_is_unchanged(monkeypatch):
-    from fivebar_hil.sim import simulate
+    from fivebar_hil.runners.sim import simulate
 
     cfg = load_config(None)
     assert make_mechanics(cfg).model.compiled

@@ -9,8 +9,7 @@ import pytest
 from fivebar_hil.config import load_config
 from fivebar_hil.model.flexible import FlexibleFiveBar
 from fivebar_hil.model.rigid import RigidFiveBar
-from fivebar_hil.model.simplification import (NEAR_VERTICAL, PICK_AND_PLACE, compare_responses,
-                                              near_vertical_study)
+from fivebar_hil.model.simplification import NEAR_VERTICAL, PICK_AND_PLACE, compare_responses, near_vertical_study
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,17 @@ import pytest
 
 from fivebar_hil.config import load_config
 from fivebar_hil.model.beam import clamped_free_modes, clamped_free_roots, pinned_free_roots
-from fivebar_hil.model.single_link import (OUTPUTS, clamped_free_hz, exact_frequencies_hz, exact_roots,
-                                           natural_frequencies_hz, pinned_free_hz, single_link_matrices,
-                                           single_link_ss, single_link_ss_from_config)
+from fivebar_hil.model.single_link import (
+    OUTPUTS,
+    clamped_free_hz,
+    exact_frequencies_hz,
+    exact_roots,
+    natural_frequencies_hz,
+    pinned_free_hz,
+    single_link_matrices,
+    single_link_ss,
+    single_link_ss_from_config,
+)
 
 CFG = load_config("single_link")
 B = CFG.beam

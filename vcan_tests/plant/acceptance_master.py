@@ -33,8 +33,7 @@ import traceback
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from canopen_master import (DRIVE_EDS, GAUGE_EDS, HEARTBEAT, NMT_RESET_NODE, NMT_START, Master,  # noqa: E402
-                            plant_command, sw_state)
+from canopen_master import DRIVE_EDS, GAUGE_EDS, HEARTBEAT, NMT_RESET_NODE, NMT_START, Master, plant_command, sw_state  # noqa: E402
 
 DRIVES = (1, 2, 3)
 GAUGE = 4

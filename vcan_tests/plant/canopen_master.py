@@ -14,8 +14,8 @@ import sys
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import can
 import canopen
@@ -180,7 +180,7 @@ class Master:
     def close(self) -> None:
         self.network.disconnect()
 
-    def __enter__(self) -> "Master":
+    def __enter__(self) -> Master:
         return self
 
     def __exit__(self, *exc: object) -> None:

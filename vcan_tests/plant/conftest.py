@@ -14,8 +14,8 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
 
 import can
 import pytest
@@ -46,6 +46,8 @@ class PlantHandle:
         if self.sim is not None:
             self.sim.stop()
             self.bus.shutdown()
+            left = [t.name for t in getattr(self.sim, "_threads", ()) if t.is_alive()]
+            assert not left, f"the plant's threads still run after stop(): {left}"
             self.result = {k: float(v) for k, v in self.sim.counters().as_dict().items()}
             return self.result
         assert self.proc is not None
@@ -55,7 +57,7 @@ class PlantHandle:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-            raise AssertionError("the plant did not stop on SIGTERM")
+            raise AssertionError("the plant did not stop on SIGTERM") from None
         self._reader.join(timeout=5)
         assert rc == 0, f"plant exited with {rc}: {self.stderr[-5:]}"
         stopped = [ln for ln in self.stderr if ": stopped:" in ln]
@@ -117,15 +119,20 @@ def plant_factory(can_interface: str, can_channel: str, cross_process: bool
         handles.append(h)
         return h
     yield start
+    # a plant the test did not stop is stopped here; one that exits non-zero, prints no summary or leaves a
+    # thread running fails the test (after every plant is stopped), as it does when the test stops it itself
+    problems = []
     for h in handles:
         if h.result is None:
             try:
                 h.stop()
-            except AssertionError:
-                pass
+            except AssertionError as e:
+                problems.append(str(e))
         if h.proc is not None and h.proc.poll() is None:
             h.proc.kill()
             h.proc.wait()
+    if problems:
+        pytest.fail("plant teardown: " + "; ".join(problems))
 
 
 @pytest.fixture

@@ -18,7 +18,7 @@ def record(plant_factory, master_factory, seed):
         torque = 250 if 5 <= k < 30 else -120 if 30 <= k < 45 else 0
         m.send(RPDO1 + 1, rpdo1(cw, torque))
         m.sync(IDS)
-    m.node(1).sdo[0x1000].raw
+    _ = m.node(1).sdo[0x1000].raw
     stream = [(f.arbitration_id, bytes(f.data)) for f in m.log.since(mark) if f.arbitration_id in IDS]
     m.close()
     p.stop()
@@ -46,6 +46,7 @@ def _record_ahead(ahead: bool, ids, n: int = 60, between=None):
     import uuid
 
     from canopen_master import Master
+
     from conftest import start_plant
 
     ch = f"ahead-{uuid.uuid4().hex[:8]}"
@@ -65,7 +66,7 @@ def _record_ahead(ahead: bool, ids, n: int = 60, between=None):
                 between(k, m)
             marks.append(m.log.mark())
             m.sync([i for i in (TPDO1 + 1, TPDO1 + 4) if i in ids])
-        m.node(1).sdo[0x1000].raw
+        _ = m.node(1).sdo[0x1000].raw
         frames = m.log.since(0)
         stream, order = [], []
         for a, b in zip(marks, marks[1:] + [len(frames)]):

@@ -6,8 +6,8 @@ import configparser
 import canopen
 import pytest
 from canopen.objectdictionary import ODArray, ODRecord, ODVariable, datatypes
-
 from canopen_master import DRIVE_EDS, GAUGE_EDS
+
 from drivers import objects as o
 
 DRIVE_OBJECTS = [0x1000, 0x1001, 0x1005, 0x1006, 0x1007, 0x1016, 0x1017, 0x1018, 0x1400, 0x1401, 0x1600, 0x1601,
@@ -21,20 +21,50 @@ def _words(od, index):
     return [m[k].default for k in range(1, m[0].default + 1)]
 
 
+#: the standard's values, written here (not taken from drivers.objects): CiA 402 objects and their data types
+#: (CiA 402-2: 0x6040 controlword UNSIGNED16, 0x6041 statusword UNSIGNED16, 0x6064 position actual value
+#: INTEGER32, 0x606C velocity actual value INTEGER32, 0x6071 target torque INTEGER16, 0x6077 torque actual
+#: value INTEGER16); CiA 401: 0x6401 analogue input 16-bit INTEGER16
+STANDARD_TYPES = {0x6040: datatypes.UNSIGNED16, 0x6041: datatypes.UNSIGNED16, 0x6064: datatypes.INTEGER32,
+                  0x606C: datatypes.INTEGER32, 0x6071: datatypes.INTEGER16, 0x6077: datatypes.INTEGER16}
+#: CiA 301 device type 0x1000: profile number in bits 0-15, additional information above (CiA 402: 0x02 servo
+#: drive; CiA 401: bit 2 analogue inputs)
+DRIVE_DEVICE_TYPE = 402 | 0x02 << 16
+GAUGE_DEVICE_TYPE = 401 | 0x04 << 16
+
+
+def standard_layout(node_id: int) -> dict:
+    """The default PDOs of a drive, by the standard's rules: COB-IDs of the CiA 301 predefined connection set
+    (RPDO1 0x200 + node ID, RPDO2 0x300 + ID, TPDO1 0x180 + ID, TPDO2 0x280 + ID), synchronous (transmission
+    type 1) cyclic objects, each mapping word index << 16 | subindex << 8 | bits of the object's data type."""
+    return {
+        0x1400: (0x200 + node_id, 1, [0x6040_00_10, 0x6071_00_10]),          # controlword, target torque
+        0x1800: (0x180 + node_id, 1, [0x6041_00_10, 0x6064_00_20, 0x6077_00_10]),   # statusword, position, torque
+        0x1801: (0x280 + node_id, 1, [0x606C_00_20]),                        # velocity
+    }
+
+
 @pytest.mark.parametrize("node_id", [1, 3, 42])
 def test_drive_eds_defaults_are_the_default_layout(node_id):
+    # against the standard's values written above (a wrong COB-ID rule, size or type in drivers.objects and the
+    # EDS alike fails here), then against the harness's own tables (the two agree)
     od = canopen.import_od(DRIVE_EDS, node_id)
     for index in DRIVE_OBJECTS:
         assert index in od, f"0x{index:04X} missing"
-    assert od[0x1000].default == 0x00020192 == o.DEVICE_TYPE_DRIVE
-    assert od[0x1005].default == 0x80
-    assert od[0x6502].default >> 9 & 1 == 1
+    assert od[0x1000].default == DRIVE_DEVICE_TYPE == o.DEVICE_TYPE_DRIVE
+    assert od[0x1005].default == 0x80                    # CiA 301: COB-ID SYNC 0x080
+    assert od[0x6502].default >> 9 & 1 == 1              # CiA 402: bit 9 cyclic synchronous torque mode
+    for comm, (cob_id, trans, words) in standard_layout(node_id).items():
+        assert od[comm][1].default == cob_id and od[comm][2].default == trans, hex(comm)
+        assert _words(od, comm + 0x200) == words, hex(comm)
+    for index, data_type in STANDARD_TYPES.items():
+        assert od[index].data_type == data_type, hex(index)
     for i, spec in enumerate(o.drive_rpdos(node_id)):
         assert od[0x1400 + i][1].default == spec.cob_id
         assert od[0x1400 + i][2].default == spec.transmission_type
         assert _words(od, 0x1600 + i) == [e.word for e in spec.entries]
-    # RPDO2 exists for the shared layout, disabled by default
-    assert od[0x1401][1].default & (1 << 31)
+    # RPDO2 exists for the shared layout, disabled by default (bit 31 of its COB-ID), on the predefined ID
+    assert od[0x1401][1].default & (1 << 31) and od[0x1401][1].default & 0x7FF == 0x300 + node_id
     for i, spec in enumerate(o.drive_tpdos(node_id)):
         assert od[0x1800 + i][1].default == spec.cob_id
         assert od[0x1800 + i][2].default == spec.transmission_type
@@ -63,7 +93,7 @@ def test_gauge_eds():
     od = canopen.import_od(GAUGE_EDS, 4)
     for index in GAUGE_OBJECTS:
         assert index in od
-    assert od[0x1000].default == 0x00040191 == o.DEVICE_TYPE_GAUGE
+    assert od[0x1000].default == GAUGE_DEVICE_TYPE == o.DEVICE_TYPE_GAUGE
     spec = o.gauge_tpdos(4)[0]
     assert od[0x1800][1].default == spec.cob_id == 0x184
     assert _words(od, 0x1A00) == [e.word for e in spec.entries] == [0x64010110]

@@ -9,12 +9,18 @@ import pytest
 import scipy.linalg
 
 from fivebar_hil.config import load_config
+from fivebar_hil.devices import gauge_scaling, joint_scaling
 from fivebar_hil.model.beam import modes_for
 from fivebar_hil.model.single_link import single_link_matrices
-from fivebar_hil.plant.physics import (OSC_H_MAX, REAL_H_MAX, FiveBarMechanics, SingleLinkMechanics,
-                                       jacobian_rates, make_mechanics, substeps_for)
+from fivebar_hil.plant.physics import (
+    OSC_H_MAX,
+    REAL_H_MAX,
+    FiveBarMechanics,
+    SingleLinkMechanics,
+    make_mechanics,
+    substeps_for,
+)
 from fivebar_hil.plant.sensors import Encoder, StrainGauge, TorqueStage
-from fivebar_hil.devices import gauge_scaling, joint_scaling
 
 SINGLE = load_config("single_link")
 FIVEBAR = load_config("fivebar")
@@ -90,7 +96,7 @@ def test_single_link_friction_stops_it_and_strain_sign():
 def test_fivebar_energy_is_conserved_without_losses():
     m = FiveBarMechanics(FIVEBAR, friction=False, damping=False)
     e0 = sum(m.model.energy(m.state))
-    for k in range(250):
+    for _ in range(250):
         m.step(np.array([0.0, 0.0, 0.0]), DT)
     kin, pot = m.model.energy(m.state)
     assert kin > 0.1                            # it did fall
@@ -121,11 +127,33 @@ def test_substeps_bound_the_step():
                 assert rates[0] * h1 > OSC_H_MAX or rates[1] * h1 > REAL_H_MAX
 
 
+def reference_rates(f, x, n_tau: int = 3) -> tuple[float, float]:
+    """The (oscillatory, real) rates written here: the Jacobian of the right-hand side by Richardson-extrapolated
+    central differences (steps h and 2h, fourth order), its eigenvalues split into complex pairs and real ones."""
+    x0 = np.asarray(x, float)
+    zero = (0.0,) * n_tau
+
+    def central(j: int, h: float) -> np.ndarray:
+        e = np.zeros_like(x0)
+        e[j] = h
+        return (np.asarray(f((x0 + e).tolist(), *zero)) - np.asarray(f((x0 - e).tolist(), *zero))) / (2 * h)
+
+    cols = []
+    for j in range(len(x0)):
+        h = 5e-7 * max(1.0, abs(x0[j]))
+        cols.append((4 * central(j, h) - central(j, 2 * h)) / 3)
+    ev = np.linalg.eigvals(np.column_stack(cols))
+    pair = np.abs(ev.imag) > 1e-3 * np.abs(ev)
+    return max((abs(v) for v in ev[pair]), default=0.0), max((abs(v) for v in ev[~pair]), default=0.0)
+
+
 @pytest.mark.parametrize("cfg", [SINGLE, FIVEBAR], ids=["single_link", "fivebar"])
 def test_rates_are_the_modes_and_the_friction(cfg):
     m = make_mechanics(cfg)
     osc, real = m.rates
-    assert jacobian_rates(m._f, m.state.tolist()) == pytest.approx((osc, real))
+    # against a Jacobian and an eigenvalue split of the test's own (not jacobian_rates again, which m.rates is):
+    # catches a wrong difference quotient, column or eigenvalue classification in jacobian_rates
+    assert reference_rates(m._f, m.state.tolist()) == pytest.approx((osc, real), rel=1e-4)
     if cfg.kind == "single_link":
         # the oscillatory rate is the free link's highest natural frequency (exact eigenproblem K v = w^2 M v)
         modes = modes_for(cfg.beam)

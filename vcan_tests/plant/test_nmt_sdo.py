@@ -6,9 +6,10 @@ import time
 
 import pytest
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
-
 from canopen_master import GAUGE_EDS, HEARTBEAT, NMT_PREOP, NMT_RESET_COMM, NMT_RESET_NODE, NMT_START, NMT_STOP
+
 from fivebar_hil.config import load_config
+from vcan_tests.emulation import answer_timeout_s
 
 CFG = load_config("single_link")
 
@@ -31,7 +32,7 @@ def test_bootup_after_reset_node_and_reset_communication(plant_factory, master_f
             assert set(frames[:boot]) <= {b"\x7f"} and frames.count(b"\x00") == 1, frames
         # then PRE-OPERATIONAL heartbeats (producer time from the configuration)
         m.log.wait(lambda fs: any(f.arbitration_id == HEARTBEAT + 4 and bytes(f.data) == b"\x7f" for f in fs),
-                   mark, timeout=5 * CFG.bus.heartbeat_ms / 1000 + 2)
+                   mark, timeout=answer_timeout_s(5 * CFG.bus.heartbeat_ms / 1000 + 2))
 
 
 def test_heartbeat_shows_nmt_state_and_restarts_when_written(plant_factory, master_factory):
@@ -43,18 +44,26 @@ def test_heartbeat_shows_nmt_state_and_restarts_when_written(plant_factory, mast
     for command, state in ((NMT_START, 0x05), (NMT_STOP, 0x04), (NMT_PREOP, 0x7F)):
         mark = m.log.mark()
         m.nmt(command, 1)
-        m.log.wait(lambda fs: any(f.arbitration_id == HEARTBEAT + 1 and bytes(f.data) == bytes([state])
-                                  for f in fs), mark, timeout=3)
+        m.log.wait(lambda fs, state=state: any(f.arbitration_id == HEARTBEAT + 1 and bytes(f.data) == bytes([state])
+                                  for f in fs), mark, timeout=answer_timeout_s(3))
     # 20 ms: several heartbeats in the time the configured 100 ms would give one
     mark = m.log.mark()
-    m.log.wait(lambda fs: sum(f.arbitration_id == HEARTBEAT + 1 for f in fs) >= 4, mark, timeout=3)
+    m.log.wait(lambda fs: sum(f.arbitration_id == HEARTBEAT + 1 for f in fs) >= 4, mark,
+               timeout=answer_timeout_s(3))
     d.sdo[0x1017].raw = 0
-    d.sdo[0x1000].raw            # the write was handled before this answer
-    time.sleep(0.05)             # a heartbeat already queued when 0 was written may still arrive
+    _ = d.sdo[0x1000].raw            # the write was handled before this answer
+    time.sleep(answer_timeout_s(0.05))   # a heartbeat already queued when 0 was written may still arrive
     mark = m.log.mark()
-    time.sleep(0.3)
+    t0 = time.monotonic()
+    # the window: 15 of node 1's former 20 ms periods, and until the other node's heartbeat producer (the
+    # plant's same kind of timer) has sent 3 and node 1 has answered an SDO at the end -- a plant whose
+    # producers or receive thread did not run in the window fails here rather than pass for silence
+    m.log.wait(lambda fs: sum(f.arbitration_id == HEARTBEAT + 4 for f in fs) >= 3, mark,
+               timeout=answer_timeout_s(3 * 3 * CFG.bus.heartbeat_ms / 1000))
+    time.sleep(max(0.0, 0.3 - (time.monotonic() - t0)))
+    _ = d.sdo[0x1000].raw
     assert _heartbeats(m, 1, mark) == []
-    assert _heartbeats(m, 4, mark) != []   # the other node goes on
+    assert len(_heartbeats(m, 4, mark)) >= 3   # the other node goes on
 
 
 def test_sdo_identity_and_configuration(plant_factory, master_factory):
@@ -172,7 +181,7 @@ def test_stopped_node_ignores_sdo(plant_factory, master_factory):
     m.nmt(NMT_STOP, 1)
     d.sdo.RESPONSE_TIMEOUT = 0.3
     with pytest.raises(SdoCommunicationError):
-        d.sdo[0x1000].raw
+        _ = d.sdo[0x1000].raw
     assert m.node(4, GAUGE_EDS).sdo[0x1000].raw == 0x00040191     # node 4 was not addressed
     m.nmt(NMT_PREOP, 1)
     d.sdo.RESPONSE_TIMEOUT = 2.0

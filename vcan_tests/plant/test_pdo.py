@@ -5,8 +5,9 @@ import struct
 import time
 
 import can
+from canopen_master import GAUGE_EDS, NMT_START, RPDO1, SYNC, TPDO1, TPDO2, rpdo1, sw_state, tpdo1
 
-from canopen_master import (GAUGE_EDS, NMT_START, RPDO1, SYNC, TPDO1, TPDO2, rpdo1, sw_state, tpdo1)
+from vcan_tests.emulation import window_us
 
 DRIVE_TPDOS = (TPDO1 + 1, TPDO2 + 1)
 GAUGE_TPDO = TPDO1 + 4
@@ -15,7 +16,7 @@ ALL_TPDOS = DRIVE_TPDOS + (GAUGE_TPDO,)
 
 def barrier(m) -> None:
     """An SDO round trip: every frame sent before it has been handled by the plant (one receive thread)."""
-    m.node(1).sdo[0x1000].raw
+    _ = m.node(1).sdo[0x1000].raw
 
 
 def tpdo_frames(m, mark):
@@ -218,17 +219,19 @@ def test_sync_window_counts_late_rpdos(plant_factory, master_factory):
     p = plant_factory(config="single_link")
     m = master_factory()
     d = m.node(1)
-    d.sdo[0x1007].raw = 200_000              # 200 ms: generous, the test must not depend on the machine's speed
+    window = window_us(200_000)              # 200 ms on the host: generous, the test must not depend on the
+    d.sdo[0x1007].raw = window               # machine's speed (in the VM one stall longer)
+    late_s = window / 1e6 + 0.3
     m.nmt(NMT_START)
     m.sync([TPDO1 + 1])
     m.send(RPDO1 + 1, rpdo1(0x06))           # right after the SYNC: inside the window
     m.sync([TPDO1 + 1])
-    time.sleep(0.5)
-    m.send(RPDO1 + 1, rpdo1(0x07))           # half a second after it: late
+    time.sleep(late_s)
+    m.send(RPDO1 + 1, rpdo1(0x07))           # longer than the window after it: late
     sw, _, _ = tpdo1(m.sync([TPDO1 + 1])[TPDO1 + 1])
     assert sw_state(sw) == "SWITCHED ON"     # counted, still used
     d.sdo[0x1007].raw = 0                    # 0: no window
-    time.sleep(0.3)
+    time.sleep(late_s)
     m.send(RPDO1 + 1, rpdo1(0x07))
     m.sync([TPDO1 + 1])
     c = p.stop()

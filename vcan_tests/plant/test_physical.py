@@ -4,8 +4,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from canopen_master import GAUGE_EDS, NMT_START, RPDO1, TPDO1, TPDO2, rpdo1, sw_state, tpdo1, tpdo2
+
 from fivebar_hil.config import load_config
 
 FIVEBAR = load_config("fivebar")

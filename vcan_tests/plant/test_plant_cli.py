@@ -7,8 +7,8 @@ import subprocess
 import time
 
 import pytest
-
 from canopen_master import parse_summary, plant_command
+
 from fivebar_hil.cli import main
 
 

@@ -8,8 +8,8 @@ import time
 import can
 import numpy as np
 import pytest
-
 from canopen_master import NMT_RESET_COMM, NMT_START, RPDO1, TPDO1, TPDO2, Master, rpdo1, sw_state, tpdo1, tpdo2
+
 from fivebar_hil.config import load_config
 from fivebar_hil.plant.simulator import EMCY_SIMULATION_DIVERGED, PlantSimulator
 
@@ -45,7 +45,7 @@ def test_truth_is_what_the_sensors_sample(sim_and_master):
     m.nmt(NMT_START)
     m.enable([1])
     rad = 2 * math.pi / (SINGLE.drives[0].encoder_increments * SINGLE.drives[0].gear_ratio)
-    for k in range(30):
+    for _ in range(30):
         before = sim.truth()                    # the state the next SYNC samples
         m.send(RPDO1 + 1, rpdo1(0x0F, 200))
         got = m.sync([TPDO1 + 1, TPDO2 + 1])
@@ -64,12 +64,12 @@ def test_counters(sim_and_master):
     make, m = sim_and_master
     sim = make()
     m.nmt(NMT_START)
-    m.node(1).sdo[0x1000].raw
+    _ = m.node(1).sdo[0x1000].raw
     for _ in range(4):
         m.sync([TPDO1 + 4])
     m.send(RPDO1 + 1, b"\x01")
     m.network.bus.send(can.Message(arbitration_id=0x123, is_extended_id=True))
-    m.node(1).sdo[0x1000].raw
+    _ = m.node(1).sdo[0x1000].raw
     c = sim.counters()
     assert (c.syncs, c.tpdos, c.bootups, c.emcys, c.bad_frames, c.ignored_frames) == (4, 12, 2, 1, 1, 1)
     assert c.callback_errors == 0 and c.frames >= 8
@@ -82,7 +82,7 @@ def test_tpdo_delay_holds_the_tpdos_but_not_the_sdo_server(sim_and_master):
     make(tpdo_delay_us=delay * 1e6)
     m.nmt(NMT_START)
     d = m.node(1)
-    d.sdo[0x1000].raw
+    _ = d.sdo[0x1000].raw
     mark = m.log.mark()
     t0 = time.monotonic()
     m.send(0x080)
@@ -112,10 +112,12 @@ def test_inject_fault_and_divergence(sim_and_master):
     with pytest.raises(KeyError):
         sim.inject_fault(4, 0x1000)
 
-    def blow_up(tau, dt):
-        sim.mechanics.set_state([math.nan] * len(sim.mechanics.state))
+    advance = sim.mechanics.advance
+
+    def blow_up(t1, t2, t3, dt, held=()):
+        return advance(math.nan, t2, t3, dt, held)        # a torque that makes the state NaN
     good = sim.truth()
-    sim.mechanics.step = blow_up
+    sim.mechanics.advance = blow_up
     mark = m.log.mark()
     m.drive_cycle([1], 0x0F, 300)
     sim.truth()       # that SYNC's step is integrated when the next command arrives or the state is read

@@ -1,11 +1,11 @@
-"""One BLAS thread inside the harness's work (fivebar_hil/blas.py), the caller's setting back after it."""
+"""One BLAS thread inside the harness's work (fivebar_hil/machine/blas.py), the caller's setting back after it."""
 from __future__ import annotations
 
 import numpy as np  # noqa: F401 - loads numpy's BLAS
 import pytest
 import scipy.linalg  # noqa: F401 - and scipy's
 
-from fivebar_hil import blas
+from fivebar_hil.machine import blas
 
 threadpoolctl = pytest.importorskip("threadpoolctl")
 
@@ -26,7 +26,7 @@ def test_one_thread_inside_nested_blocks_and_the_setting_restored():
 
 
 def test_marked_functions_and_the_realtime_loop_run_with_one_thread():
-    from fivebar_hil.realtime import enter_realtime, leave_realtime
+    from fivebar_hil.machine.realtime import enter_realtime, leave_realtime
 
     seen = []
     probe = blas.with_one_blas_thread(lambda: seen.append(set(_threads())) or "done")

@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import fivebar_hil.control as control
-import fivebar_hil.runlog as runlog
+import fivebar_hil.control.host as control
 import fivebar_hil.plant.node as plant_node
-from fivebar_hil.control import REF_CHUNK
-from fivebar_hil.loop import log_columns
-from fivebar_hil.runlog import CycleLog, RunStats, plot_columns
-from fivebar_hil.session import Session, SessionOptions
+import fivebar_hil.records.runlog as runlog
+from fivebar_hil.control.host import REF_CHUNK
+from fivebar_hil.cycle.loop import log_columns
+from fivebar_hil.records.runlog import CycleLog, RunStats, plot_columns
+from fivebar_hil.runners.session import Session, SessionOptions
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -63,7 +63,7 @@ def test_rate_floor_of_the_single_link_is_its_first_mode(capsys, here):
 
 def test_rate_unstable_by_the_designs_own_check(capsys, here, monkeypatch):
     """Above the mode floor, the closed loop's spectral radius decides (10 Hz: over 1 at the initial pose)."""
-    import fivebar_hil.session as session
+    import fivebar_hil.runners.session as session
 
     monkeypatch.setattr(session, "MIN_RATE_PER_MODE", 1.0)
     cfg = here / "robot.toml"          # a consumer time long enough for 10 Hz: the rate check decides

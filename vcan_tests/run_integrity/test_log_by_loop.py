@@ -15,9 +15,9 @@ from pathlib import Path
 import can
 import numpy as np
 
-import fivebar_hil.runlog as runlog
-from fivebar_hil.loop import _between_cycles, log_columns
-from fivebar_hil.runlog import CycleLog, RunStats, plot_columns
+import fivebar_hil.records.runlog as runlog
+from fivebar_hil.cycle.loop import _between_cycles, log_columns
+from fivebar_hil.records.runlog import CycleLog, RunStats, plot_columns
 
 COLS = log_columns(3)
 INDEX = {c: i for i, c in enumerate(COLS)}
@@ -81,16 +81,28 @@ def test_the_loop_writes_what_the_writer_thread_would(tmp_path):
 
 def test_the_writer_thread_leaves_a_loops_log_alone(tmp_path):
     """by_loop, an hour's flush interval: rows below half the ring and more trace lines than wake a thread's log
-    (WAKE_LINES) stay for the loop; close() writes them all."""
+    (WAKE_LINES) stay for the loop; half the ring wakes the thread, which then writes them all."""
     log = _log(tmp_path / "log", True, flush_interval=3600.0, ring_rows=256)
     for k in range(127):
         log.record(_rows(1, k)[0])
     for k in range(runlog.WAKE_LINES + 10):
         log.on_message(_frame(k))
+    t0 = time.monotonic()
     time.sleep(0.3)                                     # time for a thread to write if it would
+    window = time.monotonic() - t0
     assert log.written == 0 and log.frames == 0
+    # ... and the writer thread was there to write: the 128th row (half the ring) wakes it, and it writes
+    # everything in a fraction of the window.  A writer thread that is gone or never runs leaves the log
+    # alone too; this is where it fails.
+    t1 = time.monotonic()
+    log.record(_rows(1, 127)[0])
+    while (log.written < 128 or log.frames < runlog.WAKE_LINES + 10) and time.monotonic() - t1 < 10.0:
+        time.sleep(0.001)
+    took = time.monotonic() - t1
+    assert log.written == 128 and log.frames == runlog.WAKE_LINES + 10, "the writer thread did not write"
+    assert took < window, f"the writer thread took {took:.3f} s to write, the window was {window:.3f} s"
     log.close()
-    assert log.written == 127 and log.frames == runlog.WAKE_LINES + 10
+    assert log.written == 128 and log.frames == runlog.WAKE_LINES + 10
     assert len((tmp_path / "log" / "can.log").read_text().splitlines()) == runlog.WAKE_LINES + 10
 
 

@@ -11,7 +11,7 @@ from controllers.errors import InputError
 from controllers.trajectory import load_csv, named_trajectory
 from fivebar_hil.cli import main
 from fivebar_hil.config import load_config
-from fivebar_hil.session import rigid_torque_check
+from fivebar_hil.runners.session import rigid_torque_check
 
 CFG = load_config("fivebar")
 START = "0,0,0.785398,2.356194"

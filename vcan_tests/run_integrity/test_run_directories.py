@@ -12,7 +12,7 @@ import pytest
 
 from fivebar_hil.cli import main
 from fivebar_hil.errors import UserError
-from fivebar_hil.rundir import claim
+from fivebar_hil.records.rundir import claim
 
 ROOT = Path(__file__).resolve().parents[2]
 NOW = 1_800_000_000.0          # one fixed second for every claim: the names collide on purpose
@@ -53,7 +53,7 @@ def test_parallel_claims_from_processes_get_distinct_directories(tmp_path):
     n = 6
     go = tmp_path / "go"
     code = ("import os, sys, time\n"
-            "from fivebar_hil.rundir import claim\n"
+            "from fivebar_hil.records.rundir import claim\n"
             f"while not os.path.exists({str(go)!r}): time.sleep(0.001)\n"
             f"print(claim(root={str(tmp_path / 'runs')!r}, now={NOW}).path)\n")
     procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=_env())

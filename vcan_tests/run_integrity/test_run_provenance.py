@@ -14,8 +14,8 @@ import pytest
 from fivebar_hil import __version__
 from fivebar_hil.cli import main
 from fivebar_hil.config import load_config
-from fivebar_hil.runrecord import config_to_dict
-from fivebar_hil.session import with_rate
+from fivebar_hil.records.runrecord import config_to_dict
+from fivebar_hil.runners.session import with_rate
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "run-files.md"
 
@@ -75,7 +75,8 @@ def test_files_of_the_run_are_named(run):
     assert s["files"] == {"cycles": str(d / "cycles.csv"), "can_log": str(d / "can.log"),
                           "summary": str(d / "summary.json"), "record": str(d / "run.json"),
                           "joints_plot": str(d / "joints.png"), "tip_plot": str(d / "tip.png"),
-                          "torques_plot": str(d / "torques.png")}
+                          "torques_plot": str(d / "torques.png"), "dbc": str(d / "bus.dbc"),
+                          "mf4": str(d / "cycles.mf4"), "mcap": str(d / "run.mcap")}
     assert all(Path(p).stat().st_size > 0 for p in s["files"].values())
 
 
@@ -103,7 +104,7 @@ def test_every_column_and_summary_key_is_documented(run):
     for key in s:
         assert f"`{key}`" in doc, key
     for name in ("cycles.csv", "can.log", "run.json", "summary.json", "error.txt", "joints.png", "tip.png",
-                 "torques.png", "timing.json", "timing.png"):
+                 "torques.png", "timing.json", "timing.png", "bus.dbc", "cycles.mf4", "run.mcap"):
         assert f"`{name}`" in doc, name
 
 
@@ -120,7 +121,8 @@ def test_json_outputs_name_their_files(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["files"] == {"report": str(rep / "timing.json"), "histograms": str(rep / "timing.png"),
                             "cycles": str(rep / "cycles.csv"), "can_log": str(rep / "can.log"),
-                            "record": str(rep / "run.json")}
+                            "record": str(rep / "run.json"), "dbc": str(rep / "bus.dbc"),
+                            "mf4": str(rep / "cycles.mf4"), "mcap": str(rep / "run.mcap")}
     assert json.loads((rep / "timing.json").read_text())["files"] == out["files"]
     assert out["run"]["version"] == __version__ and out["run"]["rate_hz"] == 100.0
 

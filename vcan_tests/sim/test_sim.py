@@ -6,16 +6,19 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fivebar_hil.commands.run import summarize
 from fivebar_hil.config import load_config
-from fivebar_hil.session import Session, SessionOptions
-from fivebar_hil.runlog import _fmt
-from fivebar_hil.sim import simulate
+from fivebar_hil.records.runlog import format_cell
+from fivebar_hil.records.summary import summarize
+from fivebar_hil.runners.session import Session, SessionOptions
+from fivebar_hil.runners.sim import simulate
 
 #: what only the bus path has: the machine's timing and the safe stop's protocol
 BUS_ONLY = {"wall_s", "log_dir", "safe_stop_s", "safe_stop"}
 #: columns that time the machine (the bus-less path has no bus to time, and sends no SYNC)
 TIMING = {"sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "t_epoch"}
+#: the drives' statuswords: the bus-less path models no drive's state machine on the bus (with the compact layout it
+#: decodes no statusword at all; with the classic one it shows the bare CiA 402 pattern of the state)
+NOT_SIMULATED = {"statusword1", "statusword2", "statusword3"}
 
 
 def _config(tmp_path) -> str:
@@ -30,7 +33,8 @@ def _can_run(tmp_path, **kw):
     kw.setdefault("config", _config(tmp_path))
     s = Session(SessionOptions(log_dir=str(tmp_path / "run"), **kw))
     res = s.execute()
-    return s, res, summarize(s.log, res, s.cfg, s.trajectory, s.rate, kw.get("damping", True), s.log_dir)
+    return s, res, summarize(s.log, res, s.cfg, s.trajectory, s.rate, s.manager.damps, s.log_dir,
+                             s.manager.description)
 
 
 def _compare(session, summary, sim) -> None:
@@ -40,10 +44,10 @@ def _compare(session, summary, sim) -> None:
     log = session.log
     assert log.n == sim.n
     for name in log.columns:
-        if name in TIMING:
+        if name in TIMING or name in NOT_SIMULATED:
             continue
         # the CAN path's columns come back from cycles.csv: the bus-less values as written there
-        written = np.array([float(_fmt(v)) if _fmt(v) else np.nan for v in sim.column(name).tolist()])
+        written = np.array([float(format_cell(v)) if format_cell(v) else np.nan for v in sim.column(name).tolist()])
         np.testing.assert_array_equal(log.column(name), written, err_msg=name)
 
 
@@ -93,10 +97,10 @@ def test_single_link_rig_same_as_the_can_path(tmp_path) -> None:
 
 def test_a_tpdo_field_the_plant_does_not_fill_is_a_one_line_error(monkeypatch) -> None:
     """A layout mapping an object the bus-less plant has no value for: UserError naming the frame and object."""
-    import fivebar_hil.runrecord as runrecord
+    import fivebar_hil.cycle.codecs as codecs
     from fivebar_hil.errors import UserError
 
-    real = runrecord.default_layout
+    real = codecs.default_layout
 
     def layout(cfg):
         out = real(cfg)
@@ -104,6 +108,25 @@ def test_a_tpdo_field_the_plant_does_not_fill_is_a_one_line_error(monkeypatch) -
         tpdo["entries"] = [*tpdo["entries"][:1], [0x6061, 0, 8, True]]     # modes of operation display
         return out
 
-    monkeypatch.setattr(runrecord, "default_layout", layout)
+    monkeypatch.setattr(codecs, "default_layout", layout)
     with pytest.raises(UserError, match=r"COB-ID 0x282\) maps 0x6061:00: the bus-less simulation fills only"):
         simulate(None, seed=0, duration=0.01)
+
+
+def test_the_start_torque_is_what_the_drives_act_on_when_the_loop_begins():
+    """The bus-less port's start-up: the torques of its last SYNC are what the drives apply over the loop's first
+    step, and what :meth:`start_torque` names (a cycle held before the loop commanded holds them)."""
+    from fivebar_hil.cycle.port import RunMode
+    from fivebar_hil.cycle.sim_port import SimulatedHardware
+    from fivebar_hil.devices import joint_scaling
+    from fivebar_hil.runners.sim import resolve
+
+    cfg = resolve("fivebar", 100.0)
+    port = SimulatedHardware(cfg, cfg, 0, RunMode())
+    assert port.start_torque() is None
+    holding = np.array([0.05, 1.6, -0.25])
+    port.start(lambda q: holding)
+    quantum = np.array([joint_scaling(d).nm_per_permille for d in cfg.drives])
+    np.testing.assert_array_equal(port.start_torque(), holding)
+    port.sync()                                   # the loop's first SYNC: the start-up's last RPDO acts
+    assert np.all(np.abs(np.array(port.truth().torque) - holding) <= quantum / 2 + 1e-12), port.truth().torque

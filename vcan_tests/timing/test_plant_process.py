@@ -9,27 +9,25 @@ from fivebar_hil.config import load_config
 from fivebar_hil.errors import UserError
 from fivebar_hil.plant.faults import parse_fault
 from fivebar_hil.plant.process import PlantProcess, plant_cpus
-from fivebar_hil.session import SessionOptions
+from fivebar_hil.runners.session import SessionOptions
 
 
 def _robot(tmp_path):
     return "fivebar"
 
 
-def test_which_runs_have_the_plant_process(monkeypatch):
-    monkeypatch.delenv("FIVEBAR_HIL_EMBEDDED_CHANNEL", raising=False)
+def test_which_runs_have_the_plant_process():
     assert SessionOptions(realtime=True).uses_plant_process
     assert not SessionOptions(realtime=False).uses_plant_process, "lockstep keeps its plant in-process"
     assert not SessionOptions(realtime=True, plant_process=False).uses_plant_process
     assert not SessionOptions(realtime=True, interface="socketcan", channel="vcan0").uses_plant_process
-    monkeypatch.setenv("FIVEBAR_HIL_EMBEDDED_CHANNEL", "mine")
-    assert not SessionOptions(realtime=True).uses_plant_process, "a named virtual channel is in-process"
+    # naming the in-process plant's channel changes only its name, not where the plant runs
+    assert SessionOptions(realtime=True, embedded_channel="mine").uses_plant_process
 
 
-def test_which_runs_have_their_log_written_by_the_loop(monkeypatch):
+def test_which_runs_have_their_log_written_by_the_loop():
     """Real time with the plant elsewhere (its own process, a bus): the loop's thread; lockstep and a plant in the
     loop's process: the writer thread."""
-    monkeypatch.delenv("FIVEBAR_HIL_EMBEDDED_CHANNEL", raising=False)
     assert SessionOptions(realtime=True).loop_writes_log
     assert SessionOptions(interface="socketcan", channel="vcan0").loop_writes_log
     assert SessionOptions(realtime=True, interface="local", channel="/tmp/bus").loop_writes_log
@@ -49,7 +47,7 @@ def test_the_plant_process_takes_the_cpus_the_loop_does_not():
 @pytest.mark.parametrize("allowed, other, spare", [({0, 1}, [0], True), ({1, 2, 5}, [1, 2], True), ({3}, [], False)])
 def test_the_busy_wait_needs_a_cpu_besides_the_loops(monkeypatch, allowed, other, spare):
     """The loop takes the last CPU it may use; the others are the plant's, and only with one does the loop poll."""
-    import fivebar_hil.realtime as rt
+    import fivebar_hil.machine.realtime as rt
 
     monkeypatch.setattr(rt.os, "sched_getaffinity", lambda pid: set(allowed))
     assert rt.other_cpus() == other and rt.spare_cpu() is spare
@@ -63,7 +61,7 @@ def test_argv_carries_the_plants_description_and_options(tmp_path):
                      log_path=tmp_path / "plant.log")
     argv = p.argv()
     i = argv.index("--config-record")
-    from fivebar_hil.runrecord import config_from_record
+    from fivebar_hil.records.runrecord import config_from_record
 
     rec = config_from_record(json.loads(open(argv[i + 1]).read()), "x")
     assert rec.kind == cfg.kind and rec.bus == cfg.bus and rec.links == cfg.links
@@ -73,6 +71,13 @@ def test_argv_carries_the_plants_description_and_options(tmp_path):
     assert argv[argv.index("--fault") + 1] == "heartbeat-stop:node=1:at=0.5"
     assert argv[argv.index("-i") + 1] == "local" and argv[argv.index("-c") + 1] == p.channel
     p.stop()
+    from fivebar_hil.plant.events import TipChange, parse_event
+
+    change = TipChange(1.25, 0.3, 2e-6)
+    q = PlantProcess(load_config(), tip_changes=(change,), log_path=tmp_path / "e.log")
+    argv = q.argv()
+    q.stop()
+    assert parse_event(argv[argv.index("--event") + 1]) == TipChange(1.25, 0.3, 2e-6, argv[argv.index("--event") + 1])
     other = PlantProcess(cfg, interface="udp_multicast", channel="239.74.163.9", log_path=tmp_path / "o.log")
     argv = other.argv()
     assert (argv[argv.index("-i") + 1], argv[argv.index("-c") + 1]) == ("udp_multicast", "239.74.163.9")
@@ -91,11 +96,15 @@ def test_a_plant_process_that_ends_at_start_up_is_reported_in_one_line(tmp_path,
 def test_timing_runs_against_the_plant_process(capsys, tmp_path):
     rc = main(["timing", "--config", _robot(tmp_path), "--rate", "100", "--duration", "1", "--json",
                "--report", str(tmp_path / "t")])
-    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = capsys.readouterr()
+    assert out.out.strip(), (rc, out.err[-2000:])
+    rep = json.loads(out.out.strip().splitlines()[-1])
     assert rc in (0, 1)
     c = rep["conditions"]
     assert c["stopped_by"] == "completed" and c["interface"] == "local (embedded plant process)"
-    assert rep["samples"] == 100
+    # every cycle is in the report; one the loop came too late for (a busy machine) has no sample
+    assert rep["cycles"] == 100 and rep["samples"] + rep["skipped_syncs"] == 100, rep
+    assert rep["skipped_syncs"] <= rep["deadline_misses"], rep
     # the plant in another process: the loop polls for its feedback without sleeping (the config's 300 us),
     # given a CPU to spare
     assert c["feedback_busy_wait_us"] == (300 if len(os.sched_getaffinity(0)) > 1 else 0)
@@ -116,7 +125,31 @@ def test_run_realtime_faults_go_to_the_plant_process(capsys, tmp_path):
     assert "node 2" in out["stopped_by"], out["stopped_by"]
     plant = [f for f in out["faults"] if f.get("source") == "plant"]
     assert plant and plant[0]["kind"] == "emcy" and plant[0]["node"] == 2 and plant[0]["t"] == pytest.approx(1.0)
-    assert 0.9 <= out["cycles"] / 100 <= 1.2
+    # the plant's clock runs from its first SYNC: the start-up's SYNCs (loop_start_s) and the loop's cycles until
+    # the stop come to the fault's 1.0 s, within a few cycles' reaction
+    assert 0.98 <= (out["loop_start_s"] * 100 + out["cycles"]) / 100 <= 1.1, (out["loop_start_s"], out["cycles"])
+
+
+def test_run_realtime_tip_changes_go_to_the_plant_process(capsys, tmp_path):
+    """A --event reaches the plant process: it changes its tip body at the time given, reports it, and the arm
+    holds the part (joint 3's torque rises by the part's gravity torque)."""
+    import math
+
+    import numpy as np
+
+    rc = main(["run", "--config", _robot(tmp_path), "--realtime", "--rate", "100", "--trajectory", "hold",
+               "--duration", "3", "--event", "payload:mass=0.35:at=1.0", "--log-dir", str(tmp_path / "r"),
+               "--json", "--no-plots"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0, out["stopped_by"]
+    assert [(c["t"], c["mass"]) for c in out["tip_changes"]] == [(pytest.approx(1.0), 0.35)]
+    data = np.genfromtxt(tmp_path / "r" / "cycles.csv", delimiter=",", names=True)
+    t, tau3 = data["t"], data["tau3"]
+    start = json.loads((tmp_path / "r" / "run.json").read_text())["loop_start_sync"] / 100
+    before, after = tau3[t < 0.9 - start].mean(), tau3[t > 2.5 - start].mean()
+    cfg = load_config(_robot(tmp_path))
+    want = 0.3 * cfg.gravity * cfg.beam.length * abs(math.cos(cfg.joints[2].initial_position))
+    assert after - before == pytest.approx(want, rel=0.1)
 
 
 @pytest.mark.parametrize("args, spare, expect", [
@@ -124,14 +157,16 @@ def test_run_realtime_faults_go_to_the_plant_process(capsys, tmp_path):
     ([], False, 0),                         # one CPU: the loop would hold the CPU the plant needs
     ([], True, 120)])
 def test_which_realtime_runs_busy_wait_for_their_feedback(capsys, tmp_path, monkeypatch, args, spare, expect):
-    import fivebar_hil.realtime as rt
+    import fivebar_hil.machine.realtime as rt
 
     monkeypatch.setattr(rt, "spare_cpu", lambda: spare)
     cfg = tmp_path / "busy.toml"
     cfg.write_text('base = "fivebar"\n[bus]\nbusy_wait_us = 120\n')
     rc = main(["timing", "--config", str(cfg), "--rate", "100", "--duration", "0.3", "--json", *args,
                "--report", str(tmp_path / "t")])
-    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = capsys.readouterr()
+    assert out.out.strip(), (rc, out.err[-2000:])
+    rep = json.loads(out.out.strip().splitlines()[-1])
     assert rc in (0, 1) and rep["conditions"]["stopped_by"] == "completed"
     assert rep["conditions"]["feedback_busy_wait_us"] == expect
 
@@ -145,18 +180,27 @@ def test_plant_in_process_option_rules(capsys, tmp_path):
 
 def test_a_realtime_start_in_a_large_process_loses_no_heartbeat(capsys, tmp_path):
     """A full garbage collection in a large process holds the interpreter longer than the heartbeat consumer
-    time (300 ms by default): the session collects before the devices' start-up, never at the loop's start."""
+    time (``[bus] heartbeat_consumer_ms``): the session collects before the devices' start-up, never at the loop's
+    start."""
     import gc
     import time
 
+    # the premise, measured: the heap grows until one full collection takes twice the consumer time the run's
+    # devices get (from the configuration, not assumed), measured on this machine in this process, so that a
+    # collection at the loop's start would lose heartbeats however fast or slow the machine is
+    need = 2 * load_config("fivebar").bus.heartbeat_consumer_ms / 1000
+    t0 = time.perf_counter()
+    gc.collect()
+    empty = time.perf_counter() - t0                  # the same collection before the heap was grown
     junk = []
     took = 0.0
-    while took < 0.6 and len(junk) < 200:            # the heap grows until one collection takes 2x 300 ms
+    while (took < need or took < 2 * empty) and len(junk) < 300:
         junk.append([[i] for i in range(100_000)])
         t0 = time.perf_counter()
         gc.collect()
         took = time.perf_counter() - t0
-    assert took >= 0.6, f"a collection of this heap takes only {took:.3f} s"
+    assert took >= need and took >= 2 * empty, (f"a collection of this heap takes only {took:.3f} s (before it "
+                                                f"was grown {empty:.3f} s; the run's consumer time needs {need} s)")
     try:
         rc = main(["run", "--realtime", "--rate", "100", "--trajectory", "hold", "--duration", "1.5",
                    "--log-dir", str(tmp_path / "r"), "--json", "--no-plots"])

@@ -4,10 +4,10 @@ import json
 import numpy as np
 import pytest
 
+from fivebar_hil.analysis.timing import Budget, default_budget, evaluate, format_table, load_budget, stats
 from fivebar_hil.cli import main
-from fivebar_hil.timing import Budget, default_budget, evaluate, format_table, load_budget, stats
 from fivebar_hil.errors import UserError
-from fivebar_hil.realtime import cpu_times, steal_fraction
+from fivebar_hil.machine.realtime import cpu_times, steal_fraction
 
 
 def _timing(capsys, tmp_path, name, *extra):
@@ -23,7 +23,7 @@ def test_injected_tpdo_delay_shifts_feedback_latency(capsys, tmp_path):
     Compared at the 10th percentile of each run's cycles: the delay is a floor under every cycle's latency,
     and a machine that is busy for a moment only adds to some cycles, so the low percentiles keep the shift.
     """
-    from fivebar_hil.runlog import read_column
+    from fivebar_hil.records.runlog import read_column
 
     med = {}
     for n_us in (1000, 4000, 7000):
@@ -45,7 +45,8 @@ def test_report_shape_and_files(capsys, tmp_path):
     rc, rep = _timing(capsys, tmp_path, "r", "--rate", "100", "--duration", "0.5")
     assert rc in (0, 1)
     assert set(rep) >= {"samples", "rate_hz", "deadline_misses", "verdict", "metrics", "conditions"}
-    assert rep["samples"] == 50 and rep["rate_hz"] == 100, rep["conditions"].get("stopped_by")
+    assert rep["samples"] == rep["cycles"] == 50 and rep["skipped_syncs"] == 0 and rep["rate_hz"] == 100, \
+        rep["conditions"].get("stopped_by")
     for m in ("sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us", "rpdo_arrival_us"):
         s = rep["metrics"][m]
         assert s["p50"] <= s["p90"] <= s["p99"] <= s["p999"] <= s["max"]
@@ -89,6 +90,10 @@ def test_bad_budget_file_cli_one_line(capsys, tmp_path):
     rc = main(["timing", "--report", str(tmp_path / "x"), "--budget", str(f), "--duration", "0.2"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "compute_us" in err[0]
+    # the refused run let go of the machine's real-time lock: the next real-time run in this process may start
+    from fivebar_hil.machine.sharing import active_realtime_run
+
+    assert active_realtime_run() is None
 
 
 def test_rate_over_bus_budget_refused(capsys, tmp_path):
@@ -131,9 +136,25 @@ def test_stats_and_evaluate_against_numpy():
         ["deadline misses 3 > budget 2"]
 
 
+def test_a_sync_the_loop_came_too_late_for_is_a_cycle_without_a_sample(tmp_path):
+    """A skipped SYNC's row has no latencies: the report counts it among the cycles, not the samples, says so in
+    its table and figure, and the JSON carries both counts."""
+    from fivebar_hil.analysis.timing import plot_histograms
+
+    x = np.array([10.0, 20.0, np.nan, 40.0, np.nan])
+    cols = {m: x for m in ("sync_lateness_us", "feedback_latency_us", "compute_us", "command_latency_us")}
+    rep = evaluate(cols, 2, 20.0, Budget(1e9, 1e9, 1e9, 1e9, 1e9, 5), {}, skipped_syncs=2)
+    d = rep.as_dict()
+    assert (d["cycles"], d["samples"], d["skipped_syncs"]) == (5, 3, 2)
+    assert rep.metrics["compute_us"]["n"] == 3 and rep.metrics["compute_us"]["max"] == 40.0
+    table = format_table(rep)
+    assert "5 cycles at 20 Hz (3 measured, 2 SYNCs the loop came too late for)" in table, table
+    assert plot_histograms(cols, rep, tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
+
+
 def test_a_run_stopped_before_its_first_cycle_still_gets_its_plot(tmp_path):
     """No cycle measured (the run stopped at once): the report and its figure say so instead of failing."""
-    from fivebar_hil.timing import plot_histograms
+    from fivebar_hil.analysis.timing import plot_histograms
 
     empty = np.array([], dtype=float)
     cols = {"sync_lateness_us": empty, "feedback_latency_us": empty, "compute_us": empty, "command_latency_us": empty}

@@ -1,0 +1,1 @@
+"""Analyses of runs and designs: identification, sweeps, bus load, timing statistics, stability."""
