@@ -127,15 +127,15 @@ def _loop_commands(frames: list[tuple[int, can.Message]], syncs: list[float], lo
     The loop sends its cycles' commands in order, each after its own SYNC, and takes the send time once they
     are out (before it takes the next SYNC): on each COB-ID, cycle by cycle, the last frame sent by then that
     comes after both the cycle's SYNC and the frame taken for the cycle before.  The loop's clock is put on the
-    trace's by the median difference of the SYNCs' times in the two (a frame is stamped after its send began);
-    a cycle without such a frame keeps the frames of its SYNC's window.  A SYNC producer's repeat of older
-    commands (sent at a fixed time after a later SYNC, before the late commands) is left to the cycle of the
-    SYNC it follows, and the safe stop's first frames (after the last send time) to the last cycle's ``after``."""
+    trace's by :func:`_clock_offset`; a cycle without such a frame keeps the frames of its SYNC's window.  A SYNC
+    producer's repeat of older commands (sent at a fixed time after a later SYNC, before the late commands) is
+    left to the cycle of the SYNC it follows, and the safe stop's first frames (after the last send time) to the
+    last cycle's ``after``."""
     order = sorted(k for k in loop.sent if 0 <= k < len(syncs) and math.isfinite(loop.sent[k])
                    and math.isfinite(loop.sync.get(k, math.nan)))
     if not order:
         return {}
-    offset = float(np.median([syncs[k] - loop.sync[k] for k in order])) + CLOCK_SLACK_S
+    offset = _clock_offset([syncs[k] - loop.sync[k] for k in order], syncs) + CLOCK_SLACK_S
     positions: dict[int, list[int]] = {}
     for i, (_, m) in enumerate(frames):
         if m.arbitration_id in ids:
@@ -154,6 +154,23 @@ def _loop_commands(frames: list[tuple[int, can.Message]], syncs: list[float], lo
     return own
 
 
+def _clock_offset(differences: list[float], syncs: list[float]) -> float:
+    """The trace's clock minus the loop's (s), from each SYNC's time in the trace minus the loop's time of it.
+
+    The loop's time of a SYNC is taken once the frame was out (the SYNC producer's, after its send returned),
+    as the loop's send time of its commands is; a frame is stamped before either.  Each difference is thus the
+    clock offset less that SYNC's delay from stamp to time, and the largest is the offset less the shortest
+    delay: the send time of a command then lies after its frame's stamp, on the trace's clock, whenever the
+    command's own delay is no shorter than a SYNC's shortest (the median, used before, moved the send time
+    before the frame by the typical delay: a millisecond and more under an emulator).  Differences further
+    than a quarter of the SYNC period from the median (a SYNC the trace lacks shifts the numbering) are left
+    out."""
+    mid = float(np.median(differences))
+    period = float(np.median(np.diff(syncs))) if len(syncs) > 1 else math.inf
+    near = [d for d in differences if abs(d - mid) <= 0.25 * period]
+    return max(near) if near else mid
+
+
 def _assign_rpdos(cycles: list[LoggedCycle], frames: list[tuple[int, can.Message]], rpdo_ids: set[int]) -> None:
     """The loop's commands of a cycle: its RPDOs up to the second frame on a COB-ID already seen (the safe
     stop's first quick-stop frames follow the last cycle's commands before the next SYNC)."""
@@ -170,17 +187,23 @@ def _assign_rpdos(cycles: list[LoggedCycle], frames: list[tuple[int, can.Message
 
 def _assign_tpdos(cycles: list[LoggedCycle], frames: list[tuple[int, can.Message]], tpdo_ids: set[int],
                   sizes: dict[int, int], strict_order: bool) -> None:
+    """The TPDOs the master had in each cycle, as its cyclic I/O stores them: a frame replaces an earlier one on
+    its COB-ID (a late answer to the SYNC before, then this SYNC's) until every COB-ID has a frame; the master
+    decodes that set, and later frames are late."""
+    complete: set[int] = set()
     for k, m in frames:
         cid = m.arbitration_id
-        if cid not in tpdo_ids:
+        if cid not in tpdo_ids or k in complete:
             continue
         c = cycles[k]
         if strict_order and c.rpdo and m.timestamp > min(r.timestamp for r in c.rpdo.values()):
             continue
         if len(m.data) != sizes[cid]:
             c.malformed.append(m)
-        else:                # the master decodes the cycle's set once complete: later copies are late
-            c.tpdo.setdefault(cid, m)
+            continue
+        c.tpdo[cid] = m
+        if len(c.tpdo) == len(tpdo_ids):
+            complete.add(k)
 
 
 @dataclass(frozen=True)

@@ -264,12 +264,13 @@ def _ambiguous(csv: dict | None, log: Any, n_joints: int) -> list[int]:
     held, n = csv["held"], log.n
     q = [log.column(f"q{j + 1}") for j in range(n_joints)]
     qd = [log.column(f"qd{j + 1}") for j in range(n_joints)]
+    strain = log.column("strain")
     replay_held = log.column("held")
     out = []
     for k in range(min(n, len(held))):
         if held[k] != 0:
             continue
-        if replay_held[k] == 1 or not _same_feedback(csv, k, [a[k] for a in q], [a[k] for a in qd]):
+        if replay_held[k] == 1 or not _same_feedback(csv, k, [a[k] for a in q], [a[k] for a in qd], strain[k]):
             out.append(k)
     return out
 
@@ -284,12 +285,15 @@ def _csv_difference(csv: dict | None, raw: np.ndarray, n: int) -> float | None:
     return float(np.max(np.abs(rows[ok] - raw[:m][ok]))) if ok.any() else None
 
 
-def _same_feedback(csv: dict, k: int, q, qd) -> bool:
-    """Whether cycle ``k``'s decoded ``q`` (rad) and ``qd`` (rad/s) are those ``cycles.csv`` recorded.
+def _same_feedback(csv: dict, k: int, q, qd, strain: float = math.nan) -> bool:
+    """Whether cycle ``k``'s decoded ``q`` (rad), ``qd`` (rad/s) and ``strain`` (m/m) are those ``cycles.csv``
+    recorded.
 
     The columns carry 9 significant digits; one encoder count is far larger than that, so a trace
     frame that is not the one the loop decoded (a late answer of the cycle before, logged in this
-    cycle's window) differs.  A column the file does not have, or an empty cell, is not compared.
+    cycle's window) differs.  The strain is compared relative to its size (one ADC count is about 1e-8
+    of strain, the size of the joints' absolute tolerance).  A column the file does not have, or an empty
+    cell, is not compared.
     """
     for j in range(len(q)):
         for name, v in ((f"q{j + 1}", q[j]), (f"qd{j + 1}", qd[j])):
@@ -298,6 +302,10 @@ def _same_feedback(csv: dict, k: int, q, qd) -> bool:
                 continue
             if abs(float(v) - float(col[k])) > 1e-8 * max(1.0, abs(float(col[k]))):
                 return False
+    col = csv.get("strain")
+    if col is not None and k < len(col) and np.isfinite(col[k]):
+        ref = float(col[k])
+        return abs(float(strain) - ref) <= 1e-8 * abs(ref) + 1e-15    # False for a NaN strain too
     return True
 
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from fivebar_hil.cli import main
-from vcan_tests.emulation import EMULATED
+from fivebar_hil.config import load_config
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -123,8 +123,16 @@ def test_a_candump_trace_from_another_writer(lockstep_run, capsys, tmp_path) -> 
     assert out["cycles"] == out2["cycles"] == 750
 
 
-def test_a_cycle_whose_feedback_is_not_the_recorded_one_is_named(lockstep_run, capsys, tmp_path) -> None:
-    """cycles.csv holds the feedback the loop decoded: a trace frame with other values marks its cycle ambiguous."""
+#: one ADC count of the default gauge (strain)
+STRAIN_COUNT = load_config("fivebar").gauge.strain_per_unit
+
+
+@pytest.mark.parametrize("column, step", [("q2", 1e-4),              # about two encoder counts
+                                          ("strain", STRAIN_COUNT)])  # the gauge's answer one count off
+def test_a_cycle_whose_feedback_is_not_the_recorded_one_is_named(lockstep_run, capsys, tmp_path, column,
+                                                                 step) -> None:
+    """cycles.csv holds the feedback the loop decoded: a trace frame with other values marks its cycle ambiguous
+    (a joint's or the gauge's: a gauge answer of the cycle before changes the filter's correction as much)."""
     import shutil
     run_dir, _ = lockstep_run
     other = tmp_path / "run"
@@ -132,8 +140,9 @@ def test_a_cycle_whose_feedback_is_not_the_recorded_one_is_named(lockstep_run, c
     lines = (other / "cycles.csv").read_text().splitlines()
     cols = lines[0].split(",")
     row = lines[1 + 300].split(",")
-    i = cols.index("q2")
-    row[i] = f"{float(row[i]) + 1e-4:.9g}"          # about two encoder counts
+    i = cols.index(column)
+    assert row[i], row                              # a value to change
+    row[i] = f"{float(row[i]) + step:.9g}"
     lines[1 + 300] = ",".join(row)
     (other / "cycles.csv").write_text("\n".join(lines) + "\n")
     rc, out = _replay(capsys, other, "--no-plot")
@@ -151,9 +160,6 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys) -> None:
     assert len(err) == 2 and all(line.startswith("fivebar-hil replay: error:") for line in err)
 
 
-@pytest.mark.skipif(EMULATED,
-                    reason="under emulation the replay of this run differs from cycle 11 of 88 with no cycle marked "
-                           "ambiguous (2026-12-25, .ci/run of 568a3d9); not yet understood")
 def test_a_run_against_the_plant_process(tmp_path, capsys, can_interface, can_channel, cross_process) -> None:
     """The trace of `run -i/-c` against `fivebar-hil plant` as its own process (real-time paced)."""
     sys.path.insert(0, os.path.join(HERE, "..", "loop"))

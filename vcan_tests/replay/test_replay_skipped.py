@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from fivebar_hil.cli import main
-from vcan_tests.emulation import EMULATED, consumer_ms, missing_cycles, timeout_s
+from vcan_tests.emulation import consumer_ms, missing_cycles, timeout_s
 
 HERE = Path(__file__).resolve().parent
 SCRIPT = HERE / "late_run.py"
@@ -70,8 +70,6 @@ def _cross_process_bus(cross_process: bool) -> None:
 SLOW_AT, SLOW_BY = (20, 40), (2.4 / RATE, 1.3 / RATE)
 
 
-@pytest.mark.skipif(EMULATED, reason="under emulation the replay of this run ends at cycle 40 of 60 (2026-12-25, "
-                                      ".ci/run of 568a3d9); not yet understood")
 def test_commands_sent_after_later_syncs_are_replayed_in_their_own_cycle(can_interface, can_channel, cross_process,
                                                                         tmp_path, capsys) -> None:
     """A controller late with its commands at two cycles (the SYNC producer's SYNCs went on meanwhile): in can.log
