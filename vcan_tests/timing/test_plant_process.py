@@ -255,6 +255,15 @@ def test_the_master_heartbeat_goes_out_after_a_cycles_rpdos_never_inside_it(caps
     cycles_inside = sum(1 for i in syncs if first < i < last)
     expected = cycles_inside / rate / (cfg.bus.heartbeat_ms / 1000)  # one every heartbeat period
     assert len(inside) >= 0.8 * expected - 1, (len(inside), expected)
+    judged = 0
     for b in inside:
         s = max(i for i in syncs if i < b)              # the SYNC before the heartbeat
+        nxt = min(i for i in syncs if i > b)
+        if not any(s < r < nxt for r in rpdos):
+            # a SYNC the loop came too late for: it has no RPDO (the producer holds the last commands), so there
+            # is no "between"
+            continue
+        judged += 1
         assert any(s < r < b for r in rpdos), f"heartbeat at frame {b} between SYNC {s} and its RPDO"
+    # nearly every heartbeat follows a SYNC the loop answered (a loop late for most SYNCs would prove nothing)
+    assert judged >= 0.8 * len(inside) - 1, (judged, len(inside))
