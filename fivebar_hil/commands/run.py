@@ -64,11 +64,7 @@ def configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--plant-in-process", action="store_true",
                    help="with --realtime: the embedded plant in this process (on a virtual bus), as in "
                         "lockstep; it then shares the loop's interpreter, and the truth columns are filled")
-    p.add_argument("--torque-limit",
-                   type=values.number("--torque-limit", 0, 1, what="the fraction of each drive's limit"),
-                   default=1.0, metavar="FRACTION",
-                   help="cut every drive's torque limit (0x6072) to this fraction of the configured one, for a first "
-                        "power-on: the drives enforce it, the controller and the checks use it (default 1)")
+    values.add_torque_limit(p)
     p.add_argument("--seed", type=values.whole("--seed", 0),
                    default=0, help="seed of the embedded plant's sensor noise (integer >= 0)")
     p.add_argument("--log-dir", default=None,

@@ -50,11 +50,7 @@ def configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--report", default=None,
                    help="report directory (default: a new runs/timing-<date-time>); refused if it already holds a run")
     p.add_argument("--overwrite", action="store_true", help="--report may hold a run: its files are replaced")
-    p.add_argument("--torque-limit",
-                   type=values.number("--torque-limit", 0, 1, what="the fraction of each drive's limit"),
-                   default=1.0, metavar="FRACTION",
-                   help="cut every drive's torque limit (0x6072) to this fraction of the configured one, for a first "
-                        "power-on: the drives enforce it, the controller and the checks use it (default 1)")
+    values.add_torque_limit(p)
     p.add_argument("--seed", type=values.whole("--seed", 0),
                    default=0, help="seed of the embedded plant's sensor noise")
     p.add_argument("--force", action="store_true", help="run even if the bus load exceeds the budget")

@@ -42,3 +42,12 @@ def whole(option: str, lo: int, hi: int | None = None, what: str = "") -> Callab
             raise argparse.ArgumentTypeError(f"{option} {text}: must be {what or 'an integer'}{span}")
         return v
     return parse
+
+
+def add_torque_limit(p: argparse.ArgumentParser) -> None:
+    """``--torque-limit FRACTION`` (0-1, default 1), shared by the commands that power the drives (run, timing)."""
+    p.add_argument("--torque-limit",
+                   type=number("--torque-limit", 0, 1, what="the fraction of each drive's limit"),
+                   default=1.0, metavar="FRACTION",
+                   help="cut every drive's torque limit (0x6072) to this fraction of the configured one, for a first "
+                        "power-on: the drives enforce it, the controller and the checks use it (default 1)")
